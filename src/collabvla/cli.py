@@ -1,0 +1,69 @@
+"""The ``collabvla`` command line.
+
+Each sub-command lives in its own module with two functions, ``add_arguments(parser)`` and
+``run(args) -> int``. Only the module of the command being run is imported, so ``collabvla --help`` and
+``collabvla <cmd> --help`` stay fast. Bad arguments print one clear line and exit with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "collect": ("collabvla.sim.collect_cli", "run the scripted experts and write a LeRobot v3 dataset"),
+    "data": ("collabvla.data.cli", "inspect training data (counts per source, contact sheet)"),
+    "train": ("collabvla.train.cli", "train stage 1 (action grounding) or stage 2 (reflection tuning)"),
+    "eval": ("collabvla.eval.cli", "closed-loop evaluation in Collab-Sim with a simulated human"),
+    "report": ("collabvla.eval.report_cli", "render Table 2-style reports from results.json files"),
+    "serve": ("collabvla.serving.cli", "serve a checkpoint over the openpi websocket protocol"),
+    "run": ("collabvla.policy.run_cli", "run one episode in Collab-Sim, printing reflections and questions"),
+    "bench": ("collabvla.bench_cli", "run a benchmark script from benchmarks/"),
+    "quickstart": ("collabvla.quickstart", "demos -> stage 1 -> stage 2 -> evaluation -> results table"),
+}
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line on stderr and exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
+        raise SystemExit(2)
+
+
+def _top_help() -> str:
+    width = max(len(n) for n in COMMANDS)
+    lines = ["usage: collabvla <command> [options]", "", "commands:"]
+    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "Run `collabvla <command> --help` for a command's options."]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_top_help())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        sys.stderr.write(f"collabvla: error: unknown command {name!r}; choose from {', '.join(COMMANDS)}\n")
+        return 2
+    module_name, help_ = COMMANDS[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name and module_name.startswith(exc.name):
+            sys.stderr.write(f"collabvla {name}: not yet built in this version\n")
+            return 1
+        raise
+    parser = ArgumentParser(prog=f"collabvla {name}", description=help_)
+    module.add_arguments(parser)
+    args = parser.parse_args(rest)
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Evaluation: closed-loop runner, the paper's metrics, reports."""

@@ -1,0 +1,1 @@
+"""The runtime: the reflect-ask/act loop (CollabPolicy), action smoothing and humans."""

@@ -1,0 +1,1 @@
+"""Policy server and client, wire-compatible with openpi."""

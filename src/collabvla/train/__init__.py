@@ -1,0 +1,1 @@
+"""Two-stage training (paper Sec. 3.4)."""
