@@ -1,0 +1,14 @@
+"""The names of Collab-Sim's task families and episode variants (pure Python, imports nothing heavy).
+
+Table 2 order: the first four on Fetch, the last four on Panda standing in for WidowX.
+"""
+
+from __future__ import annotations
+
+FETCH_TASKS: tuple[str, ...] = ("pick_item", "move_near", "open_close_drawer", "stack_item")
+WIDOWX_TASKS: tuple[str, ...] = ("put_spoon_on_cloth", "put_carrot_on_plate", "stack_block", "put_eggplant_in_basket")
+TASKS: tuple[str, ...] = FETCH_TASKS + WIDOWX_TASKS
+
+# Variant proportions of the paper's suite (Sec. 4); "basic" is for training and debugging.
+VARIANT_WEIGHTS: dict[str, float] = {"long_horizon": 0.5, "ambiguous": 0.3, "clutter": 0.2}
+VARIANTS: tuple[str, ...] = ("basic", "long_horizon", "ambiguous", "clutter")
