@@ -19,7 +19,7 @@ _EXPORTS = {
     "CollabPolicy": "collabvla.policy.policy",
 }
 
-__all__ = list(_EXPORTS) + ["__version__"]
+__all__ = ["CollabPolicy", "CollabVLA", "CollabVLAConfig", "Observation", "StepResult", "__version__"]
 
 if TYPE_CHECKING:  # pragma: no cover
     from collabvla.config import CollabVLAConfig

@@ -6,7 +6,12 @@ Table 2 order: the first four on Fetch, the last four on Panda standing in for W
 from __future__ import annotations
 
 FETCH_TASKS: tuple[str, ...] = ("pick_item", "move_near", "open_close_drawer", "stack_item")
-WIDOWX_TASKS: tuple[str, ...] = ("put_spoon_on_cloth", "put_carrot_on_plate", "stack_block", "put_eggplant_in_basket")
+WIDOWX_TASKS: tuple[str, ...] = (
+    "put_spoon_on_cloth",
+    "put_carrot_on_plate",
+    "stack_block",
+    "put_eggplant_in_basket",
+)
 TASKS: tuple[str, ...] = FETCH_TASKS + WIDOWX_TASKS
 
 # Variant proportions of the paper's suite (Sec. 4); "basic" is for training and debugging.

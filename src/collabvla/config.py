@@ -1,0 +1,292 @@
+"""Typed, frozen configuration with a preset registry.
+
+``CollabVLAConfig.preset("tiny")`` is the size this project trains on a 2-core CPU in minutes;
+``CollabVLAConfig.preset("internvl2_5_4b")`` is the paper's size, loaded from a local InternVL2.5-4B folder.
+Ablations of Sec. 4 are flags on the same config (``config.with_ablation("no_film")``), never forks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from typing import Any, Literal
+
+from collabvla.errors import ConfigError
+
+LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+
+
+@dataclass(frozen=True)
+class VisionConfig:
+    """The InternViT vision tower (transformers' ``InternVLVisionConfig``)."""
+
+    hidden_size: int = 96
+    num_layers: int = 2
+    num_heads: int = 4
+    intermediate_size: int = 192
+    patch_size: int = 8
+    layer_scale_init_value: float = 0.1
+
+
+@dataclass(frozen=True)
+class TextConfig:
+    """The language model (a Qwen2 decoder, as in InternVL2.5-4B)."""
+
+    hidden_size: int = 128
+    num_layers: int = 4
+    num_heads: int = 4
+    num_kv_heads: int = 2
+    intermediate_size: int = 384
+    max_position_embeddings: int = 2048
+    rope_theta: float = 10000.0
+    vocab_size: int = 0  # 0: the size of the tokenizer built for this config
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """The VLM backbone: transformers' native ``InternVLForConditionalGeneration``.
+
+    With ``pretrained_path`` set, the backbone, its config and its tokenizer are loaded from that local folder
+    (an InternVL checkpoint in transformers' native "-hf" layout); ``vision`` and ``text`` then only describe it.
+    Without it, a randomly initialised backbone is built from ``vision``/``text`` and a byte-level BPE tokenizer
+    of ``tokenizer_vocab_size`` is trained in-process (offline).
+    """
+
+    pretrained_path: str | None = None
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    text: TextConfig = field(default_factory=TextConfig)
+    downsample_ratio: float = 0.5
+    tokenizer_vocab_size: int = 1024
+    # The paper freezes the whole backbone (W0). A tiny random backbone has no pretrained vision to freeze,
+    # so the `tiny` preset trains its vision tower and projector in stage 1 (documented in docs/model.md).
+    train_vision: bool = False
+    image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class LoRAConfig:
+    """Gated dual-LoRA experts (eq. 2-3) on every target projection of every decoder layer.
+
+    ``experts="dual"``: a Control and a Reflection expert mixed by the per-layer gate (the paper).
+    ``experts="shared"``: one LoRA shared by both stages and no gate (the No-MoE ablation).
+    """
+
+    rank: int = 16
+    alpha: float = 32.0
+    targets: tuple[str, ...] = LORA_TARGETS
+    experts: Literal["dual", "shared"] = "dual"
+    dropout: float = 0.0
+    # Initial gate bias towards the Control expert, so that stage 2 starts from the stage-1 policy
+    # (softmax([b, -b]) gives lambda_ctrl = 0.998 for b = 3).
+    gate_init_bias: float = 3.0
+
+
+@dataclass(frozen=True)
+class ActionExpertConfig:
+    """The DiT action expert with cross-attention to the [ACT] latents and FiLM from the reflection."""
+
+    hidden_size: int = 128
+    num_layers: int = 4
+    num_heads: int = 4
+    mlp_ratio: float = 4.0
+    use_film: bool = True  # False: the No-FiLM ablation
+    train_timesteps: int = 100  # DDPM training schedule length
+    inference_steps: int = 10  # DDIM sampling steps
+    beta_schedule: str = "squaredcos_cap_v2"
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """lambda_lang, lambda_act (stage 1, eq. 4) and lambda_ref, lambda_ask (stage 2, eq. 7)."""
+
+    lang: float = 1.0
+    act: float = 1.0
+    ref: float = 1.0
+    ask: float = 1.0
+
+
+@dataclass(frozen=True)
+class PromptConfig:
+    """The text around the sequence parts; kept out of model code (see ``collabvla.prompts``)."""
+
+    goal_prefix: str = "Goal: "
+    reflection_prefix: str = "\nReflect: "
+    system: str = ""
+    chat_user_start: str = ""
+    chat_assistant_start: str = ""
+
+
+ABLATIONS = ("none", "no_tuning", "no_ref", "no_film", "no_ask", "no_moe", "no_mg")
+
+
+@dataclass(frozen=True)
+class CollabVLAConfig:
+    """Everything that defines a CollabVLA model (saved as JSON beside its weights)."""
+
+    name: str = "tiny"
+    image_size: int = 64
+    proprio_dim: int = 8
+    action_dim: int = 4
+    chunk_size: int = 8  # k: steps per action chunk
+    num_act_queries: int = 4  # K: learnable [ACT] queries
+    max_reflection_tokens: int = 32
+    ask_threshold: float = 0.5
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    lora: LoRAConfig = field(default_factory=LoRAConfig)
+    action_expert: ActionExpertConfig = field(default_factory=ActionExpertConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
+    prompt: PromptConfig = field(default_factory=PromptConfig)
+    # Ablation switches (Sec. 4). Data-side switches are read by the data pipeline and trainer.
+    ablation: str = "none"
+    use_ask: bool = True  # False: No-Ask (never asks)
+    stage2: bool = True  # False: No-Tuning (stage 1 only)
+    reflection_data: bool = True  # False: No-Ref (stage 2 without Context Reflection data)
+    multimodal_goals: bool = True  # False: No-MG (text goals only)
+
+    def __post_init__(self) -> None:
+        for name in ("image_size", "proprio_dim", "action_dim", "chunk_size", "num_act_queries"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0:
+                raise ConfigError(f"config.{name} must be a positive int, got {value!r}")
+        patch = self.backbone.vision.patch_size
+        grid = self.image_size // patch
+        if self.image_size % patch or grid % round(1 / self.backbone.downsample_ratio):
+            raise ConfigError(
+                f"config.image_size={self.image_size} must be a multiple of patch_size={patch} whose patch grid "
+                f"is divisible by {round(1 / self.backbone.downsample_ratio)} (the pixel-shuffle factor)"
+            )
+        if not 0.0 < self.ask_threshold < 1.0:
+            raise ConfigError(f"config.ask_threshold must be in (0, 1), got {self.ask_threshold}")
+        if self.ablation not in ABLATIONS:
+            raise ConfigError(f"unknown ablation {self.ablation!r}; valid: {', '.join(ABLATIONS)}")
+        bad = set(self.lora.targets) - set(LORA_TARGETS)
+        if bad:
+            raise ConfigError(
+                f"config.lora.targets has unknown projections {sorted(bad)}; valid: {LORA_TARGETS}"
+            )
+
+    # ------------------------------------------------------------------ presets
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> CollabVLAConfig:
+        """A named preset, optionally with top-level fields replaced (e.g. ``proprio_dim=9``)."""
+        if name not in PRESETS:
+            raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(sorted(PRESETS))}")
+        config = PRESETS[name]()
+        return dataclasses.replace(config, **overrides) if overrides else config
+
+    @staticmethod
+    def presets() -> tuple[str, ...]:
+        return tuple(sorted(PRESETS))
+
+    def with_ablation(self, ablation: str) -> CollabVLAConfig:
+        """The same config with one of the paper's ablations (Sec. 4) switched on."""
+        if ablation not in ABLATIONS:
+            raise ConfigError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
+        changes: dict[str, Any] = {"ablation": ablation}
+        if ablation == "no_tuning":
+            changes["stage2"] = False
+        elif ablation == "no_ref":
+            changes["reflection_data"] = False
+        elif ablation == "no_film":
+            changes["action_expert"] = dataclasses.replace(self.action_expert, use_film=False)
+        elif ablation == "no_ask":
+            changes["use_ask"] = False
+        elif ablation == "no_moe":
+            changes["lora"] = dataclasses.replace(self.lora, experts="shared")
+        elif ablation == "no_mg":
+            changes["multimodal_goals"] = False
+        return dataclasses.replace(self, **changes)
+
+    # ------------------------------------------------------------------ (de)serialisation
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> CollabVLAConfig:
+        return _from_dict(cls, data, "config")
+
+    @classmethod
+    def from_json(cls, text: str) -> CollabVLAConfig:
+        return cls.from_dict(json.loads(text))
+
+
+def _from_dict(kind: type, data: Any, where: str) -> Any:
+    """Rebuild a (nested) frozen dataclass, rejecting unknown keys with the path that holds them."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected an object, got {type(data).__name__}")
+    known = {f.name: f for f in fields(kind)}
+    unknown = set(data) - set(known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {sorted(unknown)}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        default = (
+            known[name].default_factory if known[name].default_factory is not dataclasses.MISSING else None
+        )
+        sub = type(default()) if default is not None else None
+        if sub is not None and dataclasses.is_dataclass(sub):
+            kwargs[name] = _from_dict(sub, value, f"{where}.{name}")
+        elif isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return kind(**kwargs)
+
+
+def _tiny() -> CollabVLAConfig:
+    return CollabVLAConfig(
+        name="tiny",
+        image_size=64,
+        backbone=BackboneConfig(train_vision=True),
+    )
+
+
+def _internvl2_5_4b() -> CollabVLAConfig:
+    """InternVL2.5-4B: InternViT-300M-448px-V2_5 + Qwen2.5-3B-Instruct (values of its config.json).
+
+    Needs ``backbone.pretrained_path`` pointing at a local folder in transformers' native InternVL layout
+    (``InternVLForConditionalGeneration``; convert the original checkpoint with transformers'
+    ``convert_internvl_weights_to_hf.py`` if needed). Nothing is ever fetched from a hub.
+    """
+    return CollabVLAConfig(
+        name="internvl2_5_4b",
+        image_size=448,
+        num_act_queries=8,
+        chunk_size=16,
+        max_reflection_tokens=48,
+        backbone=BackboneConfig(
+            pretrained_path=None,
+            vision=VisionConfig(
+                hidden_size=1024, num_layers=24, num_heads=16, intermediate_size=4096, patch_size=14
+            ),
+            text=TextConfig(
+                hidden_size=2048,
+                num_layers=36,
+                num_heads=16,
+                num_kv_heads=2,
+                intermediate_size=11008,
+                max_position_embeddings=32768,
+                rope_theta=1_000_000.0,
+                vocab_size=151674,
+            ),
+            train_vision=False,
+        ),
+        lora=LoRAConfig(rank=32, alpha=64.0),
+        action_expert=ActionExpertConfig(hidden_size=512, num_layers=8, num_heads=8, inference_steps=10),
+        prompt=PromptConfig(
+            chat_user_start="<|im_start|>user\n",
+            chat_assistant_start="<|im_end|>\n<|im_start|>assistant\n",
+        ),
+    )
+
+
+PRESETS: dict[str, Callable[[], CollabVLAConfig]] = {
+    "tiny": _tiny,
+    "internvl2_5_4b": _internvl2_5_4b,
+}

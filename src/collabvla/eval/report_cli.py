@@ -1,0 +1,82 @@
+"""``collabvla report RUN_DIR... [--out DIR] [--real-world SHEET.csv]``.
+
+Reads each run's ``results.json`` and prints Table 2 (per task sr/len, then Time/Dream; models as rows) as
+Markdown, and writes ``table2.md``, ``table2.tex``, ``sr_per_task.png`` and ``sr_vs_dream.png``. With
+``--real-world SHEET.csv`` it also scores a filled-in real-world sheet (columns in ``docs/metrics.md``) and
+prints and writes the paper's real-world table. Unknown or malformed files: one line on stderr, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "runs", nargs="*", metavar="RUN_DIR", help="run folders holding results.json (or results.json files)"
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="where to write the report (default: a 'report' folder beside the first run, "
+        "or beside the sheet)",
+    )
+    parser.add_argument(
+        "--real-world",
+        type=Path,
+        default=None,
+        metavar="SHEET.csv",
+        help="score a filled-in real-world sheet",
+    )
+    parser.add_argument(
+        "--labels", default=None, help="comma-separated row names, one per RUN_DIR (default: model)"
+    )
+
+
+def _default_out(args: argparse.Namespace) -> Path:
+    if args.runs:
+        first = Path(args.runs[0])
+        run_dir = first if first.is_dir() else first.parent
+        return run_dir.parent / "report"
+    return Path(args.real_world).parent / "report"
+
+
+def run(args: argparse.Namespace) -> int:
+    from collabvla.eval import report
+    from collabvla.eval.metrics import score_real_world
+
+    if not args.runs and args.real_world is None:
+        sys.stderr.write("collabvla report: error: give at least one RUN_DIR or --real-world SHEET.csv\n")
+        return 2
+    labels = None
+    if args.labels is not None:
+        labels = [s.strip() for s in args.labels.split(",")]
+        if len(labels) != len(args.runs):
+            sys.stderr.write(
+                f"collabvla report: error: --labels has {len(labels)} names for {len(args.runs)} RUN_DIRs\n"
+            )
+            return 2
+    out = args.out if args.out is not None else _default_out(args)
+    try:
+        written = {}
+        if args.runs:
+            table = report.build_sim_table([report.load_results(r) for r in args.runs], labels)
+            print(report.render_sim_markdown(table))
+            variants = report.render_variants_markdown(table)
+            if variants:
+                print("SR by episode variant (pooled over tasks; episodes in parentheses):\n")
+                print(variants)
+            written.update(report.write_sim_report(table, out))
+        if args.real_world is not None:
+            scores = score_real_world(report.read_real_world_sheet(args.real_world))
+            print(report.render_real_markdown(scores))
+            written.update({f"real_world_{k}": v for k, v in report.write_real_report(scores, out).items()})
+    except (OSError, ValueError) as exc:
+        sys.stderr.write(f"collabvla report: error: {exc}\n")
+        return 2
+    print(f"report written to {os.fspath(out)}: " + ", ".join(p.name for p in written.values()))
+    return 0

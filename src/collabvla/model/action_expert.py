@@ -1,0 +1,170 @@
+"""The diffusion action expert: a DiT over the noisy action chunk (paper Sec. 3.3, eq. 6).
+
+Input: the noisy chunk x_s (B, k, action_dim) and the diffusion timestep s. Each block runs
+self-attention over the k action tokens, cross-attention with the K latent [ACT] tokens z as key/value memory
+("injected as key-value memories that the denoiser queries at each step"), and an MLP; every sub-layer's
+normalised activations are modulated by FiLM, ``x * (1 + gamma) + beta``, with gamma and beta predicted
+from the reflection embedding ("broadcast via FiLM to modulate all DiT layers"). ``use_film=False`` (No-FiLM)
+removes that path. It predicts the noise epsilon; L_diff = E ||eps - eps_phi(x_s, z, s)||^2.
+
+Schedules and samplers are diffusers': DDPM for training (many timesteps), DDIM for sampling (few steps).
+Schedulers hold per-call state, so one is created per sampling call and never kept on the module.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler, DDPMScheduler
+from torch import nn
+
+from collabvla.config import ActionExpertConfig
+
+
+def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """Sinusoidal embedding of diffusion timesteps (B,) -> (B, dim)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    args = t.float()[:, None] * freqs[None]
+    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+    return F.pad(emb, (0, dim % 2))
+
+
+class FiLM(nn.Module):
+    """Per-block FiLM from the reflection embedding: (gamma, beta) for each of the block's 3 sub-layers."""
+
+    def __init__(self, cond_dim: int, hidden: int):
+        super().__init__()
+        self.proj = nn.Linear(cond_dim, 6 * hidden)
+        nn.init.normal_(self.proj.weight, std=0.02)
+        nn.init.zeros_(self.proj.bias)
+
+    def forward(self, reflection: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return self.proj(reflection)[:, None, :].chunk(6, dim=-1)
+
+
+class DiTBlock(nn.Module):
+    """Self-attention, cross-attention to the latent action tokens, MLP; each pre-normed and FiLM-modulated."""
+
+    def __init__(self, hidden: int, heads: int, mlp_ratio: float, cond_dim: int, use_film: bool):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(hidden, elementwise_affine=False)
+        self.self_attn = nn.MultiheadAttention(hidden, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(hidden, elementwise_affine=False)
+        self.cross_attn = nn.MultiheadAttention(hidden, heads, batch_first=True)
+        self.norm3 = nn.LayerNorm(hidden, elementwise_affine=False)
+        self.mlp = nn.Sequential(
+            nn.Linear(hidden, int(hidden * mlp_ratio)), nn.GELU(), nn.Linear(int(hidden * mlp_ratio), hidden)
+        )
+        self.film = FiLM(cond_dim, hidden) if use_film else None
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor, reflection: torch.Tensor | None) -> torch.Tensor:
+        if self.film is not None and reflection is not None:
+            g1, b1, g2, b2, g3, b3 = self.film(reflection)
+        else:
+            g1 = b1 = g2 = b2 = g3 = b3 = None
+
+        def mod(h: torch.Tensor, g: torch.Tensor | None, b: torch.Tensor | None) -> torch.Tensor:
+            return h if g is None else h * (1 + g) + b
+
+        h = mod(self.norm1(x), g1, b1)
+        x = x + self.self_attn(h, h, h, need_weights=False)[0]
+        h = mod(self.norm2(x), g2, b2)
+        x = x + self.cross_attn(h, memory, memory, need_weights=False)[0]
+        h = mod(self.norm3(x), g3, b3)
+        return x + self.mlp(h)
+
+
+class ActionExpert(nn.Module):
+    """epsilon_phi(x_s, z, s | reflection): the DiT denoiser with its training loss and sampler."""
+
+    def __init__(
+        self, config: ActionExpertConfig, action_dim: int, chunk_size: int, num_latents: int, cond_dim: int
+    ):
+        super().__init__()
+        self.config = config
+        self.action_dim, self.chunk_size = action_dim, chunk_size
+        d = config.hidden_size
+        self.action_in = nn.Linear(action_dim, d)
+        self.action_pos = nn.Parameter(torch.randn(chunk_size, d) * 0.02)
+        self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        self.memory_in = nn.Linear(cond_dim, d)
+        self.memory_pos = nn.Parameter(torch.randn(num_latents, d) * 0.02)
+        self.blocks = nn.ModuleList(
+            DiTBlock(d, config.num_heads, config.mlp_ratio, cond_dim, config.use_film)
+            for _ in range(config.num_layers)
+        )
+        self.norm_out = nn.LayerNorm(d)
+        self.action_out = nn.Linear(d, action_dim)
+
+    # ------------------------------------------------------------------ the denoiser
+    def forward(
+        self,
+        noisy_actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        latent_actions: torch.Tensor,
+        reflection: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """Predicted noise (B, k, action_dim). ``latent_actions``: (B, K, cond_dim); ``reflection``: (B, cond_dim)."""
+        d = self.config.hidden_size
+        x = self.action_in(noisy_actions) + self.action_pos[None]
+        x = x + self.time_mlp(timestep_embedding(timesteps, d))[:, None, :]
+        memory = self.memory_in(latent_actions) + self.memory_pos[None, : latent_actions.shape[1]]
+        for block in self.blocks:
+            x = block(x, memory, reflection)
+        return self.action_out(self.norm_out(x))
+
+    # ------------------------------------------------------------------ schedules
+    def _scheduler_kwargs(self) -> dict:
+        return {
+            "num_train_timesteps": self.config.train_timesteps,
+            "beta_schedule": self.config.beta_schedule,
+            "clip_sample": True,
+            "clip_sample_range": 1.0,
+            "prediction_type": "epsilon",
+        }
+
+    def training_scheduler(self) -> DDPMScheduler:
+        return DDPMScheduler(**self._scheduler_kwargs())
+
+    def sampling_scheduler(self, num_steps: int | None = None) -> DDIMScheduler:
+        scheduler = DDIMScheduler(**self._scheduler_kwargs(), set_alpha_to_one=True)
+        scheduler.set_timesteps(num_steps or self.config.inference_steps)
+        return scheduler
+
+    # ------------------------------------------------------------------ loss and sampling
+    def loss(
+        self,
+        actions: torch.Tensor,
+        latent_actions: torch.Tensor,
+        reflection: torch.Tensor | None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """L_diff (eq. 6): x_s = alpha_s tau + sigma_s eps at a random s; MSE between eps and its prediction."""
+        scheduler = self.training_scheduler()
+        b = actions.shape[0]
+        noise = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
+        t = torch.randint(0, self.config.train_timesteps, (b,), generator=generator, device=actions.device)
+        noisy = scheduler.add_noise(actions, noise, t)
+        return F.mse_loss(self(noisy, t, latent_actions, reflection), noise)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        latent_actions: torch.Tensor,
+        reflection: torch.Tensor | None,
+        generator: torch.Generator | None = None,
+        num_steps: int | None = None,
+    ) -> torch.Tensor:
+        """An action chunk (B, k, action_dim) in normalised units, from Gaussian noise by DDIM."""
+        scheduler = self.sampling_scheduler(num_steps)
+        b = latent_actions.shape[0]
+        dtype = self.action_in.weight.dtype
+        x = torch.randn((b, self.chunk_size, self.action_dim), generator=generator, dtype=torch.float32)
+        x = x.to(device=latent_actions.device, dtype=dtype)
+        for t in scheduler.timesteps:
+            eps = self(x, t.expand(b).to(x.device), latent_actions, reflection)
+            x = scheduler.step(eps, t, x).prev_sample
+        return x.clamp(-1.0, 1.0)

@@ -1,0 +1,520 @@
+"""``CollabVLA``: the network of paper Sec. 3.3, its two training losses (Sec. 3.4) and one-step inference.
+
+Pieces, top to bottom:
+
+* the InternVL backbone (``backbone.py``) with gated dual-LoRA experts in every decoder layer (``experts.py``);
+* the proprio MLP, the K learnable ``[ACT]`` queries and the ``AskHead`` (``heads.py``);
+* the DiT action expert with cross-attention and FiLM (``action_expert.py``).
+
+``forward(batch)`` returns the losses of the model's current stage: ``lang`` + ``diff`` (stage 1, eq. 4-6) or
+``ref`` + ``ask`` (stage 2, eq. 7-8). ``predict_step`` runs one reflect-ask/act pass for one step's inputs;
+it is built from ``prefill`` / ``decode_reflection`` / ``act_latents`` / ``sample_actions``, which the runtime
+(``collabvla.policy``) calls directly to cache and time each phase. All per-call state (KV cache, gate values)
+lives in a ``DecodeState`` the caller owns, never on the module.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+from transformers import DynamicCache
+
+from collabvla.config import CollabVLAConfig
+from collabvla.errors import CheckpointError, InputError
+from collabvla.model.action_expert import ActionExpert
+from collabvla.model.backbone import TokenTable, build_backbone, tokens_per_image
+from collabvla.model.experts import CONTROL, REFLECTION, SHARED, RoutingContext, inject_gated_lora, routing
+from collabvla.model.heads import ActQueries, AskHead, ProprioEncoder
+from collabvla.model.processor import IGNORE_INDEX, CollabProcessor, Sample
+from collabvla.model.tokenizer import add_special_tokens, build_offline_tokenizer, load_tokenizer
+
+CONFIG_FILE, WEIGHTS_FILE, META_FILE, TOKENIZER_DIR = (
+    "config.json",
+    "model.safetensors",
+    "meta.json",
+    "tokenizer",
+)
+FORMAT_VERSION = 1
+
+
+@dataclass
+class DecodeState:
+    """Per-call decoding state: the KV cache, the gate values of the prefill, the latest hidden and logits."""
+
+    cache: DynamicCache
+    routing: RoutingContext
+    last_hidden: torch.Tensor  # (d,) final hidden state of the last fed token
+    last_logits: torch.Tensor  # (V,) next-token logits after the last fed token
+    length: int  # tokens in the cache
+
+
+@dataclass
+class Reflection:
+    """A decoded reflection: its token ids, text, the hidden states at its tokens and their pooled embedding."""
+
+    token_ids: list[int]
+    text: str
+    hidden: torch.Tensor  # (n, d)
+    pooled: torch.Tensor  # (d,): the reflection embedding for FiLM and the ask head
+    stopped_at_act: bool
+
+
+@dataclass
+class Prediction:
+    """One pass of reflect-ask/act for one step."""
+
+    reflection: str
+    ask_probability: float
+    actions: torch.Tensor  # (chunk_size, action_dim), normalised to [-1, 1]
+    latent_actions: torch.Tensor  # (K, d)
+    reflection_embedding: torch.Tensor  # (d,)
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+class CollabVLA(nn.Module):
+    """The CollabVLA network: pi_theta(o^t, o^{t-1}, p^t, g) -> {action chunk, reflection r^t, ask q^t} (eq. 1)."""
+
+    def __init__(self, config: CollabVLAConfig, *, tokenizer=None, base_vocab_size: int | None = None):
+        super().__init__()
+        self.config = config
+        if tokenizer is None:
+            path = config.backbone.pretrained_path
+            tokenizer = (
+                load_tokenizer(path)
+                if path
+                else build_offline_tokenizer(config.backbone.tokenizer_vocab_size)
+            )
+            base_vocab_size = len(tokenizer)
+        elif base_vocab_size is None:
+            raise ValueError("base_vocab_size is required with an explicit tokenizer")
+        add_special_tokens(tokenizer)
+        self.tokenizer = tokenizer
+        self.base_vocab_size = base_vocab_size
+
+        self.backbone = build_backbone(config, vocab_size=config.backbone.text.vocab_size or base_vocab_size)
+        text_cfg = self.backbone.config.text_config
+        d = text_cfg.hidden_size
+        self.hidden_size = d
+        embed = self.language_model.embed_tokens
+        self.tokens = TokenTable(
+            d, base_vocab_size, len(tokenizer) - base_vocab_size, embed.weight.detach().std().item()
+        )
+        self.gates = inject_gated_lora(self.language_model.layers, d, config.lora)
+        self.proprio_encoder = ProprioEncoder(config.proprio_dim, d)
+        self.act_queries = ActQueries(config.num_act_queries, d)
+        self.ask_head = AskHead(d)
+        self.action_expert = ActionExpert(
+            config.action_expert, config.action_dim, config.chunk_size, config.num_act_queries, cond_dim=d
+        )
+        self.processor = CollabProcessor(
+            config, tokenizer, tokens_per_image(self.backbone, config.image_size)
+        )
+        self.norm_stats: dict[str, Any] | None = None  # action/proprio normalisation, saved with the weights
+        self.stage = 0
+        self.set_stage(1)
+
+    # ------------------------------------------------------------------ structure
+    @property
+    def language_model(self) -> nn.Module:
+        return self.backbone.model.language_model
+
+    @property
+    def routing_mode(self) -> str:
+        """ "shared" (No-MoE); else "control" until stage 2 is reached, then "gated"."""
+        if self.config.lora.experts == "shared":
+            return "shared"
+        return "gated" if self.stage >= 2 else "control"
+
+    def base_parameter_names(self) -> set[str]:
+        """Names of the backbone's own parameters (``W0``: vision tower, projector, LM, LM head)."""
+        return {
+            n
+            for n, _ in self.named_parameters()
+            if n.startswith("backbone.") and ".experts." not in n and ".expert_gate." not in n
+        }
+
+    def expert_parameters(self, expert: str) -> list[nn.Parameter]:
+        return [p for n, p in self.named_parameters() if f".experts.{expert}." in n]
+
+    def set_stage(self, stage: int) -> None:
+        """Select what trains and how experts route, as the paper's recipe says (Sec. 3.4).
+
+        Stage 1 (action grounding): only the Control expert is active and trains, with the DiT, the [ACT]
+        queries, the proprio MLP and the added token rows (and, for ``train_vision`` configs, the vision tower
+        and projector). Stage 2 (reflection tuning): both experts are gated; the experts and the gate train with
+        L_ref and the ask head with L_ask; the backbone and the DiT are frozen.
+        """
+        if stage not in (1, 2):
+            raise ValueError(f"stage must be 1 or 2, got {stage!r}")
+        self.stage = stage
+        for p in self.parameters():
+            p.requires_grad_(False)
+        trainable: list[nn.Parameter] = []
+        if self.config.lora.experts == "shared":
+            trainable += self.expert_parameters(SHARED)
+        elif stage == 1:
+            trainable += self.expert_parameters(CONTROL)
+        else:
+            trainable += self.expert_parameters(CONTROL) + self.expert_parameters(REFLECTION)
+            trainable += [p for g in self.gates for p in g.parameters()]
+        if stage == 1:
+            trainable += list(self.action_expert.parameters()) + list(self.act_queries.parameters())
+            trainable += list(self.proprio_encoder.parameters()) + list(self.tokens.parameters())
+            if self.config.backbone.train_vision:
+                trainable += list(self.backbone.model.vision_tower.parameters())
+                trainable += list(self.backbone.model.multi_modal_projector.parameters())
+        else:
+            trainable += list(self.ask_head.parameters())
+        for p in trainable:
+            p.requires_grad_(True)
+
+    # ------------------------------------------------------------------ building blocks
+    def encode_images(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        """Projected vision features (N, tokens_per_image, d) for (N, 3, S, S) pixels."""
+        if pixel_values.shape[0] == 0:
+            return pixel_values.new_zeros(0, self.processor.tokens_per_image, self.hidden_size)
+        out = self.backbone.model.get_image_features(pixel_values=pixel_values.to(self.device))
+        return out.pooler_output
+
+    @property
+    def device(self) -> torch.device:
+        return self.act_queries.embedding.device
+
+    def embed(
+        self, input_ids: torch.Tensor, image_features: torch.Tensor, proprio: torch.Tensor
+    ) -> torch.Tensor:
+        """Token embeddings with image slots, the proprio slot and the [ACT] slots filled in."""
+        p = self.processor
+        emb = self.tokens.embed(input_ids, self.language_model.embed_tokens)
+        img = input_ids == p.image_token_id
+        n_slots, n_feats = int(img.sum()), image_features.shape[0] * image_features.shape[1]
+        if n_slots != n_feats:
+            raise InputError(
+                f"pixel_values: the batch has {n_slots // p.tokens_per_image} image slots but "
+                f"{image_features.shape[0]} images were given"
+            )
+        emb = emb.masked_scatter(img[..., None], image_features.to(emb.dtype).reshape(-1, emb.shape[-1]))
+        prop = input_ids == p.proprio_id
+        if not torch.equal(prop.sum(1), torch.ones_like(prop.sum(1))):
+            raise InputError("input_ids: every row needs exactly one <proprio> slot")
+        emb = emb.masked_scatter(prop[..., None], self.proprio_encoder(proprio.to(emb.dtype)))
+        act = input_ids == p.act_id
+        if act.any():
+            order = (act.cumsum(1) - 1).clamp(0, self.config.num_act_queries - 1)
+            queries = self.act_queries.embedding[order].to(emb.dtype)
+            emb = torch.where(act[..., None], queries, emb)
+        return emb
+
+    def run_language_model(
+        self,
+        inputs_embeds: torch.Tensor,
+        ctx: RoutingContext,
+        attention_mask: torch.Tensor | None = None,
+        cache: DynamicCache | None = None,
+    ) -> torch.Tensor:
+        """Final (normed) hidden states of the gated-LoRA language model."""
+        with routing(ctx):
+            out = self.language_model(
+                inputs_embeds=inputs_embeds,
+                attention_mask=attention_mask,
+                cache=cache,
+                use_cache=cache is not None,
+            )
+        return out.last_hidden_state
+
+    def logits(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self.tokens.logits(hidden, self.backbone.lm_head)
+
+    # ------------------------------------------------------------------ training losses
+    def forward(
+        self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Losses of the current stage: {"loss", "lang", "diff"} (stage 1) or {"loss", "ref", "ask"} (stage 2)."""
+        self._check_batch(batch)
+        dev = self.device
+        ids = batch["input_ids"].to(dev)
+        labels = batch["labels"].to(dev)
+        feats = self.encode_images(batch["pixel_values"])
+        emb = self.embed(ids, feats, batch["proprio"].to(dev))
+        ctx = RoutingContext(self.routing_mode, context_mask=batch["context_mask"].to(dev))
+        hidden = self.run_language_model(emb, ctx, attention_mask=batch["attention_mask"].to(dev))
+        logits = self.logits(hidden)
+        token_loss = F.cross_entropy(
+            logits[:, :-1].flatten(0, 1).float(), labels[:, 1:].flatten(), ignore_index=IGNORE_INDEX
+        )
+        pooled = self.pool_reflection(hidden, ids, labels, batch["context_mask"].to(dev))
+        w = self.config.loss
+        if self.stage == 1:
+            latent = self.latent_actions(hidden, ids)
+            if "actions" not in batch:
+                raise InputError("batch: stage 1 needs 'actions' (the ground-truth chunk for L_diff)")
+            diff = self.action_expert.loss(batch["actions"].to(dev), latent, self._film(pooled), generator)
+            return {"loss": w.lang * token_loss + w.act * diff, "lang": token_loss, "diff": diff}
+        if "ask_label" not in batch:
+            raise InputError("batch: stage 2 needs 'ask_label' (y in {0, 1} for L_ask)")
+        ask = F.binary_cross_entropy_with_logits(
+            self.ask_head(pooled).float(), batch["ask_label"].to(dev).float()
+        )
+        return {"loss": w.ref * token_loss + w.ask * ask, "ref": token_loss, "ask": ask}
+
+    def _film(self, pooled: torch.Tensor) -> torch.Tensor | None:
+        return pooled if self.config.action_expert.use_film else None
+
+    def pool_reflection(
+        self, hidden: torch.Tensor, ids: torch.Tensor, labels: torch.Tensor, context_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """Mean of the final hidden states over the reflection tokens (the last context token if none)."""
+        refl = (labels != IGNORE_INDEX) & (ids != self.processor.act_id)
+        last_ctx = context_mask.long().sum(1) - 1
+        fallback = hidden[torch.arange(hidden.shape[0], device=hidden.device), last_ctx]
+        count = refl.sum(1, keepdim=True)
+        mean = (hidden * refl[..., None]).sum(1) / count.clamp(min=1)
+        return torch.where(count > 0, mean, fallback)
+
+    def latent_actions(self, hidden: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
+        """z: the final hidden states at the K [ACT] positions, (B, K, d)."""
+        act = ids == self.processor.act_id
+        k = self.config.num_act_queries
+        if not torch.equal(act.sum(1), torch.full_like(act.sum(1), k)):
+            raise InputError(f"input_ids: every row needs exactly {k} [ACT] slots")
+        return hidden[act].reshape(hidden.shape[0], k, -1)
+
+    def _check_batch(self, batch: dict[str, torch.Tensor]) -> None:
+        for key in ("input_ids", "attention_mask", "labels", "context_mask", "pixel_values", "proprio"):
+            if key not in batch:
+                raise InputError(f"batch: missing {key!r} (build batches with model.processor.collate)")
+        b, length = batch["input_ids"].shape
+        for key in ("attention_mask", "labels", "context_mask"):
+            if tuple(batch[key].shape) != (b, length):
+                raise InputError(
+                    f"batch[{key!r}]: expected shape {(b, length)}, got {tuple(batch[key].shape)}"
+                )
+        if tuple(batch["proprio"].shape) != (b, self.config.proprio_dim):
+            raise InputError(
+                f"batch['proprio']: expected shape {(b, self.config.proprio_dim)}, "
+                f"got {tuple(batch['proprio'].shape)}"
+            )
+        if not torch.isfinite(batch["proprio"]).all():
+            raise InputError("batch['proprio']: contains NaN or inf")
+        s = self.config.image_size
+        if batch["pixel_values"].ndim != 4 or tuple(batch["pixel_values"].shape[1:]) != (3, s, s):
+            raise InputError(
+                f"batch['pixel_values']: expected (N, 3, {s}, {s}), got {tuple(batch['pixel_values'].shape)}"
+            )
+        if "actions" in batch:
+            want = (b, self.config.chunk_size, self.config.action_dim)
+            if tuple(batch["actions"].shape) != want:
+                raise InputError(
+                    f"batch['actions']: expected shape {want}, got {tuple(batch['actions'].shape)}"
+                )
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def prefill(
+        self, context_ids: list[int], image_features: torch.Tensor, proprio: torch.Tensor
+    ) -> DecodeState:
+        """Run the prompt once; the gate (stage 2) is computed here and reused while decoding."""
+        ids = torch.tensor([context_ids], device=self.device)
+        emb = self.embed(ids, image_features, proprio.reshape(1, -1).to(self.device))
+        ctx = RoutingContext(self.routing_mode, context_mask=torch.ones_like(ids, dtype=torch.bool))
+        cache = DynamicCache(config=self.language_model.config)
+        hidden = self.run_language_model(emb, ctx, cache=cache)
+        ctx.context_mask = None  # decode steps reuse ctx.lambdas
+        last = hidden[0, -1]
+        return DecodeState(cache, ctx, last, self.logits(last), len(context_ids))
+
+    @torch.no_grad()
+    def _feed(self, state: DecodeState, embeds: torch.Tensor) -> torch.Tensor:
+        hidden = self.run_language_model(embeds[None], state.routing, cache=state.cache)[0]
+        state.length += embeds.shape[0]
+        state.last_hidden = hidden[-1]
+        state.last_logits = self.logits(hidden[-1])
+        return hidden
+
+    @torch.no_grad()
+    def decode_reflection(self, state: DecodeState, max_tokens: int | None = None) -> Reflection:
+        """Greedy decoding until the first [ACT] token id (compared as ids) or ``max_tokens``."""
+        limit = self.config.max_reflection_tokens if max_tokens is None else max_tokens
+        act_id, eos_id = self.processor.act_id, self.tokenizer.eos_token_id
+        before = state.last_hidden
+        tokens: list[int] = []
+        hiddens: list[torch.Tensor] = []
+        stopped = False
+        while len(tokens) < limit:
+            tok = int(state.last_logits.argmax())
+            if tok == act_id or tok == eos_id:
+                stopped = True
+                break
+            tokens.append(tok)
+            hiddens.append(
+                self._feed(
+                    state,
+                    self.tokens.embed(
+                        torch.tensor([tok], device=self.device), self.language_model.embed_tokens
+                    ),
+                )[-1]
+            )
+        hidden = torch.stack(hiddens) if hiddens else before[None][:0]
+        pooled = hidden.mean(0) if hiddens else before
+        return Reflection(tokens, self.processor.decode(tokens), hidden, pooled, stopped)
+
+    @torch.no_grad()
+    def act_latents(self, state: DecodeState, parallel: bool = True) -> torch.Tensor:
+        """Feed the K [ACT] queries: all in one forward (parallel) or one by one (token-by-token)."""
+        queries = self.act_queries.embedding
+        if parallel:
+            return self._feed(state, queries)
+        return torch.cat([self._feed(state, queries[i : i + 1]) for i in range(queries.shape[0])])
+
+    @torch.no_grad()
+    def ask_probability(self, pooled_reflection: torch.Tensor) -> float:
+        return float(torch.sigmoid(self.ask_head(pooled_reflection[None]))[0])
+
+    @torch.no_grad()
+    def sample_actions(
+        self,
+        latent: torch.Tensor,
+        pooled_reflection: torch.Tensor,
+        generator: torch.Generator | None = None,
+        num_steps: int | None = None,
+    ) -> torch.Tensor:
+        """An action chunk (k, action_dim), normalised, from the DiT conditioned on z and the reflection."""
+        film = self._film(pooled_reflection[None])
+        return self.action_expert.sample(latent[None], film, generator=generator, num_steps=num_steps)[0]
+
+    @torch.no_grad()
+    def predict_step(self, sample: Sample, generator: torch.Generator | None = None) -> Prediction:
+        """One reflect-ask/act pass (no human involved): reflection, ask probability and an action chunk."""
+        p = self.processor
+        p.validate(sample)
+        images = [
+            sample.past_image if sample.past_image is not None else sample.image,
+            sample.image,
+            *sample.goal_images,
+        ]
+        feats = self.encode_images(p.pixels(images))
+        state = self.prefill(
+            p.context_ids(sample.goal_text, len(sample.goal_images), sample.human_tip),
+            feats,
+            torch.as_tensor(sample.proprio, dtype=torch.float32),
+        )
+        refl = self.decode_reflection(state)
+        latent = self.act_latents(state)
+        actions = self.sample_actions(latent, refl.pooled, generator)
+        return Prediction(refl.text, self.ask_probability(refl.pooled), actions, latent, refl.pooled)
+
+    # ------------------------------------------------------------------ save / load
+    def _saved_state(self) -> dict[str, torch.Tensor]:
+        state = self.state_dict()
+        if self.config.backbone.pretrained_path:
+            skip = self.base_parameter_names()
+            if self.config.backbone.train_vision:
+                skip = {n for n in skip if ".vision_tower." not in n and ".multi_modal_projector." not in n}
+            state = {k: v for k, v in state.items() if k not in skip}
+        return {k: v.detach().contiguous().cpu() for k, v in state.items()}
+
+    def save_pretrained(self, directory: str | os.PathLike) -> Path:
+        """Write config, weights (safetensors), tokenizer and metadata atomically (temp folder + rename)."""
+        target = Path(directory)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+        try:
+            (tmp / CONFIG_FILE).write_text(self.config.to_json())
+            save_file(self._saved_state(), str(tmp / WEIGHTS_FILE), metadata={"format": "pt"})
+            self.tokenizer.save_pretrained(str(tmp / TOKENIZER_DIR))
+            meta = {
+                "format_version": FORMAT_VERSION,
+                "stage": self.stage,
+                "base_vocab_size": self.base_vocab_size,
+                "norm_stats": self.norm_stats,
+            }
+            (tmp / META_FILE).write_text(json.dumps(meta, indent=2))
+            if target.exists():
+                old = target.with_name(f".{target.name}.old")
+                shutil.rmtree(old, ignore_errors=True)
+                target.rename(old)
+                tmp.rename(target)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                tmp.rename(target)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return target
+
+    @classmethod
+    def from_pretrained(
+        cls, directory: str | os.PathLike, *, expect_config: CollabVLAConfig | None = None
+    ) -> CollabVLA:
+        """Load a folder written by ``save_pretrained``; never half-loads (errors name the file and problem)."""
+        folder = Path(directory)
+        if not folder.is_dir():
+            raise CheckpointError(f"checkpoint {str(folder)!r}: no such folder")
+        for name in (CONFIG_FILE, WEIGHTS_FILE, META_FILE, TOKENIZER_DIR):
+            if not (folder / name).exists():
+                raise CheckpointError(f"checkpoint {str(folder)!r}: missing {name}")
+        try:
+            config = CollabVLAConfig.from_json((folder / CONFIG_FILE).read_text())
+            meta = json.loads((folder / META_FILE).read_text())
+        except (json.JSONDecodeError, ValueError) as exc:
+            raise CheckpointError(
+                f"checkpoint {str(folder)!r}: unreadable {CONFIG_FILE}/{META_FILE}: {exc}"
+            ) from None
+        if expect_config is not None and config != expect_config:
+            diff = _config_diff(expect_config.to_dict(), config.to_dict())
+            raise CheckpointError(f"checkpoint {str(folder)!r} has another config: {diff}")
+        try:
+            state = load_file(str(folder / WEIGHTS_FILE))
+        except (SafetensorError, OSError) as exc:
+            raise CheckpointError(
+                f"checkpoint {str(folder)!r}: {WEIGHTS_FILE} is truncated or corrupt ({exc})"
+            ) from None
+        tokenizer = load_tokenizer(str(folder / TOKENIZER_DIR))
+        model = cls(config, tokenizer=tokenizer, base_vocab_size=int(meta["base_vocab_size"]))
+        model.set_stage(int(meta.get("stage", 1)))
+        expected = model._saved_state()
+        missing = sorted(set(expected) - set(state))
+        unexpected = sorted(set(state) - set(expected))
+        if missing or unexpected:
+            raise CheckpointError(
+                f"checkpoint {str(folder)!r}: {WEIGHTS_FILE} does not match the config "
+                f"(missing {missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected {unexpected[:5]})"
+            )
+        for key, tensor in state.items():
+            if tensor.shape != expected[key].shape:
+                raise CheckpointError(
+                    f"checkpoint {str(folder)!r}: {key} has shape {tuple(tensor.shape)}, "
+                    f"the config expects {tuple(expected[key].shape)}"
+                )
+        model.load_state_dict(state, strict=not config.backbone.pretrained_path)
+        model.norm_stats = meta.get("norm_stats")
+        return model
+
+    def num_parameters(self, trainable_only: bool = False) -> int:
+        return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+
+def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
+    out = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            sub = _config_diff(va, vb, f"{prefix}{key}.")
+            if sub:
+                out.append(sub)
+        elif va != vb:
+            out.append(f"{prefix}{key}: expected {va!r}, found {vb!r}")
+    return "; ".join(out)
+
+
+__all__ = ["CollabVLA", "DecodeState", "Prediction", "Reflection"]

@@ -1,0 +1,205 @@
+"""``CollabProcessor``: images and text to the token sequence of paper Sec. 3.3, and batches of them.
+
+The stock InternVL processor needs torchvision, so this one is ours: transformers' PIL image processor for
+pixels, and a small sequence builder for the paper's layout (see ``collabvla.prompts``)::
+
+    [PAST] <img> IMG_CONTEXT x T </img> [NOW] <img> ... </img> Goal: text (with interleaved goal images)
+    <HumanTip> tip </HumanTip> <proprio> Reflect: <reflection tokens> [ACT] x K
+
+Every image slot holds ``tokens_per_image`` placeholders that the model fills with projected vision features;
+``<proprio>`` is filled by the proprio MLP and the K ``[ACT]`` slots by learnable queries. Text written by
+people (goal, tip) is tokenised with special tokens split, so a tip cannot inject ``[ACT]`` or ``<HumanTip>``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from transformers import PreTrainedTokenizerBase
+from transformers.models.got_ocr2.image_processing_pil_got_ocr2 import GotOcr2ImageProcessorPil
+
+from collabvla import prompts
+from collabvla.config import CollabVLAConfig
+from collabvla.errors import InputError
+
+IGNORE_INDEX = -100
+MAX_TIP_TOKENS = 64
+
+
+@dataclass
+class Sample:
+    """One training or inference example: the inputs of eq. 1 and, for training, its targets."""
+
+    image: np.ndarray  # o^t, (H, W, 3) uint8
+    proprio: np.ndarray  # p^t, (proprio_dim,), normalised
+    goal_text: str  # may contain GOAL_IMAGE_MARK where goal images sit
+    past_image: np.ndarray | None = None  # o^{t-1}; None on an episode's first step (o^t is used)
+    goal_images: tuple[np.ndarray, ...] = ()
+    human_tip: str | None = None
+    reflection: str = ""  # target plan / reflection text (training)
+    actions: np.ndarray | None = None  # (chunk_size, action_dim), normalised to [-1, 1] (training)
+    ask: float | None = None  # ask label y in {0, 1} (training)
+
+
+def check_image(image: object, field: str, image_size: int | None = None) -> np.ndarray:
+    """An (H, W, 3) uint8 array, or an ``InputError`` naming ``field``."""
+    if not isinstance(image, np.ndarray):
+        raise InputError(f"{field}: expected a numpy array (H, W, 3) uint8, got {type(image).__name__}")
+    if image.ndim != 3 or image.shape[2] != 3 or image.shape[0] < 8 or image.shape[1] < 8:
+        raise InputError(f"{field}: expected shape (H, W, 3) with H, W >= 8, got {image.shape}")
+    if image.dtype != np.uint8:
+        raise InputError(f"{field}: expected dtype uint8, got {image.dtype}")
+    return image
+
+
+def check_vector(value: object, field: str, size: int) -> np.ndarray:
+    """A finite float vector of ``size`` entries, or an ``InputError`` naming ``field``."""
+    try:
+        array = np.asarray(value, dtype=np.float32)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{field}: expected a float vector of size {size}: {exc}") from None
+    if array.ndim != 1 or array.shape[0] != size:
+        raise InputError(f"{field}: expected shape ({size},), got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise InputError(f"{field}: contains NaN or inf")
+    return array
+
+
+class CollabProcessor:
+    """Turns ``Sample``s into model batches; holds the tokenizer and the image processor."""
+
+    def __init__(self, config: CollabVLAConfig, tokenizer: PreTrainedTokenizerBase, tokens_per_image: int):
+        self.config = config
+        self.tokenizer = tokenizer
+        self.tokens_per_image = tokens_per_image
+        size = config.image_size
+        self.image_processor = GotOcr2ImageProcessorPil(
+            size={"height": size, "width": size},
+            crop_to_patches=False,
+            image_mean=list(config.backbone.image_mean),
+            image_std=list(config.backbone.image_std),
+        )
+        ids = {t: tokenizer.convert_tokens_to_ids(t) for t in prompts.SPECIAL_TOKENS}
+        self.token_ids = ids
+        self.act_id = ids[prompts.ACT]
+        self.image_token_id = ids[prompts.IMG_CONTEXT]
+        self.proprio_id = ids[prompts.PROPRIO]
+        self.pad_id = tokenizer.pad_token_id
+
+    # ------------------------------------------------------------------ pixels
+    def pixels(self, images: Sequence[np.ndarray]) -> torch.Tensor:
+        """(N, 3, S, S) normalised pixels for the vision tower."""
+        if not images:
+            return torch.zeros(0, 3, self.config.image_size, self.config.image_size)
+        out = self.image_processor(images=list(images), return_tensors="pt")
+        return out["pixel_values"]
+
+    # ------------------------------------------------------------------ text
+    def _text(self, text: str, user: bool = False) -> list[int]:
+        return (
+            self.tokenizer.encode(text, add_special_tokens=False, split_special_tokens=user) if text else []
+        )
+
+    def _image_slot(self) -> list[int]:
+        t = self.token_ids
+        return [t[prompts.IMG_START]] + [self.image_token_id] * self.tokens_per_image + [t[prompts.IMG_END]]
+
+    def context_ids(self, goal_text: str, num_goal_images: int, human_tip: str | None = None) -> list[int]:
+        """The prompt part of the sequence, up to and including the reflection prefix."""
+        p, t = self.config.prompt, self.token_ids
+        marks = goal_text.count(prompts.GOAL_IMAGE_MARK)
+        if marks > num_goal_images:
+            raise InputError(
+                f"goal_text: has {marks} {prompts.GOAL_IMAGE_MARK} marks but only {num_goal_images} goal images"
+            )
+        ids = self._text(p.system) + self._text(p.chat_user_start)
+        ids += [t[prompts.PAST]] + self._image_slot() + [t[prompts.NOW]] + self._image_slot()
+        ids += self._text(p.goal_prefix)
+        pieces = goal_text.split(prompts.GOAL_IMAGE_MARK)
+        for i, piece in enumerate(pieces):
+            ids += self._text(piece, user=True)
+            if i < len(pieces) - 1:
+                ids += self._image_slot()
+        for _ in range(num_goal_images - marks):
+            ids += self._image_slot()
+        if human_tip:
+            tip = self._text(human_tip, user=True)[:MAX_TIP_TOKENS]
+            ids += [t[prompts.TIP_START]] + tip + [t[prompts.TIP_END]]
+        ids += [self.proprio_id]
+        ids += self._text(p.chat_assistant_start) + self._text(p.reflection_prefix)
+        return ids
+
+    def reflection_ids(self, reflection: str) -> list[int]:
+        """Target reflection tokens, truncated to ``max_reflection_tokens``."""
+        return self._text(reflection, user=True)[: self.config.max_reflection_tokens]
+
+    def decode(self, ids: Sequence[int]) -> str:
+        return self.tokenizer.decode(list(ids), skip_special_tokens=True).strip()
+
+    # ------------------------------------------------------------------ samples and batches
+    def validate(self, sample: Sample, where: str = "sample") -> None:
+        check_image(sample.image, f"{where}.image")
+        if sample.past_image is not None:
+            check_image(sample.past_image, f"{where}.past_image")
+        for i, g in enumerate(sample.goal_images):
+            check_image(g, f"{where}.goal_images[{i}]")
+        check_vector(sample.proprio, f"{where}.proprio", self.config.proprio_dim)
+        if not (sample.goal_text or "").strip() and not sample.goal_images:
+            raise InputError(f"{where}.goal_text: the goal is empty (give an instruction or goal images)")
+        if sample.actions is not None:
+            a = np.asarray(sample.actions)
+            want = (self.config.chunk_size, self.config.action_dim)
+            if a.shape != want:
+                raise InputError(f"{where}.actions: expected shape {want}, got {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise InputError(f"{where}.actions: contains NaN or inf")
+
+    def collate(self, samples: Sequence[Sample]) -> dict[str, torch.Tensor]:
+        """A padded batch (right padding) that ``CollabVLA.forward`` consumes.
+
+        Keys: ``input_ids``, ``attention_mask``, ``labels`` (reflection tokens and the first ``[ACT]``, which
+        teaches the model where to stop), ``context_mask`` (the prompt tokens the expert gate pools over),
+        ``pixel_values`` (all images in order of appearance), ``proprio``, and when every sample has them,
+        ``actions`` and ``ask_label``.
+        """
+        if not samples:
+            raise InputError("batch: no samples")
+        k = self.config.num_act_queries
+        rows, labels, context_lens, images = [], [], [], []
+        for i, s in enumerate(samples):
+            self.validate(s, f"samples[{i}]")
+            ctx = self.context_ids(s.goal_text, len(s.goal_images), s.human_tip)
+            refl = self.reflection_ids(s.reflection)
+            ids = ctx + refl + [self.act_id] * k
+            lab = [IGNORE_INDEX] * len(ctx) + refl + [self.act_id] + [IGNORE_INDEX] * (k - 1)
+            rows.append(ids)
+            labels.append(lab)
+            context_lens.append(len(ctx))
+            images += [s.past_image if s.past_image is not None else s.image, s.image, *s.goal_images]
+        length = max(len(r) for r in rows)
+        batch = len(rows)
+        input_ids = torch.full((batch, length), self.pad_id, dtype=torch.long)
+        label_t = torch.full((batch, length), IGNORE_INDEX, dtype=torch.long)
+        attention = torch.zeros(batch, length, dtype=torch.long)
+        context = torch.zeros(batch, length, dtype=torch.bool)
+        for b, (ids, lab, n_ctx) in enumerate(zip(rows, labels, context_lens)):
+            input_ids[b, : len(ids)] = torch.tensor(ids)
+            label_t[b, : len(lab)] = torch.tensor(lab)
+            attention[b, : len(ids)] = 1
+            context[b, :n_ctx] = True
+        out = {
+            "input_ids": input_ids,
+            "attention_mask": attention,
+            "labels": label_t,
+            "context_mask": context,
+            "pixel_values": self.pixels(images),
+            "proprio": torch.as_tensor(np.stack([np.asarray(s.proprio, np.float32) for s in samples])),
+        }
+        if all(s.actions is not None for s in samples):
+            out["actions"] = torch.as_tensor(np.stack([np.asarray(s.actions, np.float32) for s in samples]))
+        if all(s.ask is not None for s in samples):
+            out["ask_label"] = torch.tensor([float(s.ask) for s in samples])
+        return out

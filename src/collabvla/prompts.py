@@ -1,0 +1,35 @@
+"""Prompt text: how the parts of the paper's input sequence are written (Sec. 3.3, "VLM Backbone").
+
+Model code never hard-codes these strings; the wording comes from ``PromptConfig`` so that a user (or a
+pretrained checkpoint's chat format) can change it without touching the network.
+
+The sequence for one step is
+``[PAST] <image> [NOW] <image> Goal: <goal text with interleaved images> <HumanTip> tip </HumanTip> <proprio>
+Reflect: <reflection> [ACT] x K``.
+"""
+
+from __future__ import annotations
+
+# Special tokens added to every tokenizer (paper's names, plus placeholders for image and proprio slots).
+PAST = "[PAST]"
+NOW = "[NOW]"
+ACT = "[ACT]"
+TIP_START = "<HumanTip>"
+TIP_END = "</HumanTip>"
+IMG_START = "<img>"
+IMG_END = "</img>"
+IMG_CONTEXT = "<IMG_CONTEXT>"  # InternVL's own image placeholder token
+PROPRIO = "<proprio>"
+GOAL_IMAGE_MARK = "<image>"  # where a goal image sits inside the goal text (Interleave-VLA style)
+
+SPECIAL_TOKENS: tuple[str, ...] = (
+    PAST,
+    NOW,
+    ACT,
+    TIP_START,
+    TIP_END,
+    IMG_START,
+    IMG_END,
+    IMG_CONTEXT,
+    PROPRIO,
+)

@@ -1,0 +1,57 @@
+"""Shared fixtures: tiny models and samples built offline from configs (nothing is downloaded)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from collabvla.config import CollabVLAConfig
+from collabvla.model.processor import Sample
+
+
+def make_sample(
+    rng: np.random.Generator,
+    config: CollabVLAConfig,
+    *,
+    goal_images: int = 0,
+    tip: str | None = None,
+    reflection: str = "I see the red cube, next I will grasp it",
+    ask: float = 0.0,
+) -> Sample:
+    size = config.image_size
+    return Sample(
+        image=rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+        past_image=rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+        proprio=rng.normal(size=config.proprio_dim).astype(np.float32),
+        goal_text="pick up the red cube",
+        goal_images=tuple(rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(goal_images)),
+        human_tip=tip,
+        reflection=reflection,
+        actions=rng.uniform(-1, 1, (config.chunk_size, config.action_dim)).astype(np.float32),
+        ask=ask,
+    )
+
+
+@pytest.fixture(scope="session")
+def tiny_config() -> CollabVLAConfig:
+    return CollabVLAConfig.preset("tiny")
+
+
+@pytest.fixture
+def tiny_model(tiny_config):
+    from collabvla import CollabVLA
+
+    torch.manual_seed(0)
+    return CollabVLA(tiny_config)
+
+
+@pytest.fixture
+def toy_batch(tiny_model):
+    rng = np.random.default_rng(0)
+    cfg = tiny_model.config
+    samples = [
+        make_sample(rng, cfg, goal_images=i % 2, tip="the left one" if i == 2 else None, ask=float(i % 2))
+        for i in range(4)
+    ]
+    return tiny_model.processor.collate(samples)

@@ -1,0 +1,93 @@
+"""The DiT action expert: FiLM and cross-attention really condition the actions; schedulers from diffusers."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from collabvla.config import ActionExpertConfig
+from collabvla.model.action_expert import ActionExpert
+
+D = 32
+
+
+def _expert(use_film=True, **kw):
+    torch.manual_seed(0)
+    cfg = ActionExpertConfig(hidden_size=32, num_layers=2, num_heads=4, use_film=use_film, **kw)
+    return ActionExpert(cfg, action_dim=4, chunk_size=8, num_latents=3, cond_dim=D).eval()
+
+
+@pytest.fixture
+def inputs():
+    g = torch.Generator().manual_seed(1)
+    return (
+        torch.randn(2, 8, 4, generator=g),
+        torch.tensor([3, 40]),
+        torch.randn(2, 3, D, generator=g),
+        torch.randn(2, D, generator=g),
+    )
+
+
+def test_film_conditions_the_output(inputs):
+    x, t, z, r = inputs
+    dit = _expert()
+    with torch.no_grad():
+        a, b = dit(x, t, z, r), dit(x, t, z, r + torch.randn_like(r))
+    assert not torch.allclose(a, b, atol=1e-4)
+    assert all(block.film is not None for block in dit.blocks)
+
+
+def test_no_film_ignores_the_reflection(inputs):
+    x, t, z, r = inputs
+    dit = _expert(use_film=False)
+    assert all(block.film is None for block in dit.blocks)
+    with torch.no_grad():
+        torch.testing.assert_close(dit(x, t, z, r), dit(x, t, z, torch.randn_like(r)))
+
+
+def test_cross_attention_conditions_the_output(inputs):
+    x, t, z, r = inputs
+    dit = _expert()
+    with torch.no_grad():
+        a, b = dit(x, t, z, r), dit(x, t, z + torch.randn_like(z), r)
+    assert not torch.allclose(a, b, atol=1e-4)
+
+
+def test_timestep_conditions_the_output(inputs):
+    x, t, z, r = inputs
+    dit = _expert()
+    with torch.no_grad():
+        assert not torch.allclose(dit(x, t, z, r), dit(x, t + 30, z, r), atol=1e-4)
+
+
+def test_schedulers_are_configurable_and_sampling_is_seeded(inputs):
+    _, _, z, r = inputs
+    dit = _expert(train_timesteps=200, inference_steps=5)
+    assert dit.training_scheduler().config.num_train_timesteps == 200
+    assert len(dit.sampling_scheduler().timesteps) == 5
+    assert len(dit.sampling_scheduler(3).timesteps) == 3
+    a = dit.sample(z, r, generator=torch.Generator().manual_seed(0))
+    b = dit.sample(z, r, generator=torch.Generator().manual_seed(0))
+    c = dit.sample(z, r, generator=torch.Generator().manual_seed(1))
+    assert a.shape == (2, 8, 4) and torch.equal(a, b) and not torch.equal(a, c)
+    assert a.abs().max() <= 1.0
+
+
+def test_denoising_loss_trains(inputs):
+    _, _, z, r = inputs
+    dit = _expert().train()
+    actions = torch.tanh(torch.randn(2, 8, 4, generator=torch.Generator().manual_seed(2)))
+    opt = torch.optim.Adam(dit.parameters(), lr=3e-3)
+
+    def loss():
+        return dit.loss(actions, z, r, generator=torch.Generator().manual_seed(5))
+
+    before = loss().item()
+    for _ in range(15):
+        opt.zero_grad()
+        loss().backward()
+        opt.step()
+    assert loss().item() < before
+    assert dataclasses.is_dataclass(dit.config)
