@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from collabvla.data.norm_stats import NormStats
 from collabvla.model.collabvla import CollabVLA
 from collabvla.model.processor import check_image, check_vector
 from collabvla.policy.types import Human, Observation, StepResult
@@ -94,7 +95,7 @@ class CollabPolicy:
             goal_images = tuple(obs.goal_images)
             goal_feats = m.encode_images(p.pixels(list(goal_images)))
         feats = torch.cat([past, now] + ([goal_feats] if goal_feats is not None else []))
-        proprio = torch.as_tensor(np.asarray(obs.proprio, np.float32))
+        proprio = torch.as_tensor(self._normalise_proprio(np.asarray(obs.proprio, np.float32)))
         if obs.human_tip:
             st.tips.append(_clean_reply(obs.human_tip))
         timing["encode"] = time.perf_counter() - t0
@@ -141,13 +142,19 @@ class CollabPolicy:
             timing=timing,
         )
 
+    def _stats(self, key: str) -> NormStats | None:
+        stats = (self.model.norm_stats or {}).get(key)
+        return NormStats.from_dict(stats) if stats else None
+
+    def _normalise_proprio(self, proprio: np.ndarray) -> np.ndarray:
+        """Robot units -> [-1, 1] with the checkpoint's statistics (unchanged when it has none)."""
+        stats = self._stats("proprio")
+        return stats.normalize(proprio) if stats else proprio
+
     def _unnormalise(self, actions: np.ndarray) -> np.ndarray:
-        """Map [-1, 1] actions back to robot units with the checkpoint's min/max statistics, when present."""
-        stats = (self.model.norm_stats or {}).get("action")
-        if not stats:
-            return actions
-        lo, hi = np.asarray(stats["min"], np.float32), np.asarray(stats["max"], np.float32)
-        return (actions + 1.0) / 2.0 * (hi - lo) + lo
+        """[-1, 1] -> robot units with the checkpoint's statistics (unchanged when it has none)."""
+        stats = self._stats("action")
+        return stats.unnormalize(actions) if stats else actions
 
 
 def _clean_reply(text: str) -> str:
