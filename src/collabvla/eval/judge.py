@@ -12,14 +12,13 @@ names the URL; a reply with no score in it raises ``ValueError``.
 
 from __future__ import annotations
 
-import json
 import re
-import urllib.error
-import urllib.request
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from collabvla.llm import ChatEndpoint, EndpointUnavailableError, chat
 
 SYSTEM_PROMPT = (
     "You grade the self-reflection of a robot policy. A reflection states what the robot sees, what went "
@@ -31,33 +30,15 @@ SYSTEM_PROMPT = (
 _SCORE = re.compile(r"score\s*[:=]?\s*(\d+(?:\.\d+)?)", re.IGNORECASE)
 
 
-class JudgeUnavailableError(RuntimeError):
-    """The judge's endpoint could not be reached or answered with an HTTP error."""
+# The judge's errors and endpoint are the shared chat client's (collabvla.llm).
+JudgeUnavailableError = EndpointUnavailableError
 
 
 @dataclass(frozen=True)
-class JudgeConfig:
-    """Where the judge lives. ``base_url`` is the API root (``.../v1``) or the full ``.../chat/completions``
-    URL; ``api_key`` is sent as a Bearer token when given."""
+class JudgeConfig(ChatEndpoint):
+    """Where the judge lives (see ``ChatEndpoint``) and the top of its score scale."""
 
-    base_url: str
-    model: str
-    api_key: str | None = None
-    timeout_s: float = 30.0
     max_score: int = 10
-
-    def __post_init__(self) -> None:
-        if not self.base_url.startswith(("http://", "https://")):
-            raise ValueError(f"JudgeConfig.base_url: expected an http(s):// URL, got {self.base_url!r}")
-        if not self.model:
-            raise ValueError("JudgeConfig.model: expected the endpoint's model name, got an empty string")
-        if self.timeout_s <= 0:
-            raise ValueError(f"JudgeConfig.timeout_s: expected seconds > 0, got {self.timeout_s!r}")
-
-    @property
-    def url(self) -> str:
-        base = self.base_url.rstrip("/")
-        return base if base.endswith("/chat/completions") else base + "/chat/completions"
 
 
 class LLMJudge:
@@ -67,36 +48,8 @@ class LLMJudge:
         self.config = config
 
     def _chat(self, user: str) -> str:
-        body = {
-            "model": self.config.model,
-            "temperature": 0,
-            "messages": [{"role": "system", "content": SYSTEM_PROMPT}, {"role": "user", "content": user}],
-        }
-        headers = {"Content-Type": "application/json"}
-        if self.config.api_key:
-            headers["Authorization"] = f"Bearer {self.config.api_key}"
-        request = urllib.request.Request(
-            self.config.url, data=json.dumps(body).encode(), headers=headers, method="POST"
-        )
-        try:
-            with urllib.request.urlopen(request, timeout=self.config.timeout_s) as response:
-                payload = json.loads(response.read().decode())
-        except urllib.error.HTTPError as exc:
-            raise JudgeUnavailableError(
-                f"LLM judge at {self.config.url} answered HTTP {exc.code}: {exc.reason}"
-            ) from exc
-        except (urllib.error.URLError, TimeoutError, ConnectionError) as exc:
-            reason = getattr(exc, "reason", exc)
-            raise JudgeUnavailableError(f"LLM judge at {self.config.url} is unreachable: {reason}") from exc
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"LLM judge at {self.config.url} did not answer with JSON: {exc}") from exc
-        try:
-            return str(payload["choices"][0]["message"]["content"])
-        except (KeyError, IndexError, TypeError) as exc:
-            raise ValueError(
-                f"LLM judge at {self.config.url}: expected an OpenAI chat completion, "
-                f"got {str(payload)[:200]}"
-            ) from exc
+        messages = [{"role": "system", "content": SYSTEM_PROMPT}, {"role": "user", "content": user}]
+        return chat(self.config, messages, who="LLM judge")
 
     def score(self, reflection: str, reference: str, context: str = "") -> float:
         """The judge's score of one reflection, in [0, 1]."""

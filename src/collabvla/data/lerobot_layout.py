@@ -1,0 +1,134 @@
+"""The LeRobot v3.0 on-disk layout: file paths, the ``features`` schema, and atomic file writes.
+
+Read off lerobot 0.6.1 (``lerobot/datasets/utils.py``, ``feature_utils.py``); see docs/data.md::
+
+    meta/info.json                      codebase_version "v3.0", fps, features, totals, path templates
+    meta/stats.json                     min/max/mean/std/count per numeric feature (images per channel)
+    meta/tasks.parquet                  task strings as the pandas index "task", column task_index
+    meta/episodes/chunk-000/file-000.parquet   one row per episode: length, tasks, where its rows/frames are
+    data/chunk-XXX/file-YYY.parquet     one row per frame, columns exactly the non-video features
+    videos/<camera key>/chunk-XXX/file-YYY.mp4   camera streams (``dtype: "video"``)
+    meta/scripts/episode_NNNNNN.json    ours: the hidden script, episode meta and object boxes
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+CODEBASE_VERSION = "v3.0"
+CHUNKS_SIZE = 1000  # files per chunk folder (LeRobot's DEFAULT_CHUNK_SIZE)
+DATA_FILES_SIZE_IN_MB = 100
+VIDEO_FILES_SIZE_IN_MB = 200
+
+INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"
+TASKS_PATH = "meta/tasks.parquet"
+EPISODES_DIR = "meta/episodes"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+SCRIPT_PATH = "meta/scripts/episode_{episode_index:06d}.json"
+NORM_STATS_PATH = "meta/norm_stats.json"  # ours: NormStats of action/proprio, computed once by the reader
+
+# the five columns every LeRobot frame has
+DEFAULT_FEATURES: dict[str, dict[str, Any]] = {
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
+
+# our feature keys
+CAMERA_KEY_PREFIX = "observation.images."
+STATE_KEY = "observation.state"  # proprioception p^t
+ACTION_KEY = "action"
+# per-frame training annotations from the scripted experts (string/int/bool columns)
+PLAN_KEY = "plan"  # the current subgoal as a short plan string
+SUBGOAL_KEY = "subgoal_index"
+ASK_KEY = "ask"  # the expert asks at this frame
+QUESTION_KEY = "question"  # "" where it does not ask
+ANSWER_KEY = "answer"  # the simulated human's answer, "" where nobody was asked
+# per-episode columns of ours in meta/episodes (LeRobot keeps and ignores extra columns)
+EPISODE_EXTRA_COLUMNS = (
+    "collabvla/family",
+    "collabvla/variant",
+    "collabvla/seed",
+    "collabvla/success",
+    "collabvla/subgoal_fraction",
+)
+
+NUMERIC_DTYPES = {
+    "float16",
+    "float32",
+    "float64",
+    "int8",
+    "int16",
+    "int32",
+    "int64",
+    "uint8",
+    "uint16",
+    "uint32",
+    "uint64",
+    "bool",
+}
+VISUAL_DTYPES = {"video", "image"}
+KNOWN_DTYPES = NUMERIC_DTYPES | VISUAL_DTYPES | {"string"}
+
+
+def chunk_and_file(index: int, chunks_size: int = CHUNKS_SIZE) -> dict[str, int]:
+    """Our files hold one episode each: episode ``index`` lives in chunk ``index // chunks_size``."""
+    return {"chunk_index": index // chunks_size, "file_index": index % chunks_size}
+
+
+def camera_feature(dtype: str, height: int, width: int, video_info: dict[str, Any] | None = None) -> dict:
+    """A camera feature; LeRobot stores camera shapes as [H, W, C]."""
+    feature: dict[str, Any] = {
+        "dtype": dtype,
+        "shape": [height, width, 3],
+        "names": ["height", "width", "channels"],
+    }
+    if video_info is not None:
+        feature["info"] = video_info
+    return feature
+
+
+def atomic_write_bytes(path: Path, write: Callable[[Path], None]) -> None:
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it over ``path``.
+
+    A crash mid-write leaves at most a ``.tmp-*`` file (cleaned up by the writer), never a half file.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".tmp-{path.stem}-", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    def write(tmp: Path) -> None:
+        tmp.write_text(json.dumps(obj, indent=2) + "\n")
+
+    atomic_write_bytes(path, write)
+
+
+def remove_temp_files(root: Path) -> int:
+    """Delete leftovers of interrupted atomic writes under ``root``; returns how many."""
+    n = 0
+    for tmp in root.rglob(".tmp-*"):
+        if tmp.is_file():
+            tmp.unlink()
+            n += 1
+    return n

@@ -1,0 +1,389 @@
+"""Writes Collab-Sim ``EpisodeRecord``s as a LeRobot v3.0 dataset, one finished episode at a time.
+
+Design (docs/data.md, "Crash safety"): every episode gets its own data parquet (and MP4), at
+``chunk = index // 1000, file = index % 1000`` - a valid v3 layout, since LeRobot locates each episode's
+rows and frames through ``meta/episodes``. After an episode's files are in place, ``meta/episodes``,
+``meta/tasks.parquet``, ``meta/stats.json`` and ``meta/info.json`` are rewritten, every file through a
+temporary file and a rename. So after each ``add_episode`` the folder is a complete dataset that
+``LeRobotDataset`` loads; an exception (or Ctrl-C) inside ``add_episode`` removes that episode's files and
+leaves the earlier ones untouched. ``meta/episodes`` is the commit record: reopening with ``resume=True``
+deletes files of episodes it does not list (left by a hard kill between two renames) and rewrites the other
+meta files from it.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+from PIL import Image
+
+from collabvla.data import lerobot_layout as L
+from collabvla.data.lerobot_stats import Stats, aggregate_stats, feature_stats, image_stats, stats_to_json
+from collabvla.data.video import encode_video
+from collabvla.sim.episode import EpisodeRecord
+
+ImageFormat = Literal["mp4", "png"]
+
+
+@dataclass(frozen=True)
+class WriterConfig:
+    """How frames are stored: ``mp4`` (lossless H.264 under ``videos/``) or ``png`` (in the data parquet)."""
+
+    image_format: ImageFormat = "mp4"
+    camera: str = "front"  # the feature key becomes ``observation.images.<camera>``
+
+    def __post_init__(self) -> None:
+        if self.image_format not in ("mp4", "png"):
+            raise ValueError(f"image_format: expected 'mp4' or 'png', got {self.image_format!r}")
+        if not self.camera or "/" in self.camera:
+            raise ValueError(f"camera: expected a non-empty name without '/', got {self.camera!r}")
+
+    @property
+    def camera_key(self) -> str:
+        return L.CAMERA_KEY_PREFIX + self.camera
+
+
+class LeRobotWriter:
+    """Appends episodes to a LeRobot v3.0 dataset at ``root`` (created on the first episode)."""
+
+    def __init__(self, root: str | Path, config: WriterConfig | None = None, *, resume: bool = False) -> None:
+        self.root = Path(root)
+        self.config = config or WriterConfig()
+        self._info: dict[str, Any] | None = None
+        self._episodes: list[dict[str, Any]] = []  # rows of meta/episodes, without the stats/ columns
+        self._stats: list[Stats] = []  # per-episode stats, same order
+        self._tasks: dict[str, int] = {}
+        info_path = self.root / L.INFO_PATH
+        if info_path.exists() or (self.root / L.EPISODES_DIR).exists():
+            if not resume:
+                raise FileExistsError(f"{self.root} already holds a dataset; resume it or choose another folder")
+            self._load_existing()
+
+    # -- public ----------------------------------------------------------------------------------------
+    @property
+    def num_episodes(self) -> int:
+        return len(self._episodes)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self._episodes[-1]["dataset_to_index"]) if self._episodes else 0
+
+    def episode_rows(self) -> list[dict[str, Any]]:
+        """meta/episodes rows written so far (with our ``collabvla/*`` columns: family, variant, seed...)."""
+        return [dict(r) for r in self._episodes]
+
+    def add_episode(self, record: EpisodeRecord) -> int:
+        """Write one finished episode; returns its ``episode_index``. Atomic: all of it or none of it."""
+        arrays = _episode_arrays(record)
+        if self._info is None:
+            self._info = self._new_info(record, arrays)
+        self._check_compatible(record, arrays)
+        index = self.num_episodes
+        placed: list[Path] = []
+        try:
+            row, stats = self._write_episode_files(index, record, arrays, placed)
+            self._episodes.append(row)
+            self._stats.append(stats)
+            try:
+                self._write_meta()
+            except BaseException:
+                self._episodes.pop()
+                self._stats.pop()
+                raise
+        except BaseException:
+            for path in placed:
+                path.unlink(missing_ok=True)
+            if self._episodes:
+                self._write_meta()  # the meta of the episodes before, in case a meta file was replaced
+            raise
+        return index
+
+    # -- episode files ----------------------------------------------------------------------------------
+    def _write_episode_files(
+        self, index: int, record: EpisodeRecord, arrays: dict[str, np.ndarray], placed: list[Path]
+    ) -> tuple[dict[str, Any], Stats]:
+        assert self._info is not None
+        cf = L.chunk_and_file(index, self._info["chunks_size"])
+        length = len(record.steps)
+        start = self.num_frames
+        fps = self._info["fps"]
+        task_index = self._tasks.setdefault(record.instruction, len(self._tasks))
+        frames = arrays.pop("frames")
+        key = self.config.camera_key
+
+        columns: dict[str, pa.Array] = {}
+        frame_index = np.arange(length, dtype=np.int64)
+        columns["timestamp"] = pa.array((frame_index / fps).astype(np.float32))
+        columns["frame_index"] = pa.array(frame_index)
+        columns["episode_index"] = pa.array(np.full(length, index, dtype=np.int64))
+        columns["index"] = pa.array(start + frame_index)
+        columns["task_index"] = pa.array(np.full(length, task_index, dtype=np.int64))
+        for name in (L.STATE_KEY, L.ACTION_KEY):
+            values = arrays[name].astype(np.float32)
+            columns[name] = pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), values.shape[1])
+        columns[L.PLAN_KEY] = pa.array([s.plan for s in record.steps], pa.string())
+        columns[L.SUBGOAL_KEY] = pa.array(arrays[L.SUBGOAL_KEY])
+        columns[L.ASK_KEY] = pa.array(arrays[L.ASK_KEY])
+        columns[L.QUESTION_KEY] = pa.array([s.question or "" for s in record.steps], pa.string())
+        columns[L.ANSWER_KEY] = pa.array([s.answer or "" for s in record.steps], pa.string())
+        if self.config.image_format == "png":
+            columns[key] = pa.array(
+                [{"bytes": _png_bytes(f), "path": None} for f in frames],
+                pa.struct([("bytes", pa.binary()), ("path", pa.string())]),
+            )
+        table = pa.table({name: columns[name] for name in self._data_columns()})
+
+        data_path = self.root / L.DATA_PATH.format(**cf)
+        L.atomic_write_bytes(data_path, lambda tmp: pq.write_table(table, tmp))
+        placed.append(data_path)
+
+        row: dict[str, Any] = {
+            "episode_index": index,
+            "tasks": [record.instruction],
+            "length": length,
+            "data/chunk_index": cf["chunk_index"],
+            "data/file_index": cf["file_index"],
+            "dataset_from_index": start,
+            "dataset_to_index": start + length,
+        }
+        if self.config.image_format == "mp4":
+            video_path = self.root / L.VIDEO_PATH.format(video_key=key, **cf)
+            L.atomic_write_bytes(video_path, lambda tmp: encode_video(tmp, frames, fps))
+            placed.append(video_path)
+            row[f"videos/{key}/chunk_index"] = cf["chunk_index"]
+            row[f"videos/{key}/file_index"] = cf["file_index"]
+            row[f"videos/{key}/from_timestamp"] = 0.0
+            row[f"videos/{key}/to_timestamp"] = length / fps
+        row["meta/episodes/chunk_index"] = 0
+        row["meta/episodes/file_index"] = 0
+        row.update(
+            {
+                "collabvla/family": record.task,
+                "collabvla/variant": record.variant,
+                "collabvla/seed": int(record.seed),
+                "collabvla/success": bool(record.success),
+                "collabvla/subgoal_fraction": float(record.subgoal_fraction),
+            }
+        )
+
+        script_path = self.root / L.SCRIPT_PATH.format(episode_index=index)
+        sidecar = {
+            "episode_index": index,
+            **record.meta(),
+            "object_boxes": [{k: list(map(int, v)) for k, v in s.object_boxes.items()} for s in record.steps],
+        }
+        L.atomic_write_json(script_path, sidecar)
+        placed.append(script_path)
+
+        stats: Stats = {
+            "timestamp": feature_stats(frame_index / fps),
+            "frame_index": feature_stats(frame_index),
+            "episode_index": feature_stats(np.full(length, index)),
+            "index": feature_stats(start + frame_index),
+            "task_index": feature_stats(np.full(length, task_index)),
+            L.STATE_KEY: feature_stats(arrays[L.STATE_KEY]),
+            L.ACTION_KEY: feature_stats(arrays[L.ACTION_KEY]),
+            L.SUBGOAL_KEY: feature_stats(arrays[L.SUBGOAL_KEY]),
+            L.ASK_KEY: feature_stats(arrays[L.ASK_KEY]),
+            key: image_stats(frames),
+        }
+        return row, stats
+
+    def _data_columns(self) -> list[str]:
+        assert self._info is not None
+        return [k for k, ft in self._info["features"].items() if ft["dtype"] != "video"]
+
+    # -- meta ---------------------------------------------------------------------------------------------
+    def _write_meta(self) -> None:
+        assert self._info is not None
+        rows = []
+        for row, stats in zip(self._episodes, self._stats):
+            full = dict(row)
+            for key, st in stats.items():
+                for name, value in st.items():
+                    full[f"stats/{key}/{name}"] = np.asarray(value).tolist()
+            rows.append(full)
+        episodes_table = pa.Table.from_pylist(rows)
+        L.atomic_write_bytes(
+            self.root / L.EPISODES_PATH.format(chunk_index=0, file_index=0),
+            lambda tmp: pq.write_table(episodes_table, tmp),
+        )
+        tasks = sorted(self._tasks, key=self._tasks.get)
+        # LeRobot's shape: the task strings are the pandas index named "task", plus a task_index column
+        tasks_df = pd.DataFrame({"task_index": [self._tasks[t] for t in tasks]}, index=pd.Index(tasks, name="task"))
+        L.atomic_write_bytes(self.root / L.TASKS_PATH, lambda tmp: tasks_df.to_parquet(tmp))
+        L.atomic_write_json(self.root / L.STATS_PATH, stats_to_json(aggregate_stats(self._stats)))
+        info = dict(self._info)
+        info["total_episodes"] = self.num_episodes
+        info["total_frames"] = self.num_frames
+        info["total_tasks"] = len(self._tasks)
+        info["splits"] = {"train": f"0:{self.num_episodes}"}
+        L.atomic_write_json(self.root / L.INFO_PATH, info)
+
+    def _new_info(self, record: EpisodeRecord, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+        height, width = arrays["frames"].shape[1:3]
+        cam_dtype = "video" if self.config.image_format == "mp4" else "image"
+        video_info = None
+        if cam_dtype == "video":
+            video_info = {
+                "video.height": int(height),
+                "video.width": int(width),
+                "video.codec": "h264",
+                "video.pix_fmt": "rgb24",
+                "video.is_depth_map": False,
+                "video.fps": int(record.fps),
+                "video.channels": 3,
+                "has_audio": False,
+            }
+        features: dict[str, Any] = json.loads(json.dumps(L.DEFAULT_FEATURES))
+        features[L.STATE_KEY] = {"dtype": "float32", "shape": [arrays[L.STATE_KEY].shape[1]], "names": None}
+        features[L.ACTION_KEY] = {"dtype": "float32", "shape": [arrays[L.ACTION_KEY].shape[1]], "names": None}
+        features[L.PLAN_KEY] = {"dtype": "string", "shape": [1], "names": None}
+        features[L.SUBGOAL_KEY] = {"dtype": "int64", "shape": [1], "names": None}
+        features[L.ASK_KEY] = {"dtype": "bool", "shape": [1], "names": None}
+        features[L.QUESTION_KEY] = {"dtype": "string", "shape": [1], "names": None}
+        features[L.ANSWER_KEY] = {"dtype": "string", "shape": [1], "names": None}
+        features[self.config.camera_key] = L.camera_feature(cam_dtype, int(height), int(width), video_info)
+        return {
+            "codebase_version": L.CODEBASE_VERSION,
+            "robot_type": record.robot,
+            "fps": int(record.fps),
+            "features": features,
+            "total_episodes": 0,
+            "total_frames": 0,
+            "total_tasks": 0,
+            "chunks_size": L.CHUNKS_SIZE,
+            "data_files_size_in_mb": L.DATA_FILES_SIZE_IN_MB,
+            "video_files_size_in_mb": L.VIDEO_FILES_SIZE_IN_MB,
+            "data_path": L.DATA_PATH,
+            "video_path": L.VIDEO_PATH if cam_dtype == "video" else None,
+            "splits": {},
+        }
+
+    def _check_compatible(self, record: EpisodeRecord, arrays: dict[str, np.ndarray]) -> None:
+        assert self._info is not None
+        features = self._info["features"]
+        expected = {
+            "frames": tuple(features[self.config.camera_key]["shape"]),
+            L.STATE_KEY: tuple(features[L.STATE_KEY]["shape"]),
+            L.ACTION_KEY: tuple(features[L.ACTION_KEY]["shape"]),
+        }
+        for name, shape in expected.items():
+            got = arrays[name].shape[1:]
+            if got != shape:
+                field = {"frames": "image", L.STATE_KEY: "proprio", L.ACTION_KEY: "action"}[name]
+                raise ValueError(
+                    f"EpisodeRecord.steps[*].{field}: shape {got} differs from this dataset's {shape} "
+                    f"({self.root}); write another embodiment to another folder"
+                )
+        if int(record.fps) != self._info["fps"]:
+            raise ValueError(f"EpisodeRecord.fps: {record.fps} differs from this dataset's {self._info['fps']}")
+
+    # -- resume -------------------------------------------------------------------------------------------
+    def _load_existing(self) -> None:
+        info_path = self.root / L.INFO_PATH
+        episodes_path = self.root / L.EPISODES_PATH.format(chunk_index=0, file_index=0)
+        if not info_path.exists():
+            raise FileNotFoundError(f"{info_path}: missing; cannot resume this folder")
+        info = json.loads(info_path.read_text())
+        key = self.config.camera_key
+        want = "video" if self.config.image_format == "mp4" else "image"
+        got = info.get("features", {}).get(key, {}).get("dtype")
+        if got != want:
+            raise ValueError(f"{info_path}: field {key!r}: dataset stores frames as {got!r}, this writer as {want!r}")
+        self._info = info
+        L.remove_temp_files(self.root)
+        if episodes_path.exists():
+            table = pq.read_table(episodes_path)
+            for full in table.to_pylist():
+                row = {k: v for k, v in full.items() if not k.startswith("stats/")}
+                stats: Stats = {}
+                for k, v in full.items():
+                    if k.startswith("stats/"):
+                        feat, name = k[len("stats/") :].rsplit("/", 1)
+                        stats.setdefault(feat, {})[name] = np.asarray(v, dtype=np.float64)
+                self._episodes.append(row)
+                self._stats.append(stats)
+                for task in row["tasks"]:
+                    self._tasks.setdefault(task, len(self._tasks))
+        tasks_path = self.root / L.TASKS_PATH
+        if tasks_path.exists():  # keep the recorded task indices
+            t = pq.read_table(tasks_path).to_pydict()
+            self._tasks = {task: int(i) for task, i in zip(t["task"], t["task_index"])}
+        self._remove_uncommitted_files()
+        if self._episodes:
+            self._write_meta()
+
+    def _remove_uncommitted_files(self) -> None:
+        """Delete data/video/script files of episodes that meta/episodes does not list."""
+        assert self._info is not None
+        n = self.num_episodes
+        keep = set()
+        for i in range(n):
+            cf = L.chunk_and_file(i, self._info["chunks_size"])
+            keep.add(self.root / L.DATA_PATH.format(**cf))
+            keep.add(self.root / L.SCRIPT_PATH.format(episode_index=i))
+            keep.add(self.root / L.VIDEO_PATH.format(video_key=self.config.camera_key, **cf))
+        candidates = [
+            *(self.root / "data").glob("chunk-*/file-*.parquet"),
+            *(self.root / "videos").glob("*/chunk-*/file-*.mp4"),
+            *(self.root / "meta" / "scripts").glob("episode_*.json"),
+        ]
+        for path in candidates:
+            if path not in keep:
+                path.unlink()
+
+
+def _png_bytes(frame: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def _episode_arrays(record: EpisodeRecord) -> dict[str, np.ndarray]:
+    """The per-step arrays of ``record``, validated (ValueError naming the step and field)."""
+    if not isinstance(record, EpisodeRecord):
+        raise ValueError(f"record: expected an EpisodeRecord, got {type(record).__name__}")
+    if not record.steps:
+        raise ValueError("EpisodeRecord.steps: empty episode")
+    if not isinstance(record.instruction, str) or not record.instruction:
+        raise ValueError("EpisodeRecord.instruction: expected a non-empty string")
+    if int(record.fps) <= 0:
+        raise ValueError(f"EpisodeRecord.fps: expected a positive integer, got {record.fps}")
+    first = record.steps[0]
+    image_shape = np.shape(first.image)
+    if len(image_shape) != 3 or image_shape[2] != 3:
+        raise ValueError(f"EpisodeRecord.steps[0].image: expected (H, W, 3), got {image_shape}")
+    dims = {"proprio": np.shape(first.proprio), "action": np.shape(first.action)}
+    for name, shape in dims.items():
+        if len(shape) != 1 or shape[0] == 0:
+            raise ValueError(f"EpisodeRecord.steps[0].{name}: expected a non-empty 1-D array, got shape {shape}")
+    for i, s in enumerate(record.steps):
+        image = np.asarray(s.image)
+        if image.shape != image_shape or image.dtype != np.uint8:
+            raise ValueError(
+                f"EpisodeRecord.steps[{i}].image: expected {image_shape} uint8, got {image.shape} {image.dtype}"
+            )
+        for name, shape in dims.items():
+            value = np.asarray(getattr(s, name))
+            if value.shape != shape:
+                raise ValueError(f"EpisodeRecord.steps[{i}].{name}: expected shape {shape}, got {value.shape}")
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"EpisodeRecord.steps[{i}].{name}: contains NaN or inf")
+        if not isinstance(s.plan, str):
+            raise ValueError(f"EpisodeRecord.steps[{i}].plan: expected a string, got {type(s.plan).__name__}")
+    return {
+        "frames": np.stack([np.asarray(s.image) for s in record.steps]),
+        L.STATE_KEY: np.stack([np.asarray(s.proprio, dtype=np.float32) for s in record.steps]),
+        L.ACTION_KEY: np.stack([np.asarray(s.action, dtype=np.float32) for s in record.steps]),
+        L.SUBGOAL_KEY: np.array([int(s.subgoal_index) for s in record.steps], dtype=np.int64),
+        L.ASK_KEY: np.array([bool(s.ask) for s in record.steps], dtype=bool),
+    }
