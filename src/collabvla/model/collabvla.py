@@ -50,13 +50,18 @@ FORMAT_VERSION = 1
 
 @dataclass
 class DecodeState:
-    """Per-call decoding state: the KV cache, the gate values of the prefill, the latest hidden and logits."""
+    """Per-call decoding state: the KV cache, the gate values of the prefill, the latest hidden and logits.
 
-    cache: DynamicCache
+    Without a KV cache (``cache is None``, for measuring what the cache saves) the state keeps every input
+    embedding and each new token re-runs the whole sequence.
+    """
+
+    cache: DynamicCache | None
     routing: RoutingContext
     last_hidden: torch.Tensor  # (d,) final hidden state of the last fed token
     last_logits: torch.Tensor  # (V,) next-token logits after the last fed token
-    length: int  # tokens in the cache
+    length: int  # tokens fed so far
+    embeds: torch.Tensor | None = None  # (length, d), only without a cache
 
 
 @dataclass
@@ -90,11 +95,7 @@ class CollabVLA(nn.Module):
         self.config = config
         if tokenizer is None:
             path = config.backbone.pretrained_path
-            tokenizer = (
-                load_tokenizer(path)
-                if path
-                else build_offline_tokenizer(config.backbone.tokenizer_vocab_size)
-            )
+            tokenizer = load_tokenizer(path) if path else build_offline_tokenizer(config.backbone.tokenizer_vocab_size)
             base_vocab_size = len(tokenizer)
         elif base_vocab_size is None:
             raise ValueError("base_vocab_size is required with an explicit tokenizer")
@@ -117,9 +118,7 @@ class CollabVLA(nn.Module):
         self.action_expert = ActionExpert(
             config.action_expert, config.action_dim, config.chunk_size, config.num_act_queries, cond_dim=d
         )
-        self.processor = CollabProcessor(
-            config, tokenizer, tokens_per_image(self.backbone, config.image_size)
-        )
+        self.processor = CollabProcessor(config, tokenizer, tokens_per_image(self.backbone, config.image_size))
         self.norm_stats: dict[str, Any] | None = None  # action/proprio normalisation, saved with the weights
         self.stage = 0
         self.set_stage(1)
@@ -191,9 +190,7 @@ class CollabVLA(nn.Module):
     def device(self) -> torch.device:
         return self.act_queries.embedding.device
 
-    def embed(
-        self, input_ids: torch.Tensor, image_features: torch.Tensor, proprio: torch.Tensor
-    ) -> torch.Tensor:
+    def embed(self, input_ids: torch.Tensor, image_features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         """Token embeddings with image slots, the proprio slot and the [ACT] slots filled in."""
         p = self.processor
         emb = self.tokens.embed(input_ids, self.language_model.embed_tokens)
@@ -263,9 +260,7 @@ class CollabVLA(nn.Module):
             return {"loss": w.lang * token_loss + w.act * diff, "lang": token_loss, "diff": diff}
         if "ask_label" not in batch:
             raise InputError("batch: stage 2 needs 'ask_label' (y in {0, 1} for L_ask)")
-        ask = F.binary_cross_entropy_with_logits(
-            self.ask_head(pooled).float(), batch["ask_label"].to(dev).float()
-        )
+        ask = F.binary_cross_entropy_with_logits(self.ask_head(pooled).float(), batch["ask_label"].to(dev).float())
         return {"loss": w.ref * token_loss + w.ask * ask, "ref": token_loss, "ask": ask}
 
     def _film(self, pooled: torch.Tensor) -> torch.Tensor | None:
@@ -297,13 +292,10 @@ class CollabVLA(nn.Module):
         b, length = batch["input_ids"].shape
         for key in ("attention_mask", "labels", "context_mask"):
             if tuple(batch[key].shape) != (b, length):
-                raise InputError(
-                    f"batch[{key!r}]: expected shape {(b, length)}, got {tuple(batch[key].shape)}"
-                )
+                raise InputError(f"batch[{key!r}]: expected shape {(b, length)}, got {tuple(batch[key].shape)}")
         if tuple(batch["proprio"].shape) != (b, self.config.proprio_dim):
             raise InputError(
-                f"batch['proprio']: expected shape {(b, self.config.proprio_dim)}, "
-                f"got {tuple(batch['proprio'].shape)}"
+                f"batch['proprio']: expected shape {(b, self.config.proprio_dim)}, got {tuple(batch['proprio'].shape)}"
             )
         if not torch.isfinite(batch["proprio"]).all():
             raise InputError("batch['proprio']: contains NaN or inf")
@@ -315,32 +307,54 @@ class CollabVLA(nn.Module):
         if "actions" in batch:
             want = (b, self.config.chunk_size, self.config.action_dim)
             if tuple(batch["actions"].shape) != want:
-                raise InputError(
-                    f"batch['actions']: expected shape {want}, got {tuple(batch['actions'].shape)}"
-                )
+                raise InputError(f"batch['actions']: expected shape {want}, got {tuple(batch['actions'].shape)}")
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
     def prefill(
-        self, context_ids: list[int], image_features: torch.Tensor, proprio: torch.Tensor
+        self, context_ids: list[int], image_features: torch.Tensor, proprio: torch.Tensor, use_cache: bool = True
     ) -> DecodeState:
         """Run the prompt once; the gate (stage 2) is computed here and reused while decoding."""
         ids = torch.tensor([context_ids], device=self.device)
         emb = self.embed(ids, image_features, proprio.reshape(1, -1).to(self.device))
         ctx = RoutingContext(self.routing_mode, context_mask=torch.ones_like(ids, dtype=torch.bool))
-        cache = DynamicCache(config=self.language_model.config)
+        cache = DynamicCache(config=self.language_model.config) if use_cache else None
         hidden = self.run_language_model(emb, ctx, cache=cache)
-        ctx.context_mask = None  # decode steps reuse ctx.lambdas
+        ctx.context_mask = None  # later forwards reuse ctx.lambdas
         last = hidden[0, -1]
-        return DecodeState(cache, ctx, last, self.logits(last), len(context_ids))
+        return DecodeState(cache, ctx, last, self.logits(last), len(context_ids), None if use_cache else emb[0])
 
     @torch.no_grad()
     def _feed(self, state: DecodeState, embeds: torch.Tensor) -> torch.Tensor:
-        hidden = self.run_language_model(embeds[None], state.routing, cache=state.cache)[0]
+        """Append ``embeds`` (n, d) to the sequence; returns their final hidden states (n, d)."""
+        if state.cache is not None:
+            hidden = self.run_language_model(embeds[None], state.routing, cache=state.cache)[0]
+        else:
+            state.embeds = torch.cat([state.embeds, embeds])
+            hidden = self.run_language_model(state.embeds[None], state.routing)[0, -embeds.shape[0] :]
         state.length += embeds.shape[0]
         state.last_hidden = hidden[-1]
         state.last_logits = self.logits(hidden[-1])
         return hidden
+
+    @torch.no_grad()
+    def forward_with_reflection(
+        self, context_ids: list[int], reflection_ids: list[int], image_features: torch.Tensor, proprio: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One forward over prompt + a known (cached) reflection + the K [ACT] queries.
+
+        Used between re-reflections: the reflection is reused, the [ACT] states are refreshed from the current
+        frame. Returns (reflection embedding (d,), latent action tokens (K, d)), exactly as teacher forcing.
+        """
+        k = self.config.num_act_queries
+        ids = torch.tensor([context_ids + reflection_ids + [self.processor.act_id] * k], device=self.device)
+        emb = self.embed(ids, image_features, proprio.reshape(1, -1).to(self.device))
+        mask = torch.zeros_like(ids, dtype=torch.bool)
+        mask[:, : len(context_ids)] = True
+        hidden = self.run_language_model(emb, RoutingContext(self.routing_mode, context_mask=mask))[0]
+        n = len(context_ids)
+        pooled = hidden[n : n + len(reflection_ids)].mean(0) if reflection_ids else hidden[n - 1]
+        return pooled, hidden[-k:]
 
     @torch.no_grad()
     def decode_reflection(self, state: DecodeState, max_tokens: int | None = None) -> Reflection:
@@ -360,9 +374,7 @@ class CollabVLA(nn.Module):
             hiddens.append(
                 self._feed(
                     state,
-                    self.tokens.embed(
-                        torch.tensor([tok], device=self.device), self.language_model.embed_tokens
-                    ),
+                    self.tokens.embed(torch.tensor([tok], device=self.device), self.language_model.embed_tokens),
                 )[-1]
             )
         hidden = torch.stack(hiddens) if hiddens else before[None][:0]
@@ -467,9 +479,7 @@ class CollabVLA(nn.Module):
             config = CollabVLAConfig.from_json((folder / CONFIG_FILE).read_text())
             meta = json.loads((folder / META_FILE).read_text())
         except (json.JSONDecodeError, ValueError) as exc:
-            raise CheckpointError(
-                f"checkpoint {str(folder)!r}: unreadable {CONFIG_FILE}/{META_FILE}: {exc}"
-            ) from None
+            raise CheckpointError(f"checkpoint {str(folder)!r}: unreadable {CONFIG_FILE}/{META_FILE}: {exc}") from None
         if expect_config is not None and config != expect_config:
             diff = _config_diff(expect_config.to_dict(), config.to_dict())
             raise CheckpointError(f"checkpoint {str(folder)!r} has another config: {diff}")

@@ -2,15 +2,20 @@
 
 One ``step(Observation)`` per control step:
 
-1. encode the ``[NOW]`` frame (the ``[PAST]`` frame's features are the previous step's ``[NOW]``, cached);
+1. encode the ``[NOW]`` frame; the ``[PAST]`` features are the previous step's ``[NOW]`` (cached);
 2. prefill the prompt and decode a short reflection, stopping at the first ``[ACT]`` token id;
 3. the ask head reads the pooled reflection; if it asks and a human is there, the reflection (the question)
-   goes to ``human.answer``; a reply is appended to the goal as ``<HumanTip>...</HumanTip>`` and a second pass
-   runs from the prefill;
-4. the K ``[ACT]`` queries are filled in one parallel forward, and the DiT samples the action chunk
-   conditioned on them (cross-attention) and on the reflection embedding (FiLM).
+   goes to ``human.answer``; the reply is appended to the goal as ``<HumanTip>...</HumanTip>`` (a visual cue
+   becomes one more goal image) and a second pass runs;
+4. the K ``[ACT]`` queries are filled in one parallel forward, and the DiT samples the action chunk conditioned
+   on them (cross-attention) and on the reflection embedding (FiLM);
+5. the similarity-weighted ensemble (eq. 9) blends the chunk with cached predictions of the same timesteps.
 
-All runtime state (past frame features, goal features, dialogue) lives here, never on the model.
+Between re-reflections (``PolicyConfig.reflect_every``) the cached reflection is reused: one forward over the
+prompt, the cached reflection tokens and the ``[ACT]`` queries refreshes the latent action tokens from the new
+frame. Every latency feature can be switched off in ``PolicyConfig`` to measure it. All runtime state (caches,
+ensemble buffer, dialogue) lives here, never on the model; one lock makes a policy safe to share between
+threads (one policy per robot or client).
 """
 
 from __future__ import annotations
@@ -25,54 +30,68 @@ import torch
 from collabvla.data.norm_stats import NormStats
 from collabvla.model.collabvla import CollabVLA
 from collabvla.model.processor import check_image, check_vector
+from collabvla.policy.config import PolicyConfig
+from collabvla.policy.ensemble import ActionEnsemble
+from collabvla.policy.human import HumanReply
 from collabvla.policy.types import Human, Observation, StepResult
 
-MAX_REPLY_CHARS = 500
+MAX_REPLY_CHARS = 300
+FALLBACK_QUESTION = "I am not sure what to do next. Can you help?"
 
 
 @dataclass
 class _EpisodeState:
+    """Everything a policy remembers within one episode."""
+
     instruction: str = ""
-    goal_images: tuple[np.ndarray, ...] = ()
+    goal_images: list[np.ndarray] = field(default_factory=list)
     goal_features: torch.Tensor | None = None
+    past_image: np.ndarray | None = None
     past_features: torch.Tensor | None = None
     tips: list[str] = field(default_factory=list)
+    reflection_ids: list[int] | None = None  # the cached reflection
+    reflection_text: str = ""
+    latent: torch.Tensor | None = None  # cached [ACT] states
+    pooled: torch.Tensor | None = None  # cached reflection embedding
     step: int = 0
+    time: int = 0  # env steps elapsed (for the ensemble)
+    num_asks: int = 0
+    num_reflections: int = 0
 
 
 class CollabPolicy:
-    """The runtime around a ``CollabVLA`` model; one instance per robot/client (thread-safe per instance)."""
+    """The runtime around a ``CollabVLA`` model."""
 
-    def __init__(self, model: CollabVLA, human: Human | None = None, seed: int = 0):
+    def __init__(self, model: CollabVLA, human: Human | None = None, config: PolicyConfig | None = None, seed: int = 0):
         self.model = model.eval()
         self.human = human
+        self.config = config or PolicyConfig()
         self.seed = seed
         self._lock = threading.Lock()
         self._state = _EpisodeState()
+        self._ensemble = ActionEnsemble(self.config.ensemble_window, self.config.ensemble_alpha)
         self._generator = torch.Generator().manual_seed(seed)
+        self._action_stats = self._stats("action")
+        self._proprio_stats = self._stats("proprio")
 
     # ------------------------------------------------------------------ episode
     def reset(self, instruction: str, goal_images: tuple[np.ndarray, ...] | list[np.ndarray] = ()) -> None:
-        """Start an episode: clears the past frame, the dialogue and every cache."""
+        """Start an episode: clears the past frame, the dialogue, the ensemble and every cache."""
         if not isinstance(instruction, str) or (not instruction.strip() and not goal_images):
             raise ValueError("instruction: expected a non-empty string (or goal images)")
-        goals = tuple(check_image(g, f"goal_images[{i}]") for i, g in enumerate(goal_images))
+        goals = [check_image(g, f"goal_images[{i}]") for i, g in enumerate(goal_images)]
         with self._lock:
             self._state = _EpisodeState(instruction=instruction.strip(), goal_images=goals)
+            self._ensemble.reset()
             self._generator = torch.Generator().manual_seed(self.seed)
             if goals:
-                self._state.goal_features = self.model.encode_images(self.model.processor.pixels(list(goals)))
+                self._state.goal_features = self._encode(goals)
 
-    def _validate(self, obs: Observation) -> None:
-        cfg = self.model.config
-        if not isinstance(obs, Observation):
-            raise ValueError(f"obs: expected an Observation, got {type(obs).__name__}")
-        check_image(obs.image, "image")
-        check_vector(obs.proprio, "proprio", cfg.proprio_dim)
-        for i, g in enumerate(obs.goal_images):
-            check_image(g, f"goal_images[{i}]")
-        if obs.human_tip is not None and not isinstance(obs.human_tip, str):
-            raise ValueError(f"human_tip: expected a string or None, got {type(obs.human_tip).__name__}")
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counts of the current episode: steps, asks, reflections decoded."""
+        st = self._state
+        return {"steps": st.step, "asks": st.num_asks, "reflections": st.num_reflections}
 
     # ------------------------------------------------------------------ one step
     @torch.no_grad()
@@ -82,59 +101,61 @@ class CollabPolicy:
             return self._step(obs)
 
     def _step(self, obs: Observation) -> StepResult:
-        m, p, st = self.model, self.model.processor, self._state
+        st, cfg = self._state, self.config
         if not st.instruction and not st.goal_images and not obs.goal_images:
             raise ValueError("instruction: call reset(instruction) before step()")
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
-        now = m.encode_images(p.pixels([obs.image]))
-        past = st.past_features if st.past_features is not None else now
-        goal_feats = st.goal_features
-        goal_images = st.goal_images
-        if obs.goal_images:
-            goal_images = tuple(obs.goal_images)
-            goal_feats = m.encode_images(p.pixels(list(goal_images)))
-        feats = torch.cat([past, now] + ([goal_feats] if goal_feats is not None else []))
-        proprio = torch.as_tensor(self._normalise_proprio(np.asarray(obs.proprio, np.float32)))
+        now = self._encode([obs.image])
+        if st.past_features is None:
+            past = now
+        elif cfg.cache_past_frame:
+            past = st.past_features
+        else:
+            past = self._encode([st.past_image])
+        for g in obs.goal_images:
+            self._add_goal_image(g)
         if obs.human_tip:
             st.tips.append(_clean_reply(obs.human_tip))
+        proprio = torch.as_tensor(self._normalise_proprio(np.asarray(obs.proprio, np.float32)))
         timing["encode"] = time.perf_counter() - t0
 
-        def reflect_pass() -> tuple:
+        reflect = st.reflection_ids is None or st.step % cfg.reflect_every == 0 or bool(obs.human_tip)
+        asked, question, reply, prob = False, None, None, 0.0
+        if reflect:
+            state, refl = self._reflect(past, now, proprio, timing)
+            prob = self.model.ask_probability(refl.pooled)
+            if self.model.config.use_ask and prob >= self.model.config.ask_threshold:
+                asked, question = True, refl.text or FALLBACK_QUESTION
+                st.num_asks += 1
+                reply = self._ask(question, obs.image, timing)
+                if reply is not None:
+                    state, refl = self._reflect(past, now, proprio, timing)  # the second pass
             t = time.perf_counter()
-            tip = " ".join(st.tips) or None
-            state = m.prefill(p.context_ids(st.instruction, len(goal_images), tip), feats, proprio)
-            timing["prefill"] = timing.get("prefill", 0.0) + time.perf_counter() - t
+            latent = self.model.act_latents(state, parallel=cfg.parallel_act)
+            timing["act"] = time.perf_counter() - t
+            st.reflection_ids, st.reflection_text, st.pooled, st.latent = refl.token_ids, refl.text, refl.pooled, latent
+        elif cfg.refresh_act_states:
             t = time.perf_counter()
-            refl = m.decode_reflection(state)
-            timing["reflect"] = timing.get("reflect", 0.0) + time.perf_counter() - t
-            return state, refl
-
-        state, refl = reflect_pass()
-        prob = m.ask_probability(refl.pooled)
-        asked, question, reply = False, None, None
-        if m.config.use_ask and prob >= m.config.ask_threshold:
-            asked, question = True, refl.text or "I am not sure what to do. Can you help?"
-            if self.human is not None:
-                t = time.perf_counter()
-                answer = self.human.answer(question, obs.image)
-                timing["human"] = time.perf_counter() - t
-                reply = _clean_reply(answer) if answer else None
-                if reply:
-                    st.tips.append(reply)
-                    state, refl = reflect_pass()  # the second pass, with the tip in the goal
+            st.pooled, st.latent = self.model.forward_with_reflection(
+                self._context_ids(), st.reflection_ids, self._features(past, now), proprio
+            )
+            timing["act"] = time.perf_counter() - t
         t = time.perf_counter()
-        latent = m.act_latents(state)
-        timing["act"] = time.perf_counter() - t
-        t = time.perf_counter()
-        actions = m.sample_actions(latent, refl.pooled, generator=self._generator)
+        actions = self.model.sample_actions(st.latent, st.pooled, self._generator, cfg.diffusion_steps)
+        actions = actions.float().cpu().numpy()
         timing["dit"] = time.perf_counter() - t
-        st.past_features = now
+        t = time.perf_counter()
+        if cfg.ensemble:
+            actions = self._ensemble(actions, st.time)
+        timing["ensemble"] = time.perf_counter() - t
+        st.past_features, st.past_image = now, obs.image
         st.step += 1
+        st.time += cfg.execute_steps
         timing["total"] = time.perf_counter() - t0
         return StepResult(
-            actions=self._unnormalise(actions.float().cpu().numpy()),
-            reflection=refl.text,
+            actions=self._unnormalise(actions),
+            reflection=st.reflection_text,
             asked=asked,
             question=question,
             human_reply=reply,
@@ -142,21 +163,81 @@ class CollabPolicy:
             timing=timing,
         )
 
+    # ------------------------------------------------------------------ pieces
+    def _encode(self, images: list[np.ndarray]) -> torch.Tensor:
+        return self.model.encode_images(self.model.processor.pixels(images))
+
+    def _features(self, past: torch.Tensor, now: torch.Tensor) -> torch.Tensor:
+        goals = self._state.goal_features
+        return torch.cat([past, now] + ([goals] if goals is not None else []))
+
+    def _context_ids(self) -> list[int]:
+        st = self._state
+        return self.model.processor.context_ids(st.instruction, len(st.goal_images), " ".join(st.tips) or None)
+
+    def _reflect(self, past, now, proprio, timing):
+        t = time.perf_counter()
+        state = self.model.prefill(
+            self._context_ids(), self._features(past, now), proprio, use_cache=self.config.use_kv_cache
+        )
+        timing["prefill"] = timing.get("prefill", 0.0) + time.perf_counter() - t
+        t = time.perf_counter()
+        refl = self.model.decode_reflection(state)
+        timing["reflect"] = timing.get("reflect", 0.0) + time.perf_counter() - t
+        self._state.num_reflections += 1
+        return state, refl
+
+    def _ask(self, question: str, image: np.ndarray, timing: dict[str, float]) -> str | None:
+        """Ask the human; a usable reply becomes a tip (and a cue a goal image). Returns the reply text."""
+        if self.human is None:
+            return None
+        t = time.perf_counter()
+        answer = self.human.answer(question, image)
+        timing["human"] = time.perf_counter() - t
+        if isinstance(answer, HumanReply):
+            cue = answer.draw(image)
+            if cue is not None:
+                self._add_goal_image(cue)
+            text = _clean_reply(answer.text)
+            if not text and cue is None:
+                return None
+            text = text or "look at the marked spot"
+        else:
+            text = _clean_reply(answer) if answer else ""
+            if not text:
+                return None
+        self._state.tips.append(text)
+        return text
+
+    def _add_goal_image(self, image: np.ndarray) -> None:
+        st = self._state
+        st.goal_images.append(image)
+        feats = self._encode([image])
+        st.goal_features = feats if st.goal_features is None else torch.cat([st.goal_features, feats])
+
+    def _validate(self, obs: Observation) -> None:
+        if not isinstance(obs, Observation):
+            raise ValueError(f"obs: expected an Observation, got {type(obs).__name__}")
+        check_image(obs.image, "image")
+        check_vector(obs.proprio, "proprio", self.model.config.proprio_dim)
+        for i, g in enumerate(obs.goal_images):
+            check_image(g, f"goal_images[{i}]")
+        if obs.human_tip is not None and not isinstance(obs.human_tip, str):
+            raise ValueError(f"human_tip: expected a string or None, got {type(obs.human_tip).__name__}")
+
     def _stats(self, key: str) -> NormStats | None:
         stats = (self.model.norm_stats or {}).get(key)
         return NormStats.from_dict(stats) if stats else None
 
     def _normalise_proprio(self, proprio: np.ndarray) -> np.ndarray:
         """Robot units -> [-1, 1] with the checkpoint's statistics (unchanged when it has none)."""
-        stats = self._stats("proprio")
-        return stats.normalize(proprio) if stats else proprio
+        return self._proprio_stats.normalize(proprio) if self._proprio_stats else proprio
 
     def _unnormalise(self, actions: np.ndarray) -> np.ndarray:
         """[-1, 1] -> robot units with the checkpoint's statistics (unchanged when it has none)."""
-        stats = self._stats("action")
-        return stats.unnormalize(actions) if stats else actions
+        return self._action_stats.unnormalize(actions) if self._action_stats else actions
 
 
-def _clean_reply(text: str) -> str:
+def _clean_reply(text: object) -> str:
     """A human reply as it goes into the prompt: one line, bounded length."""
     return " ".join(str(text).split())[:MAX_REPLY_CHARS]

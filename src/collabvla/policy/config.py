@@ -1,0 +1,27 @@
+"""Runtime switches of ``CollabPolicy``: each latency feature of paper Sec. 3.3 can be turned off to measure it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    parallel_act: bool = True  # stop decoding at the first [ACT] id and fill the K queries in one forward
+    use_kv_cache: bool = True  # reuse keys/values while decoding (off: re-run the whole sequence per token)
+    cache_past_frame: bool = True  # the [PAST] features are the previous step's [NOW] (off: re-encode)
+    reflect_every: int = 1  # decode a new reflection every N steps; in between reuse it
+    refresh_act_states: bool = True  # between re-reflections re-run [ACT] on the new frame (off: reuse them)
+    execute_steps: int = 1  # actions the caller executes open-loop from each chunk (advances the ensemble clock)
+    ensemble: bool = True  # similarity-weighted action ensemble (eq. 9)
+    ensemble_window: int = 4  # K: cached predictions blended per timestep
+    ensemble_alpha: float = 0.1
+    diffusion_steps: int | None = None  # DDIM steps (None: the model config's)
+
+    def __post_init__(self) -> None:
+        if self.reflect_every < 1:
+            raise ValueError(f"reflect_every must be >= 1, got {self.reflect_every}")
+        if self.execute_steps < 1:
+            raise ValueError(f"execute_steps must be >= 1, got {self.execute_steps}")
+        if self.ensemble_window < 0:
+            raise ValueError(f"ensemble_window must be >= 0, got {self.ensemble_window}")

@@ -1,0 +1,139 @@
+"""The people a ``CollabPolicy`` can ask (paper Sec. 3.3 "Inference" and Sec. 4 "hidden script").
+
+A human is any object with ``answer(question, image) -> str | HumanReply | None`` (``None``: no answer, go on
+autonomously). Three come with the package:
+
+* ``TerminalHuman`` — a person at a terminal: prints the question and where the current frame was saved,
+  reads one line; a timeout means "proceed autonomously".
+* ``ScriptedHuman`` — the simulated human of Collab-Sim: answers from an episode's hidden script (the object,
+  order or place the question is about), "I don't know" when the script is silent; counts queries.
+* ``LLMHuman`` — an LLM given the question and the hidden script, as the paper's evaluation does; any
+  OpenAI-compatible chat endpoint, off unless configured.
+
+A reply may carry a visual cue (a clicked point or a box on the current image): ``HumanReply``.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import sys
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from collabvla.llm import ChatEndpoint, chat
+
+CUE_COLOUR = (255, 0, 255)  # magenta: rare in tabletop scenes
+DONT_KNOW = "I don't know"
+
+
+@dataclass(frozen=True)
+class HumanReply:
+    """A reply with an optional visual cue in pixel coordinates of the image the question came with."""
+
+    text: str = ""
+    point: tuple[float, float] | None = None  # (x, y)
+    box: tuple[float, float, float, float] | None = None  # (x0, y0, x1, y1)
+
+    def draw(self, image: np.ndarray) -> np.ndarray | None:
+        """The image with the cue drawn on it (a disc for a point, an outline for a box), or None."""
+        if self.point is None and self.box is None:
+            return None
+        h, w = image.shape[:2]
+        coords = list(self.point or ()) + list(self.box or ())
+        if not all(0 <= x < w for x in coords[0::2]) or not all(0 <= y < h for y in coords[1::2]):
+            raise ValueError(f"human reply cue {coords}: lies outside the {w}x{h} image")
+        canvas = Image.fromarray(np.ascontiguousarray(image))
+        draw = ImageDraw.Draw(canvas)
+        side = min(h, w)
+        if self.point is not None:
+            x, y = self.point
+            r = max(2.0, side / 32)
+            draw.ellipse((x - r, y - r, x + r, y + r), fill=CUE_COLOUR)
+        if self.box is not None:
+            draw.rectangle(self.box, outline=CUE_COLOUR, width=max(1, round(side / 64)))
+        return np.asarray(canvas, dtype=np.uint8)
+
+
+class TerminalHuman:
+    """Asks a person at a terminal; no reply within ``timeout_s`` seconds means "go on autonomously"."""
+
+    def __init__(
+        self,
+        timeout_s: float = 30.0,
+        frame_dir: str | Path = "runs/questions",
+        read_line: Callable[[], str] | None = None,
+        out: TextIO | None = None,
+    ):
+        self.timeout_s = timeout_s
+        self.frame_dir = Path(frame_dir)
+        self.read_line = read_line or sys.stdin.readline
+        self.out = out or sys.stdout
+        self.num_queries = 0
+
+    def answer(self, question: str, image: np.ndarray | None) -> str | None:
+        self.num_queries += 1
+        where = ""
+        if image is not None:
+            self.frame_dir.mkdir(parents=True, exist_ok=True)
+            path = self.frame_dir / f"question_{self.num_queries:04d}.png"
+            Image.fromarray(image).save(path)
+            where = f" (current frame: {path})"
+        print(f"[robot asks]{where} {question}", file=self.out)
+        print(f"[your reply, {self.timeout_s:.0f}s; empty = no answer] ", end="", file=self.out, flush=True)
+        replies: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=lambda: replies.put(self.read_line()), daemon=True).start()
+        try:
+            reply = replies.get(timeout=self.timeout_s).strip()
+        except queue.Empty:
+            print("\n[no reply: proceeding autonomously]", file=self.out)
+            return None
+        return reply or None
+
+
+class ScriptedHuman:
+    """Answers from a hidden script (``collabvla.sim.scripts.HiddenScript``); counts the questions."""
+
+    def __init__(self, script: Any):
+        from collabvla.sim.human import SimulatedHuman  # task side: knows how scripts are written
+
+        self._human = SimulatedHuman(script)
+        self.questions: list[str] = []
+
+    @property
+    def num_queries(self) -> int:
+        return len(self.questions)
+
+    def answer(self, question: str, image: np.ndarray | None = None) -> str:
+        self.questions.append(question)
+        return self._human.answer(question, image) or DONT_KNOW
+
+
+LLM_HUMAN_PROMPT = (
+    "You are the person helping a robot with a manipulation task. You know the hidden script of the episode "
+    "(below, as JSON). Answer the robot's question in one short sentence using only the script's facts. If "
+    "the script does not say, answer exactly: I don't know."
+)
+
+
+class LLMHuman:
+    """An LLM plays the human: it gets the question and the hidden script (paper Sec. 4)."""
+
+    def __init__(self, endpoint: ChatEndpoint, script: Any):
+        self.endpoint = endpoint
+        self.script = script.to_dict() if hasattr(script, "to_dict") else dict(script)
+        self.num_queries = 0
+
+    def answer(self, question: str, image: np.ndarray | None = None) -> str | None:
+        self.num_queries += 1
+        messages = [
+            {"role": "system", "content": LLM_HUMAN_PROMPT},
+            {"role": "user", "content": f"Hidden script:\n{json.dumps(self.script)}\n\nRobot: {question}"},
+        ]
+        return chat(self.endpoint, messages, who="LLM human").strip() or None
