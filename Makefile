@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml requirements.lock constraints.txt scripts/setup_vulkan.
 	@touch $(STAMP)
 
 test: setup
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks examples
 	$(BIN)/python -m pytest
 
 test-slow: setup
@@ -31,8 +31,8 @@ quickstart: setup
 	$(BIN)/collabvla quickstart
 
 lint: setup
-	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/ruff format --check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks examples
+	$(BIN)/ruff format --check src tests benchmarks examples
 
 bench: setup
 	$(BIN)/python benchmarks/model.py

@@ -31,6 +31,7 @@ from collabvla.llm import ChatEndpoint, chat
 
 CUE_COLOUR = (255, 0, 255)  # magenta: rare in tabletop scenes
 DONT_KNOW = "I don't know"
+CUE_ONLY_TIP = "look at the marked spot"  # the tip a visual cue that comes without words becomes
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ from collabvla.model.collabvla import CollabVLA
 from collabvla.model.processor import check_image, check_vector
 from collabvla.policy.config import PolicyConfig
 from collabvla.policy.ensemble import ActionEnsemble
-from collabvla.policy.human import HumanReply
+from collabvla.policy.human import CUE_ONLY_TIP, HumanReply
 from collabvla.policy.types import Human, Observation, StepResult
 
 MAX_REPLY_CHARS = 300
@@ -201,7 +201,7 @@ class CollabPolicy:
             text = _clean_reply(answer.text)
             if not text and cue is None:
                 return None
-            text = text or "look at the marked spot"
+            text = text or CUE_ONLY_TIP
         else:
             text = _clean_reply(answer) if answer else ""
             if not text:

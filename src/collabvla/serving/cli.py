@@ -1,0 +1,123 @@
+"""``collabvla serve``: serve a checkpoint over openpi's websocket protocol (docs/serving.md)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import os
+import sys
+from pathlib import Path
+
+API_KEY_ENV = "COLLABVLA_API_KEY"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a folder written by CollabVLA.save_pretrained")
+    parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default: loopback only)")
+    parser.add_argument("--port", type=_port, default=8000, help="TCP port; 0 picks a free one (default 8000)")
+    parser.add_argument(
+        "--api-key",
+        default=None,
+        help=f"require 'Authorization: Api-Key KEY' (default: ${API_KEY_ENV}, else none)",
+    )
+    parser.add_argument(
+        "--max-message-mb",
+        type=_positive,
+        default=16.0,
+        help="larger requests get a payload_too_large error reply (default 16)",
+    )
+    parser.add_argument(
+        "--workers",
+        type=_at_least_one,
+        default=1,
+        help="inference threads sharing the model (default 1: requests queue in order)",
+    )
+    parser.add_argument("--threads", type=_at_least_one, default=1, help="torch intra-op threads (default 1)")
+    parser.add_argument(
+        "--drain-timeout",
+        type=_non_negative,
+        default=30.0,
+        help="seconds to let requests in flight finish on SIGINT/SIGTERM (default 30)",
+    )
+    parser.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+        help="level of the server's own log (DEBUG: one line per request); libraries log INFO",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    checkpoint = Path(args.checkpoint)
+    if not checkpoint.is_dir():
+        return _fail(f"--checkpoint {checkpoint}: no such folder")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.getLogger("collabvla").setLevel(args.log_level)
+    api_key = args.api_key or os.environ.get(API_KEY_ENV) or None
+    if args.host not in ("127.0.0.1", "localhost", "::1") and api_key is None:
+        logging.getLogger("collabvla.serving").warning("binding %s without an API key", args.host)
+
+    import torch
+
+    from collabvla import CollabVLA
+    from collabvla.serving.server import PolicyServer, ServerConfig
+
+    torch.set_num_threads(args.threads)
+    try:
+        model = CollabVLA.from_pretrained(checkpoint)
+    except ValueError as exc:  # the project's CheckpointError is a ValueError naming what is wrong
+        return _fail(str(exc))
+    model.eval()
+    config = ServerConfig(
+        host=args.host,
+        port=args.port,
+        api_key=api_key,
+        workers=args.workers,
+        max_message_bytes=int(args.max_message_mb * 2**20),
+        drain_timeout_s=args.drain_timeout,
+    )
+    server = PolicyServer.for_model(model, config)
+    asyncio.run(server.serve())
+    return 0
+
+
+def _port(text: str) -> int:
+    value = _number(text, int)
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port in 0..65535, got {value}")
+    return value
+
+
+def _at_least_one(text: str) -> int:
+    value = _number(text, int)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = _number(text, float)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {value}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    value = _number(text, float)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value}")
+    return value
+
+
+def _number(text: str, kind: type) -> int | float:
+    try:
+        return kind(text)
+    except ValueError:
+        expected = "an integer" if kind is int else "a number"
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+
+
+def _fail(message: str) -> int:
+    sys.stderr.write(f"collabvla serve: {message}\n")
+    return 2
