@@ -5,10 +5,10 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 
 import pytest
-from serving_fakes import SPEC, EchoPolicy
 
 from collabvla.serving.protocol import ObservationSpec
 from collabvla.serving.server import PolicyServer, ServerConfig, serve_in_thread
+from tests.serving.serving_fakes import SPEC, EchoPolicy
 
 
 @pytest.fixture

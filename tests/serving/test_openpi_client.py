@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import websockets
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
-from serving_fakes import frame, observation
+
+from tests.serving.serving_fakes import frame, observation
 
 
 def test_round_trip_with_openpi_client(serve) -> None:

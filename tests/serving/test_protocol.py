@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from serving_fakes import BAD_REQUESTS, SPEC, frame, observation
 
 from collabvla.serving import msgpack_numpy
 from collabvla.serving.protocol import ProtocolError, decode_request
+from tests.serving.serving_fakes import BAD_REQUESTS, SPEC, frame, observation
 
 LIMIT = 2**20
 

@@ -10,11 +10,11 @@ import time
 import numpy as np
 import pytest
 import websockets
-from serving_fakes import BAD_REQUESTS, SESSION_BAD_REQUESTS, SlowPolicy, frame, observation
 from websockets.sync.client import connect
 
 from collabvla.serving import msgpack_numpy
 from collabvla.serving.client import CollabClient, ServerError
+from tests.serving.serving_fakes import BAD_REQUESTS, SESSION_BAD_REQUESTS, SlowPolicy, frame, observation
 
 
 def _wait(predicate, timeout_s: float = 5.0) -> bool:

@@ -7,10 +7,9 @@ import os
 import signal
 import threading
 
-from serving_fakes import SPEC, SlowPolicy, observation
-
 from collabvla.serving.client import CollabClient
 from collabvla.serving.server import PolicyServer, ServerConfig
+from tests.serving.serving_fakes import SPEC, SlowPolicy, observation
 
 
 def test_sigterm_drains_requests_in_flight() -> None:

@@ -32,9 +32,7 @@ class NormStats:
         for name in ("min", "max", "mean", "std"):
             value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.shape != shape or value.ndim != 1:
-                raise ValueError(
-                    f"NormStats.{name}: expected a 1-D array of shape {shape}, got {value.shape}"
-                )
+                raise ValueError(f"NormStats.{name}: expected a 1-D array of shape {shape}, got {value.shape}")
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"NormStats.{name}: contains NaN or inf")
             object.__setattr__(self, name, value)

@@ -1,1 +1,3 @@
-"""Two-stage training (paper Sec. 3.4)."""
+"""Two-stage training (paper Sec. 3.4): ``stages`` (what each stage trains), ``trainer`` (the accelerate loop),
+``checkpoint`` (training checkpoints and exact resume), ``data_order``, ``run_log`` and ``cli``
+(``collabvla train``). See docs/training.md."""

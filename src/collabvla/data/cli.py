@@ -1,0 +1,138 @@
+"""``collabvla data inspect DIR [DIR ...]``: what the training stages would see (issue 4, item 7).
+
+Prints the number of samples per source of stage 1 and stage 2 (and of the held-out ContextReflection split)
+and writes a PNG contact sheet: per sample its [PAST] and [NOW] frames, goal images and its text (source,
+goal, tip, reflection, ask). The config's sizes are read off the dataset (action / proprio dims); the image
+size and chunk length come from the preset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+
+SHEET_CELL = 96  # pixels per image on the contact sheet
+TEXT_WIDTH = 420
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    p = sub.add_parser(
+        "inspect",
+        help="print samples per source and write a PNG contact sheet",
+        description="Print samples per source and write a PNG contact sheet of a few samples.",
+    )
+    p.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="LeRobot v3 dataset folders")
+    p.add_argument("--stage", type=int, choices=(1, 2), default=None, help="only this stage (default: both)")
+    p.add_argument("--split", choices=("train", "heldout"), default="train", help="episode split (default train)")
+    p.add_argument("--preset", default="tiny", help="model preset whose sizes to use (default tiny)")
+    p.add_argument("--ablation", default="none", help="a config ablation, e.g. no_mg or no_ref")
+    p.add_argument("--seed", type=int, default=0, help="mixture seed (default 0)")
+    p.add_argument("--samples", type=int, default=12, metavar="N", help="samples on the sheet (default 12)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("collabvla_inspect.png"),
+        metavar="PNG",
+        help="contact sheet path (default ./collabvla_inspect.png)",
+    )
+
+
+def _config(args: argparse.Namespace):
+    from collabvla.config import CollabVLAConfig
+    from collabvla.data.lerobot_io import LeRobotEpisodes
+
+    ds = LeRobotEpisodes(args.dirs[0])
+    shape = {k: int(np.prod(ds.features[k]["shape"])) for k in (ds.action_key, ds.state_key)}
+    config = CollabVLAConfig.preset(args.preset, action_dim=shape[ds.action_key], proprio_dim=shape[ds.state_key])
+    return config.with_ablation(args.ablation) if args.ablation != "none" else config
+
+
+def pick_samples(dataset, n: int) -> list[int]:
+    """Up to ``n`` sample indices, round-robin over the sources so that every source shows."""
+    by_source: dict[str, list[int]] = {}
+    for i, r in enumerate(dataset.recipes):
+        by_source.setdefault(r.source, []).append(i)
+    out: list[int] = []
+    while len(out) < n and any(by_source.values()):
+        for source in sorted(by_source):
+            if by_source[source] and len(out) < n:
+                out.append(by_source[source].pop(0))
+    return out
+
+
+def contact_sheet(dataset, indices: list[int], path: Path) -> Path:
+    """Write the PNG contact sheet of ``indices`` (atomic: temp file, then rename)."""
+    from PIL import Image, ImageDraw
+
+    from collabvla.data.lerobot_layout import atomic_write_bytes
+
+    samples = [(dataset.recipes[i], dataset[i]) for i in indices]
+    columns = 2 + max((len(s.goal_images) for _, s in samples), default=0)
+    width = columns * SHEET_CELL + TEXT_WIDTH
+    sheet = Image.new("RGB", (width, max(1, len(samples)) * SHEET_CELL), "white")
+    draw = ImageDraw.Draw(sheet)
+    for row, (recipe, s) in enumerate(samples):
+        y = row * SHEET_CELL
+        past = s.past_image if s.past_image is not None else s.image
+        for col, image in enumerate([past, s.image, *s.goal_images]):
+            tile = Image.fromarray(image).resize((SHEET_CELL - 4, SHEET_CELL - 4), Image.NEAREST)
+            sheet.paste(tile, (col * SHEET_CELL + 2, y + 2))
+        lines = [f"{recipe.source}  (ask {int(s.ask or 0)})", f"goal: {s.goal_text}"]
+        if s.human_tip:
+            lines.append(f"tip: {s.human_tip}")
+        lines.append(f"reflect: {s.reflection}")
+        wrapped = [w for line in lines for w in textwrap.wrap(line, 68)][:8]
+        draw.multiline_text((columns * SHEET_CELL + 6, y + 4), "\n".join(wrapped), fill="black", spacing=2)
+        draw.line([(0, y + SHEET_CELL - 1), (width, y + SHEET_CELL - 1)], fill=(200, 200, 200))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, lambda tmp: sheet.save(tmp, format="PNG"))
+    return path
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from collabvla.data.heldout import heldout_split
+    from collabvla.data.mixture import stage_dataset
+
+    config = _config(args)
+    stages = (args.stage,) if args.stage else (1, 2)
+    shown = None
+    for stage in stages:
+        ds = stage_dataset(config, args.dirs, stage, split=args.split, seed=args.seed)
+        asks = sum(r.ask for r in ds.recipes)
+        print(f"stage {stage} ({args.split}): {len(ds)} samples from {len(ds.demos)} episodes, ask=1: {asks}")
+        for source, count in ds.source_counts.items():
+            print(f"  {source:<34} {count:>7}")
+        shown = ds
+    try:
+        held = heldout_split(config, args.dirs, seed=args.seed)
+        asks = sum(r.ask for r in held.recipes)
+        print(f"held-out ContextReflection: {len(held)} samples from {len(held.demos)} episodes, ask=1: {asks}")
+    except ValueError as exc:
+        print(f"held-out ContextReflection: none ({exc})")
+    path = contact_sheet(shown, pick_samples(shown, args.samples), args.out)
+    print(f"contact sheet: {path}")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    from collabvla.cli import ArgumentParser
+    from collabvla.config import ABLATIONS
+    from collabvla.errors import ConfigError
+
+    parser = ArgumentParser(prog="collabvla data")
+    if args.action != "inspect":
+        parser.error(f"unknown action {args.action!r}; choose inspect")
+    if args.samples < 1:
+        parser.error(f"--samples: expected a positive integer, got {args.samples}")
+    if args.ablation not in ABLATIONS:
+        parser.error(f"--ablation: unknown {args.ablation!r}; choose from {', '.join(ABLATIONS)}")
+    try:
+        return _inspect(args)
+    except (ValueError, ConfigError, FileNotFoundError) as exc:
+        sys.stderr.write(f"collabvla data inspect: {exc}\n")
+        return 2

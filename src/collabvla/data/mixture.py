@@ -1,0 +1,376 @@
+"""``stage_dataset``: the samples each training stage consumes, from LeRobot v3 datasets (paper Sec. 3.2, 3.4).
+
+Stage 1, action grounding: one sample per frame of every training episode, its goal drawn as a text goal,
+a goal image or an interleaved prompt (``goals``; No-MG: text only), its reflection a rationale of the plan
+(``rationales``), its actions the next ``chunk_size`` actions. Stage 2, reflection tuning: a seeded mixture of
+
+* ``context_reflection/*`` - the Context Reflection corpus (``reflection``), ask 0/1 balanced (No-Ref: none);
+* ``manipulation`` - frames as in stage 1;
+* general multimodal data: ``scene_qa`` and ``caption`` (``scene_qa``) and ``llava`` (``llava``, JSONL files).
+
+In ambiguous episodes the expert's ask event is the ask-1 sample (the reflection is its question); every
+later frame carries the human's answer as ``<HumanTip>`` (the policy keeps a tip for the rest of the episode),
+unless the sample's goal already resolves the ambiguity (a goal image or crop of the intended object).
+
+Everything is decided when the dataset is built (one ``Recipe`` per sample, from ``seed``); frames are decoded
+once per process and dataset and kept in memory, so ``__getitem__`` only slices arrays and the dataset pickles
+for DataLoader workers.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from collabvla.config import CollabVLAConfig
+from collabvla.data import goals as G
+from collabvla.data import reflection as R
+from collabvla.data.demos import Context, Demo, Recipe, load_demos
+from collabvla.data.heldout import split_indices
+from collabvla.data.llava import LlavaItem, load_llava_jsonl
+from collabvla.data.rationales import frame_rationale, hides_answer
+from collabvla.data.scene_qa import caption_recipes, scene_qa_recipes
+from collabvla.model.processor import Sample
+
+STAGE2_SOURCES = ("context_reflection", "manipulation", "general")
+GENERAL_SOURCES = ("scene_qa", "caption", "llava")
+DEFAULT_REFLECTION_WEIGHTS = (
+    ("real_ask", 1.0),
+    ("ambiguity", 1.0),
+    ("tip", 2.0),
+    ("ambiguity_tip", 2.0),
+    ("unambiguous", 0.5),
+    ("shuffled", 0.75),
+    ("irrelevant", 0.75),
+    ("perturbed_action", 0.75),
+    ("perturbed_goal", 0.75),
+    ("real_failure", 0.75),
+)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """How the training samples are made and mixed (the paper gives no ratios; these are ours).
+
+    goal_ratios: stage-1 (and stage-2 manipulation) goal kinds, (kind, weight) pairs.
+    interleave_mention_prob: chance that each object mention of an interleaved goal becomes a crop.
+    goal_image_final_prob: chance that a goal image is the episode's final frame (else a later subgoal's end).
+    stage2_mix: (source, weight) of the stage-2 mixture; general_mix splits the "general" share.
+    reflection_weights: (kind, weight) within the Context Reflection corpus, per ask label group.
+    ask_fraction: the share of ask = 1 samples in the Context Reflection corpus (balanced: 0.5).
+    stage2_scale: stage-2 samples per training frame.
+    past_offset: how many steps back the [PAST] frame is (the policy's previous step: 1).
+    shuffle_min_gap: a shuffled [PAST] frame is at least this many steps *after* [NOW].
+    backwards_gap: the steps the robot "moved back" in a perturbed-action sample.
+    failure_tail: the last frames of a failed episode that get failure reflections.
+    heldout_fraction / heldout_min_episodes / heldout_samples: the held-out split (``heldout``).
+    llava_files: LLaVA-style JSONL files for the general mixture (images relative to each file).
+    camera: the camera feature to read (None: the dataset's first).
+    """
+
+    goal_ratios: tuple[tuple[str, float], ...] = (("text_goal", 0.4), ("goal_image", 0.3), ("interleaved", 0.3))
+    interleave_mention_prob: float = 0.75
+    goal_image_final_prob: float = 0.5
+    stage2_mix: tuple[tuple[str, float], ...] = (("context_reflection", 0.5), ("manipulation", 0.3), ("general", 0.2))
+    general_mix: tuple[tuple[str, float], ...] = (("scene_qa", 0.6), ("caption", 0.2), ("llava", 0.2))
+    reflection_weights: tuple[tuple[str, float], ...] = DEFAULT_REFLECTION_WEIGHTS
+    ask_fraction: float = 0.5
+    stage2_scale: float = 1.0
+    past_offset: int = 1
+    shuffle_min_gap: int = 8
+    backwards_gap: int = 3
+    failure_tail: int = 10
+    heldout_fraction: float = 0.1
+    heldout_min_episodes: int = 1
+    heldout_samples: int = 200
+    llava_files: tuple[str, ...] = ()
+    camera: str | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("goal_ratios", "stage2_mix", "general_mix", "reflection_weights"):
+            pairs = getattr(self, name)
+            if not all(isinstance(p, tuple | list) and len(p) == 2 and float(p[1]) >= 0 for p in pairs):
+                raise ValueError(f"DataConfig.{name}: expected (name, non-negative weight) pairs, got {pairs!r}")
+        checks = {
+            "stage2_mix": STAGE2_SOURCES,
+            "general_mix": GENERAL_SOURCES,
+            "reflection_weights": tuple(R.KINDS),
+            "goal_ratios": G.GOAL_KINDS,
+        }
+        for name, valid in checks.items():
+            bad = [p[0] for p in getattr(self, name) if p[0] not in valid]
+            if bad:
+                raise ValueError(f"DataConfig.{name}: unknown names {bad}; valid: {valid}")
+        for name in ("interleave_mention_prob", "goal_image_final_prob", "ask_fraction", "heldout_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"DataConfig.{name}: expected a value in [0, 1], got {getattr(self, name)}")
+        for name in ("past_offset", "shuffle_min_gap", "backwards_gap", "failure_tail", "heldout_samples"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"DataConfig.{name}: expected a positive int, got {getattr(self, name)!r}")
+        if self.stage2_scale <= 0:
+            raise ValueError(f"DataConfig.stage2_scale: expected > 0, got {self.stage2_scale}")
+        if self.heldout_min_episodes < 0:
+            raise ValueError(f"DataConfig.heldout_min_episodes: expected >= 0, got {self.heldout_min_episodes}")
+
+
+class StageDataset(torch.utils.data.Dataset):
+    """Map-style dataset of ``Sample``s for one stage; see the module docstring.
+
+    ``recipes[i]`` says how sample ``i`` is made (source, frames, goal, reflection, ask); ``demos`` are the
+    episodes of the split; ``norm_stats`` the statistics the actions and proprio were normalised with
+    (``{"action": ..., "proprio": ...}`` as ``NormStats.to_dict()``, for the checkpoint).
+    """
+
+    def __init__(
+        self,
+        *,
+        stage: int,
+        split: str,
+        demos: list[Demo],
+        recipes: list[Recipe],
+        llava_items: list[LlavaItem],
+        norm_stats: dict,
+        config: CollabVLAConfig,
+    ) -> None:
+        self.stage, self.split = stage, split
+        self.demos, self.recipes, self.llava_items = demos, recipes, llava_items
+        self.norm_stats = norm_stats
+        self.source_counts: dict[str, int] = dict(sorted(Counter(r.source for r in recipes).items()))
+        self.chunk_size, self.image_size = config.chunk_size, config.image_size
+        self.proprio_dim, self.action_dim = config.proprio_dim, config.action_dim
+
+    def __len__(self) -> int:
+        return len(self.recipes)
+
+    def __getitem__(self, i: int) -> Sample:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"sample {i} out of range ({len(self)} samples)")
+        return self.build(self.recipes[i])
+
+    def frame(self, ref) -> np.ndarray:
+        return self.demos[ref.demo].frames[ref.t]
+
+    def build(self, r: Recipe) -> Sample:
+        """The ``Sample`` a recipe describes."""
+        if r.llava is not None:
+            item = self.llava_items[r.llava]
+            return Sample(
+                image=item.image,
+                proprio=np.zeros(self.proprio_dim, np.float32),
+                goal_text=r.goal_text,
+                reflection=r.reflection,
+                actions=np.zeros((self.chunk_size, self.action_dim), np.float32),
+                ask=float(r.ask),
+            )
+        demo = self.demos[r.demo]
+        image = demo.frames[r.t]
+        past = None if r.past is None else self.frame(r.past)
+        if r.paste is not None:
+            image = R.apply_paste(image, r.paste)
+            if past is not None and r.past.demo == r.demo:
+                past = R.apply_paste(past, r.paste)
+        goal_images = tuple(
+            G.object_crop(self.frame(g), g.crop, self.image_size) if g.crop is not None else self.frame(g)
+            for g in r.goal_images
+        )
+        chunk = demo.action_chunk(r.t, self.chunk_size)
+        if r.actions == "perturbed":
+            chunk = R.perturb_actions(chunk, r.noise_seed)
+        return Sample(
+            image=image,
+            proprio=demo.proprio[r.t],
+            goal_text=r.goal_text,
+            past_image=past,
+            goal_images=goal_images,
+            human_tip=r.human_tip,
+            reflection=r.reflection,
+            actions=chunk,
+            ask=float(r.ask),
+        )
+
+
+# ---------------------------------------------------------------------------------------------- recipes
+def manipulation_recipe(
+    ctx: Context, d: int, t: int, goal: G.GoalChoice, rng: np.random.Generator, source: str
+) -> Recipe:
+    """A demo frame with ``goal``: a rationale of the plan, or at an ask event the question (ask 1)."""
+    demo = ctx.demos[d]
+    tip = None
+    if goal.resolves:  # the goal shows what the instruction leaves open: no question, no tip
+        plan = demo.plans[t + 1] if demo.ask[t] and t + 1 < demo.length else demo.plans[t]
+        reflection, ask = frame_rationale(demo, t, rng, plan=plan), 0
+    else:
+        tip = R.tips_before(demo, t)
+        if demo.ask[t]:
+            reflection, ask = R.real_question(demo, t, rng), 1
+        else:
+            reflection, ask = frame_rationale(demo, t, rng, reveal=not hides_answer(demo, t)), 0
+    info = {"goal": goal.kind, "mentioned": goal.mentioned}
+    return Recipe(
+        source, d, t, goal.text, reflection, ask, past=ctx.past(d, t), goal_images=goal.images, human_tip=tip, info=info
+    )
+
+
+def _goal_ratios(config: CollabVLAConfig, data: DataConfig) -> dict[str, float]:
+    return G.goal_ratios(dict(data.goal_ratios), config.multimodal_goals)
+
+
+def stage1_recipes(ctx: Context, config: CollabVLAConfig, rng: np.random.Generator) -> list[Recipe]:
+    ratios = _goal_ratios(config, ctx.data)
+    out = []
+    for d, demo in enumerate(ctx.demos):
+        for t in range(demo.length):
+            goal = G.choose_goal(
+                d, demo, t, rng, ratios, ctx.data.interleave_mention_prob, ctx.data.goal_image_final_prob
+            )
+            out.append(manipulation_recipe(ctx, d, t, goal, rng, goal.kind))
+    return out
+
+
+def manipulation_recipes(ctx: Context, config: CollabVLAConfig, n: int, rng: np.random.Generator) -> list[Recipe]:
+    ratios = _goal_ratios(config, ctx.data)
+    frames = [(d, t) for d, demo in enumerate(ctx.demos) for t in range(demo.length)]
+    if not frames or n <= 0:
+        return []
+    picks = rng.choice(len(frames), size=n, replace=n > len(frames))
+    out = []
+    for j in picks:
+        d, t = frames[int(j)]
+        goal = G.choose_goal(
+            d, ctx.demos[d], t, rng, ratios, ctx.data.interleave_mention_prob, ctx.data.goal_image_final_prob
+        )
+        out.append(manipulation_recipe(ctx, d, t, goal, rng, "manipulation"))
+    return out
+
+
+def llava_recipes(items: list[LlavaItem], n: int, rng: np.random.Generator) -> list[Recipe]:
+    if not items or n <= 0:
+        return []
+    picks = rng.choice(len(items), size=n, replace=n > len(items))
+    return [
+        Recipe(
+            "llava",
+            -1,
+            0,
+            items[int(j)].question,
+            items[int(j)].answer,
+            0,
+            llava=int(j),
+            info={"where": items[int(j)].where},
+        )
+        for j in picks
+    ]
+
+
+def _shares(weights: dict[str, float], available: set[str], n: int) -> dict[str, int]:
+    """``n`` split over the available sources by weight (largest remainders), the others getting 0."""
+    w = {k: v for k, v in weights.items() if k in available and v > 0}
+    total = sum(w.values())
+    if total <= 0 or n <= 0:
+        return dict.fromkeys(w, 0)
+    exact = {k: n * v / total for k, v in w.items()}
+    counts = {k: int(np.floor(x)) for k, x in exact.items()}
+    for k in sorted(exact, key=lambda k: exact[k] - counts[k], reverse=True)[: n - sum(counts.values())]:
+        counts[k] += 1
+    return counts
+
+
+def stage2_recipes(
+    ctx: Context,
+    config: CollabVLAConfig,
+    items: list[LlavaItem],
+    rng: np.random.Generator,
+    n: int,
+    only_reflection: bool = False,
+) -> list[Recipe]:
+    data = ctx.data
+    has_scenes = any(d.objects for d in ctx.demos)
+    weights = dict(data.stage2_mix)
+    if only_reflection:
+        weights = {"context_reflection": 1.0}
+    elif not config.reflection_data:  # No-Ref: stage 2 without the Context Reflection corpus
+        weights.pop("context_reflection", None)
+    general_available = ({"scene_qa", "caption"} if has_scenes else set()) | ({"llava"} if items else set())
+    general_available &= {k for k, v in data.general_mix if v > 0}
+    available = {"context_reflection", "manipulation"} | ({"general"} if general_available else set())
+    counts = _shares(weights, available, n)
+    out: list[Recipe] = []
+    if counts.get("context_reflection"):
+        out += R.reflection_corpus(
+            ctx, counts["context_reflection"], rng, dict(data.reflection_weights), data.ask_fraction
+        )
+    out += manipulation_recipes(ctx, config, counts.get("manipulation", 0), rng)
+    general_counts = _shares(dict(data.general_mix), general_available, counts.get("general", 0))
+    out += scene_qa_recipes(ctx, general_counts.get("scene_qa", 0), rng)
+    out += caption_recipes(ctx, general_counts.get("caption", 0), rng)
+    out += llava_recipes(items, general_counts.get("llava", 0), rng)
+    order = rng.permutation(len(out))
+    return [out[int(j)] for j in order]
+
+
+# ---------------------------------------------------------------------------------------------- entry points
+def build_dataset(
+    config: CollabVLAConfig,
+    roots: Sequence[str | Path],
+    stage: int,
+    *,
+    split: str = "train",
+    data: DataConfig = DataConfig(),
+    seed: int = 0,
+    only_reflection: bool = False,
+) -> StageDataset:
+    """``stage_dataset``; ``only_reflection`` keeps only the Context Reflection corpus (the held-out set)."""
+    if stage not in (1, 2):
+        raise ValueError(f"stage: expected 1 or 2, got {stage!r}")
+    if isinstance(roots, str | Path):
+        roots = [roots]
+    if not roots:
+        raise ValueError("roots: expected at least one dataset folder")
+    all_demos, stats = load_demos(
+        [Path(r) for r in roots], config.image_size, config.proprio_dim, config.action_dim, data.camera
+    )
+    keep = split_indices(all_demos, split, data.heldout_fraction, data.heldout_min_episodes)
+    demos = [all_demos[i] for i in keep]
+    if not demos:
+        raise ValueError(
+            f"split {split!r}: no episodes in {[str(r) for r in roots]} "
+            f"({len(all_demos)} episodes in all; the held-out split needs at least two)"
+        )
+    ctx = Context(demos, config.chunk_size, config.image_size, data, seed)
+    rng = np.random.default_rng([int(seed), stage, 0 if split == "train" else 1])
+    items: list[LlavaItem] = []
+    if stage == 2 and not only_reflection:
+        for path in data.llava_files:
+            items += load_llava_jsonl(path, config.image_size)
+    if stage == 1:
+        recipes = stage1_recipes(ctx, config, rng)
+    else:
+        frames = sum(d.length for d in demos)
+        n = data.heldout_samples if only_reflection else max(1, int(round(data.stage2_scale * frames)))
+        recipes = stage2_recipes(ctx, config, items, rng, n, only_reflection)
+    norm = {"action": stats["action"].to_dict(), "proprio": stats["proprio"].to_dict()}
+    return StageDataset(
+        stage=stage, split=split, demos=demos, recipes=recipes, llava_items=items, norm_stats=norm, config=config
+    )
+
+
+def stage_dataset(
+    config: CollabVLAConfig,
+    roots: Sequence[str | Path],
+    stage: int,
+    *,
+    split: str = "train",
+    data: DataConfig = DataConfig(),
+    seed: int = 0,
+) -> StageDataset:
+    """The samples of training ``stage`` (1 or 2) from the LeRobot datasets at ``roots``; see the module doc.
+
+    ``split="train"`` excludes the held-out episodes (``heldout``); ``split="heldout"`` has only them. The same
+    arguments give the same samples in the same order.
+    """
+    return build_dataset(config, roots, stage, split=split, data=data, seed=seed)

@@ -1,0 +1,276 @@
+"""Closed-loop evaluation in Collab-Sim with a simulated human (paper Sec. 4, Table 2).
+
+Each (task, episode index) gets a fixed seed, ``base_seed + index``, so two checkpoints evaluated with the same
+settings see exactly the same episodes. An episode runs ``CollabPolicy.step`` on the env's observation, executes
+``execute_steps`` actions of each chunk open-loop, and stops on success or when the script's step budget runs
+out. Success and the subgoal fraction come from simulator state, never from the policy's words. An episode
+that crashes is recorded as a failure with its error, never dropped.
+
+Workers are separate processes (spawned), each loading the checkpoint once and keeping one env per task.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+import traceback
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from collabvla.eval.metrics import EpisodeLog, results_from_episodes
+
+HUMANS = ("scripted", "llm", "none")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What ``collabvla eval`` runs."""
+
+    tasks: tuple[str, ...]
+    episodes: int = 10
+    variant: str = "mix"
+    human: str = "scripted"
+    base_seed: int = 100_000  # far from the seeds demos are collected with (0, 1, ...)
+    workers: int = 1
+    execute_steps: int = 4
+    reflect_every: int = 1
+    video: bool = False
+    threads: int = 1
+    llm_url: str | None = None
+    llm_model: str | None = None
+    name: str | None = None
+    max_steps: int | None = None  # cap on control steps per episode (smoke tests); None: the script's budget
+
+    def __post_init__(self) -> None:
+        from collabvla.sim.names import TASKS
+        from collabvla.sim.variants import check_variant
+
+        bad = [t for t in self.tasks if t not in TASKS]
+        if bad or not self.tasks:
+            raise ValueError(f"tasks: unknown {bad or 'none given'}; valid: {', '.join(TASKS)}")
+        check_variant(self.variant)
+        if self.human not in HUMANS:
+            raise ValueError(f"human: expected one of {HUMANS}, got {self.human!r}")
+        if self.human == "llm" and not (self.llm_url and self.llm_model):
+            raise ValueError("human=llm needs llm_url and llm_model (an OpenAI-compatible chat endpoint)")
+        for name in ("episodes", "workers", "execute_steps", "reflect_every", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class _Job:
+    task: str
+    index: int
+    seed: int
+
+
+@dataclass
+class _Worker:
+    checkpoint: str
+    config: EvalConfig
+    out_dir: Path
+    model: Any = None
+    envs: dict[str, Any] = field(default_factory=dict)
+
+
+_WORKER: _Worker | None = None
+
+
+def _init_worker(checkpoint: str, config: EvalConfig, out_dir: str) -> None:
+    global _WORKER
+    import torch
+
+    torch.set_num_threads(config.threads)
+    from collabvla.model.collabvla import CollabVLA
+
+    _WORKER = _Worker(checkpoint, config, Path(out_dir), CollabVLA.from_pretrained(checkpoint).eval())
+
+
+def _make_human(config: EvalConfig, script: Any):
+    from collabvla.policy.human import LLMHuman, ScriptedHuman
+
+    if config.human == "scripted":
+        return ScriptedHuman(script)
+    if config.human == "llm":
+        from collabvla.llm import ChatEndpoint
+
+        return LLMHuman(ChatEndpoint(config.llm_url, config.llm_model), script)
+    return None
+
+
+def run_episode(worker: _Worker, job: _Job) -> EpisodeLog:
+    """One closed-loop episode; never raises (a crash is a failed episode with its error)."""
+    from collabvla.policy.config import PolicyConfig
+    from collabvla.policy.policy import CollabPolicy
+    from collabvla.policy.types import Observation
+
+    cfg = worker.config
+    variant = cfg.variant
+    t0 = time.perf_counter()
+    log = dict(reflections=[], questions=[], replies=[])
+    success, frac, asks, gens = False, 0.0, 0, 0
+    video_path = None
+    try:
+        import collabvla.sim as sim
+        from collabvla.sim.variants import resolve_variant
+
+        variant = resolve_variant(cfg.variant, job.seed)
+        key = f"{job.task}/{variant}"
+        if key not in worker.envs:
+            worker.envs[key] = sim.make(
+                job.task,
+                variant=variant,
+                image_size=worker.model.config.image_size,
+                render_mode="rgb_array" if cfg.video else None,
+            )
+        env = worker.envs[key]
+        obs, info = env.reset(seed=job.seed)
+        script = env.unwrapped.hidden_script
+        policy = CollabPolicy(
+            worker.model,
+            human=_make_human(cfg, script),
+            seed=job.seed,
+            config=PolicyConfig(execute_steps=cfg.execute_steps, reflect_every=cfg.reflect_every),
+        )
+        policy.reset(obs["instruction"])
+        frames: list[np.ndarray] = []
+        done = False
+        while not done:
+            res = policy.step(Observation(image=obs["image"], proprio=obs["proprio"]))
+            if res.reflection and (not log["reflections"] or log["reflections"][-1] != res.reflection):
+                log["reflections"].append(res.reflection)
+            if res.asked:
+                log["questions"].append(res.question or "")
+                log["replies"].append(res.human_reply)
+            for action in res.actions[: cfg.execute_steps]:
+                obs, _, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
+                if cfg.video:
+                    frames.append(_caption(env.render(), res.reflection, res.question, res.human_reply))
+                if terminated or truncated or (cfg.max_steps is not None and info["elapsed_steps"] >= cfg.max_steps):
+                    done = True
+                    break
+        success, frac = bool(info["success"]), float(info["subgoal_fraction"])
+        asks, gens = policy.stats["asks"], policy.stats["reflections"]
+        if cfg.video and frames:
+            video_path = str(_write_video(worker.out_dir / "videos" / f"{job.task}_{job.seed}.mp4", frames))
+        error = None
+    except Exception as exc:  # a crashed episode is recorded as a failure, never dropped
+        error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=3)}"
+    collaborative = worker.model.config.use_ask
+    return EpisodeLog(
+        task=job.task,
+        variant=variant,
+        seed=job.seed,
+        success=success,
+        subgoal_fraction=frac,
+        wall_time_s=time.perf_counter() - t0,
+        num_asks=asks,
+        num_reasoning_generations=None if collaborative else gens,
+        reflections=log["reflections"],
+        questions=log["questions"],
+        replies=log["replies"],
+        error=error,
+        video=video_path,
+    )
+
+
+def _run_job(job: _Job) -> EpisodeLog:
+    assert _WORKER is not None, "worker not initialised"
+    return run_episode(_WORKER, job)
+
+
+def _caption(frame: np.ndarray, reflection: str, question: str | None, reply: str | None) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(np.asarray(frame, np.uint8)[..., :3])
+    w, h = img.size
+    canvas = Image.new("RGB", (w, h + 36), (0, 0, 0))
+    canvas.paste(img, (0, 0))
+    draw = ImageDraw.Draw(canvas)
+    draw.text((3, h + 2), reflection[:90], fill=(255, 255, 255))
+    if question:
+        draw.text((3, h + 18), f"asked; human: {reply or '(no answer)'}"[:90], fill=(255, 200, 0))
+    return np.asarray(canvas)
+
+
+def _write_video(path: Path, frames: list[np.ndarray]) -> Path:
+    from collabvla.data.video import encode_video
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames[0].shape[:2]
+    stack = np.stack([f[: h - h % 2, : w - w % 2] for f in frames])
+    encode_video(path, stack, fps=10)
+    return path
+
+
+def jobs(config: EvalConfig) -> list[_Job]:
+    """The (task, episode) jobs with their fixed seeds."""
+    return [_Job(task, i, config.base_seed + i) for task in config.tasks for i in range(config.episodes)]
+
+
+def evaluate(
+    checkpoint: str | os.PathLike, config: EvalConfig, out_dir: str | os.PathLike, progress: bool = True
+) -> dict[str, Any]:
+    """Evaluate a checkpoint; writes ``results.json`` (DESIGN.md schema) and ``episodes.jsonl``."""
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoint = str(checkpoint)
+    todo = jobs(config)
+    logs: list[EpisodeLog] = []
+    stream = (out / "episodes.jsonl").open("w")
+    bar = tqdm(total=len(todo), desc=f"eval {config.name or Path(checkpoint).name}", disable=not progress)
+    try:
+        for log in _iterate(checkpoint, config, out, todo):
+            logs.append(log)
+            stream.write(json.dumps(asdict(log)) + "\n")
+            stream.flush()
+            bar.update(1)
+            bar.set_postfix(sr=f"{100 * np.mean([lg.success for lg in logs]):.0f}%")
+    finally:
+        bar.close()
+        stream.close()
+    logs.sort(key=lambda lg: (config.tasks.index(lg.task), lg.seed))
+    use_ask = _use_ask(checkpoint)
+    results = results_from_episodes(config.name or Path(checkpoint).name, logs, collaborative=use_ask)
+    results["checkpoint"] = checkpoint
+    results["eval_config"] = asdict(config)
+    tmp = out / "results.json.tmp"
+    tmp.write_text(json.dumps(results, indent=2))
+    tmp.replace(out / "results.json")
+    return results
+
+
+def _use_ask(checkpoint: str) -> bool:
+    from collabvla.config import CollabVLAConfig
+
+    return CollabVLAConfig.from_json((Path(checkpoint) / "config.json").read_text()).use_ask
+
+
+def _iterate(checkpoint: str, config: EvalConfig, out: Path, todo: list[_Job]) -> Iterator[EpisodeLog]:
+    if config.workers == 1:
+        _init_worker(checkpoint, config, str(out))
+        worker = _WORKER
+        try:
+            for job in todo:
+                yield run_episode(worker, job)
+        finally:
+            _close(worker)
+        return
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(config.workers, initializer=_init_worker, initargs=(checkpoint, config, str(out))) as pool:
+        yield from pool.imap_unordered(_run_job, todo)
+
+
+def _close(worker: _Worker) -> None:
+    for env in worker.envs.values():
+        env.close()
+    worker.envs.clear()

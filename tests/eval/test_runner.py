@@ -1,0 +1,88 @@
+"""``collabvla eval`` end to end on a tiny untrained checkpoint: every family, fixed seeds, results.json."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from collabvla import CollabVLA, CollabVLAConfig
+from collabvla.eval.report import validate_results
+from collabvla.eval.runner import EvalConfig, jobs
+from collabvla.sim.names import TASKS
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    model = CollabVLA(CollabVLAConfig.preset("tiny", proprio_dim=12))
+    return model.save_pretrained(tmp_path_factory.mktemp("ckpt") / "untrained")
+
+
+def test_seeds_are_fixed_per_task_and_episode():
+    a = jobs(EvalConfig(tasks=("stack_block", "pick_item"), episodes=3))
+    assert [(j.task, j.seed) for j in a] == [(t, 100_000 + i) for t in ("stack_block", "pick_item") for i in range(3)]
+
+
+def test_bad_eval_configs():
+    with pytest.raises(ValueError, match="tasks"):
+        EvalConfig(tasks=("fly",))
+    with pytest.raises(ValueError, match="human"):
+        EvalConfig(tasks=("stack_block",), human="robot")
+    with pytest.raises(ValueError, match="llm_url"):
+        EvalConfig(tasks=("stack_block",), human="llm")
+
+
+def test_eval_two_episodes_per_family_end_to_end(checkpoint, tmp_path):
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "-m",
+        "collabvla.cli",
+        "eval",
+        "--checkpoint",
+        str(checkpoint),
+        "--tasks",
+        *TASKS,
+        "--episodes",
+        "2",
+        "--out",
+        str(out),
+        "--max-steps",
+        "4",
+        "--workers",
+        "1",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    results = validate_results(json.loads((out / "results.json").read_text()))
+    assert set(results["tasks"]) == set(TASKS)
+    assert all(results["tasks"][t]["episodes"] == 2 for t in TASKS)
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 2 * len(TASKS)
+    episodes = [json.loads(line) for line in lines]
+    assert not [e["error"] for e in episodes if e["error"]]  # nothing crashed
+    assert "sr" in proc.stdout
+
+
+def test_eval_cli_refuses_a_missing_checkpoint(tmp_path):
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "collabvla.cli",
+            "eval",
+            "--checkpoint",
+            str(tmp_path / "none"),
+            "--tasks",
+            "stack_block",
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1
