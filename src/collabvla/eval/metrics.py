@@ -60,6 +60,7 @@ class EpisodeLog:
     replies: list[str | None] = field(default_factory=list)
     error: str | None = None
     video: str | None = None  # path of the episode's mp4, when one was recorded
+    num_candidates: int | None = None  # plausible targets of an ambiguous episode (from its hidden script)
 
     def __post_init__(self) -> None:
         if not isinstance(self.task, str) or not self.task:

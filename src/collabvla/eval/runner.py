@@ -83,7 +83,8 @@ class _Worker:
 _WORKER: _Worker | None = None
 
 
-def _init_worker(checkpoint: str, config: EvalConfig, out_dir: str) -> None:
+def load_worker(checkpoint: str, config: EvalConfig, out_dir: str) -> _Worker:
+    """Load the checkpoint once for this process (the pool initializer; also used in-process)."""
     global _WORKER
     import torch
 
@@ -91,6 +92,7 @@ def _init_worker(checkpoint: str, config: EvalConfig, out_dir: str) -> None:
     from collabvla.model.collabvla import CollabVLA
 
     _WORKER = _Worker(checkpoint, config, Path(out_dir), CollabVLA.from_pretrained(checkpoint).eval())
+    return _WORKER
 
 
 def _make_human(config: EvalConfig, script: Any):
@@ -105,8 +107,12 @@ def _make_human(config: EvalConfig, script: Any):
     return None
 
 
-def run_episode(worker: _Worker, job: _Job) -> EpisodeLog:
-    """One closed-loop episode; never raises (a crash is a failed episode with its error)."""
+def run_episode(worker: _Worker, job: _Job, human: Any = None, on_step: Any = None) -> EpisodeLog:
+    """One closed-loop episode; never raises (a crash is a failed episode with its error).
+
+    ``human`` overrides the config's human (e.g. a ``TerminalHuman``); ``on_step(step_index, result)`` is
+    called after every policy step (``collabvla run`` prints with it).
+    """
     from collabvla.policy.config import PolicyConfig
     from collabvla.policy.policy import CollabPolicy
     from collabvla.policy.types import Observation
@@ -116,7 +122,7 @@ def run_episode(worker: _Worker, job: _Job) -> EpisodeLog:
     t0 = time.perf_counter()
     log = dict(reflections=[], questions=[], replies=[])
     success, frac, asks, gens = False, 0.0, 0, 0
-    video_path = None
+    video_path, candidates = None, None
     try:
         import collabvla.sim as sim
         from collabvla.sim.variants import resolve_variant
@@ -133,6 +139,7 @@ def run_episode(worker: _Worker, job: _Job) -> EpisodeLog:
         env = worker.envs[key]
         obs, info = env.reset(seed=job.seed)
         script = env.unwrapped.hidden_script
+        candidates = len(script.ambiguity.candidates) if script.ambiguity is not None else None
         policy = CollabPolicy(
             worker.model,
             human=_make_human(cfg, script),
@@ -144,6 +151,8 @@ def run_episode(worker: _Worker, job: _Job) -> EpisodeLog:
         done = False
         while not done:
             res = policy.step(Observation(image=obs["image"], proprio=obs["proprio"]))
+            if on_step is not None:
+                on_step(policy.stats["steps"], res)
             if res.reflection and (not log["reflections"] or log["reflections"][-1] != res.reflection):
                 log["reflections"].append(res.reflection)
             if res.asked:
@@ -178,6 +187,7 @@ def run_episode(worker: _Worker, job: _Job) -> EpisodeLog:
         replies=log["replies"],
         error=error,
         video=video_path,
+        num_candidates=candidates,
     )
 
 
@@ -257,8 +267,7 @@ def _use_ask(checkpoint: str) -> bool:
 
 def _iterate(checkpoint: str, config: EvalConfig, out: Path, todo: list[_Job]) -> Iterator[EpisodeLog]:
     if config.workers == 1:
-        _init_worker(checkpoint, config, str(out))
-        worker = _WORKER
+        worker = load_worker(checkpoint, config, str(out))
         try:
             for job in todo:
                 yield run_episode(worker, job)
@@ -266,7 +275,7 @@ def _iterate(checkpoint: str, config: EvalConfig, out: Path, todo: list[_Job]) -
             _close(worker)
         return
     ctx = mp.get_context("spawn")
-    with ctx.Pool(config.workers, initializer=_init_worker, initargs=(checkpoint, config, str(out))) as pool:
+    with ctx.Pool(config.workers, initializer=load_worker, initargs=(checkpoint, config, str(out))) as pool:
         yield from pool.imap_unordered(_run_job, todo)
 
 
