@@ -1,0 +1,126 @@
+"""Latency of the reflect-ask/act runtime (issue 6; paper Sec. 3.3 "Inference"), as ratios measured in one run.
+
+Run: ``.venv/bin/python benchmarks/latency.py [--checkpoint DIR] [--steps 50] [--threads 1]``.
+Without ``--checkpoint`` an untrained ``tiny`` is used; its reflections run to ``max_reflection_tokens``
+(the worst case), a trained checkpoint decodes shorter ones. Every row is the median over ``--steps`` policy
+steps (non-asking: no human) after warm-up, with the per-phase split. Compared against
+
+* the floor: one prefill of the prompt + DiT sampling (what any VLA with a diffusion head pays);
+* OpenVLA-style token-by-token decoding of the K [ACT] positions;
+* recomputing the [PAST] frame's features instead of reusing the previous [NOW];
+* no KV cache while decoding the reflection.
+
+Targets (issue 6): a non-asking step within 1.5x the floor when re-reflecting every 4 steps (the mean over
+the steps, so the re-reflecting step counts); parallel [ACT]
+at least 0.6*K x faster than token-by-token; the ensemble under 1% of the step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from collabvla import CollabPolicy, CollabVLA, CollabVLAConfig, Observation
+from collabvla.policy.config import PolicyConfig
+
+PHASES = ("encode", "prefill", "reflect", "act", "dit", "ensemble")
+
+
+def _observations(cfg: CollabVLAConfig, n: int) -> list[Observation]:
+    rng = np.random.default_rng(0)
+    s = cfg.image_size
+    return [
+        Observation(
+            image=rng.integers(0, 256, (s, s, 3), dtype=np.uint8),
+            proprio=rng.normal(size=cfg.proprio_dim).astype(np.float32),
+        )
+        for _ in range(n)
+    ]
+
+
+def measure(model: CollabVLA, config: PolicyConfig, steps: int, instruction: str) -> dict[str, float]:
+    """Median total and per-phase milliseconds per step."""
+    obs = _observations(model.config, steps + 3)
+    policy = CollabPolicy(model, human=None, config=config)
+    policy.reset(instruction)
+    for o in obs[:3]:
+        policy.step(o)  # warm-up
+    policy.reset(instruction)
+    rows = [policy.step(o).timing for o in obs[3:]]
+    out = {
+        "total": 1000 * statistics.median(r["total"] for r in rows),
+        "mean": 1000 * statistics.fmean(r["total"] for r in rows),
+    }
+    for phase in PHASES:
+        out[phase] = 1000 * statistics.median(r.get(phase, 0.0) for r in rows)
+    out["reflections"] = policy.stats["reflections"]
+    return out
+
+
+def floor_ms(model: CollabVLA, steps: int, instruction: str) -> float:
+    """One prefill of the prompt (with the cached past frame) + DiT sampling."""
+    p = model.processor
+    times = []
+    for i, o in enumerate(_observations(model.config, steps + 3)):
+        t = time.perf_counter()
+        with torch.no_grad():
+            now = model.encode_images(p.pixels([o.image]))
+            state = model.prefill(p.context_ids(instruction, 0), torch.cat([now, now]), torch.as_tensor(o.proprio))
+            model.sample_actions(state.last_hidden[None].expand(model.config.num_act_queries, -1), state.last_hidden)
+        if i >= 3:
+            times.append(time.perf_counter() - t)
+    return 1000 * statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--instruction", default="put the carrot on the plate")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = (
+        CollabVLA.from_pretrained(args.checkpoint) if args.checkpoint else CollabVLA(CollabVLAConfig.preset("tiny"))
+    ).eval()
+    k = model.config.num_act_queries
+    variants = {
+        "reflect every step (default)": PolicyConfig(),
+        "reflect every 4 steps": PolicyConfig(reflect_every=4),
+        "token-by-token [ACT]": PolicyConfig(parallel_act=False),
+        "recompute [PAST] frame": PolicyConfig(cache_past_frame=False),
+        "no KV cache": PolicyConfig(use_kv_cache=False),
+    }
+    floor = floor_ms(model, args.steps, args.instruction)
+    results = {name: measure(model, cfg, args.steps, args.instruction) for name, cfg in variants.items()}
+    print(f"\n{model.config.name}, {torch.get_num_threads()} thread(s), K={k}, medians over {args.steps} steps (ms)\n")
+    print("| configuration | step (median) | step (mean) | " + " | ".join(PHASES) + " | mean x floor |")
+    print("|---|---|---|" + "---|" * len(PHASES) + "---|")
+    print(f"| floor: prefill + DiT | {floor:.1f} | | " + " | ".join("" for _ in PHASES) + " | 1.00 |")
+    for name, r in results.items():
+        cells = " | ".join(f"{r[p]:.1f}" for p in PHASES)
+        print(f"| {name} | {r['total']:.1f} | {r['mean']:.1f} | {cells} | {r['mean'] / floor:.2f} |")
+    every4 = results["reflect every 4 steps"]["mean"] / floor
+    act_speedup = results["token-by-token [ACT]"]["act"] / max(results["reflect every step (default)"]["act"], 1e-9)
+    ens = results["reflect every step (default)"]["ensemble"] / results["reflect every step (default)"]["total"]
+    past = results["recompute [PAST] frame"]["total"] / results["reflect every step (default)"]["total"]
+    kv = results["no KV cache"]["reflect"] / max(results["reflect every step (default)"]["reflect"], 1e-9)
+    print("\n| target | measured | met |")
+    print("|---|---|---|")
+    print(f"| non-asking step, re-reflecting every 4 steps, <= 1.5x floor | {every4:.2f}x | {every4 <= 1.5} |")
+    print(
+        f"| parallel [ACT] >= {0.6 * k:.1f}x faster than token-by-token | {act_speedup:.1f}x | "
+        f"{act_speedup >= 0.6 * k} |"
+    )
+    print(f"| ensemble < 1% of the step | {100 * ens:.2f}% | {ens < 0.01} |")
+    print(f"| (info) recomputing [PAST] costs | {past:.2f}x the step | |")
+    print(f"| (info) no KV cache makes reflection decoding | {kv:.1f}x slower | |")
+
+
+if __name__ == "__main__":
+    main()
