@@ -24,7 +24,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
     parser.add_argument("--name", default=None, help="model name in the results (default: checkpoint folder)")
     parser.add_argument("--max-steps", type=int, default=None, help="cap control steps per episode (smoke tests)")
-    parser.add_argument("--llm-url", default=None, help="OpenAI-compatible endpoint for --human llm")
+    parser.add_argument(
+        "--context-reflection",
+        nargs="+",
+        metavar="DATA",
+        default=None,
+        help="instead of closed-loop runs: score reflections and asks on the held-out split of "
+        "these datasets (and scene-question retention); writes context_reflection.json",
+    )
+    parser.add_argument("--llm-url", default=None, help="OpenAI-compatible endpoint for --human llm / the judge")
     parser.add_argument("--llm-model", default=None, help="model name at --llm-url")
 
 
@@ -34,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
     if not (Path(args.checkpoint) / "config.json").is_file():
         sys.stderr.write(f"collabvla eval: error: no checkpoint at {args.checkpoint!r} (missing config.json)\n")
         return 2
+    if args.context_reflection:
+        return _context_reflection(args)
     tasks = TASKS if args.tasks == ["all"] else tuple(args.tasks)
     try:
         config = EvalConfig(
@@ -61,4 +71,24 @@ def run(args: argparse.Namespace) -> int:
     print(render_sim_markdown(table))
     print(render_variants_markdown(table))
     print(f"results: {Path(args.out) / 'results.json'}")
+    return 0
+
+
+def _context_reflection(args: argparse.Namespace) -> int:
+    import json
+
+    from collabvla.eval.context_reflection import evaluate_context_reflection, write_context_reflection
+    from collabvla.eval.judge import JudgeConfig, LLMJudge
+    from collabvla.model.collabvla import CollabVLA
+
+    missing = [d for d in args.context_reflection if not (Path(d) / "meta" / "info.json").is_file()]
+    if missing:
+        sys.stderr.write(f"collabvla eval: error: not a LeRobot dataset: {missing[0]!r} (no meta/info.json)\n")
+        return 2
+    judge = LLMJudge(JudgeConfig(args.llm_url, args.llm_model)) if args.llm_url and args.llm_model else None
+    model = CollabVLA.from_pretrained(args.checkpoint)
+    results = evaluate_context_reflection(model, args.context_reflection, judge=judge, seed=args.seed)
+    path = write_context_reflection(results, args.out)
+    print(json.dumps({k: v for k, v in results.items() if k != "examples"}, indent=2))
+    print(f"results: {path}")
     return 0

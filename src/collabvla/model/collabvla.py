@@ -406,8 +406,14 @@ class CollabVLA(nn.Module):
         return self.action_expert.sample(latent[None], film, generator=generator, num_steps=num_steps)[0]
 
     @torch.no_grad()
-    def predict_step(self, sample: Sample, generator: torch.Generator | None = None) -> Prediction:
-        """One reflect-ask/act pass (no human involved): reflection, ask probability and an action chunk."""
+    def predict_step(
+        self, sample: Sample, generator: torch.Generator | None = None, with_actions: bool = True
+    ) -> Prediction:
+        """One reflect-ask/act pass (no human involved): reflection, ask probability and an action chunk.
+
+        ``with_actions=False`` stops after the reflection and the ask head (for evaluating reflections);
+        ``actions`` and ``latent_actions`` are then empty.
+        """
         p = self.processor
         p.validate(sample)
         images = [
@@ -422,9 +428,13 @@ class CollabVLA(nn.Module):
             torch.as_tensor(sample.proprio, dtype=torch.float32),
         )
         refl = self.decode_reflection(state)
+        prob = self.ask_probability(refl.pooled)
+        if not with_actions:
+            empty = torch.zeros(0)
+            return Prediction(refl.text, prob, empty, empty, refl.pooled)
         latent = self.act_latents(state)
         actions = self.sample_actions(latent, refl.pooled, generator)
-        return Prediction(refl.text, self.ask_probability(refl.pooled), actions, latent, refl.pooled)
+        return Prediction(refl.text, prob, actions, latent, refl.pooled)
 
     # ------------------------------------------------------------------ save / load
     def _saved_state(self) -> dict[str, torch.Tensor]:
