@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import torch
 from safetensors.torch import load_file
 
@@ -36,30 +37,37 @@ def _rows(run_dir: Path) -> list[dict]:
 def _assert_same_weights(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor], rtol: float, atol: float) -> None:
     assert a.keys() == b.keys()
     for name in a:
-        torch.testing.assert_close(a[name], b[name], rtol=rtol, atol=atol, msg=name)
+        # The key part of an attention's in_proj_bias has an analytically zero gradient (softmax ignores a
+        # constant added to every key), so Adam turns float-rounding noise of ~1e-12 into steps of ~lr: those
+        # biases match to 1e-4 only. Every other tensor is held to the tolerance given.
+        tol = max(atol, 1e-4) if name.endswith("in_proj_bias") else atol
+        torch.testing.assert_close(a[name], b[name], rtol=rtol, atol=tol, msg=name)
 
 
-def test_two_process_ddp_equals_one_process_with_the_doubled_batch(tmp_path):
-    """Stage 2 has no sampling noise, so 2 x batch 4 (DDP, gloo) must equal 1 x batch 8 up to float error."""
+@pytest.mark.parametrize("stage", [1, 2])
+def test_two_process_ddp_equals_one_process_with_the_doubled_batch(tmp_path, stage):
+    """2 x batch 4 (DDP, gloo) equals 1 x batch 8 up to float error, in both stages (stage 1's diffusion noise
+    is drawn per sample slot, so both runs draw the same noise)."""
     config = small_config()
     dataset = make_dataset(config, 16, same_length=True)  # equal token counts: the mean of means is the mean
     init = tmp_path / "stage1"
     fresh_model(config, 1, norm_stats=dataset.norm_stats).save_pretrained(init)
+    keys = ("loss", "lang", "diff", "samples", "lr") if stage == 1 else ("loss", "ref", "ask", "samples", "lr")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(_free_port())]
-    cmd += [str(SCRIPT), str(tmp_path / "ddp"), "--stage", "2", "--steps", "4", "--batch-size", "4"]
+    cmd += [str(SCRIPT), str(tmp_path / "ddp"), "--stage", str(stage), "--steps", "4", "--batch-size", "4"]
     cmd += ["--same-length", "--init", str(init)]
     proc = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
 
-    model = prepare_model(config, 2, init=init, norm_stats=dataset.norm_stats)
-    train(model, dataset, small_train_config(2, steps=4, batch_size=8), tmp_path / "single")
+    model = prepare_model(config, stage, init=init, norm_stats=dataset.norm_stats)
+    train(model, dataset, small_train_config(stage, steps=4, batch_size=8), tmp_path / "single")
 
     state = json.loads((tmp_path / "ddp" / "checkpoints" / "step-000004" / "trainer_state.json").read_text())
     assert state["world_size"] == 2 and state["samples"] == 32
     assert (tmp_path / "ddp" / "checkpoints" / "step-000004" / "rng" / "rank-1.pt").is_file()
     ddp, single = _rows(tmp_path / "ddp"), _rows(tmp_path / "single")
     for a, b in zip(ddp, single, strict=True):
-        for key in ("loss", "ref", "ask", "samples", "lr"):
+        for key in keys:
             assert abs(a[key] - b[key]) <= 1e-5 * max(1.0, abs(b[key])), (a["step"], key, a[key], b[key])
     _assert_same_weights(
         load_file(str(tmp_path / "ddp" / "model" / "model.safetensors")),

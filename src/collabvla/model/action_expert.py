@@ -80,9 +80,7 @@ class DiTBlock(nn.Module):
 class ActionExpert(nn.Module):
     """epsilon_phi(x_s, z, s | reflection): the DiT denoiser with its training loss and sampler."""
 
-    def __init__(
-        self, config: ActionExpertConfig, action_dim: int, chunk_size: int, num_latents: int, cond_dim: int
-    ):
+    def __init__(self, config: ActionExpertConfig, action_dim: int, chunk_size: int, num_latents: int, cond_dim: int):
         super().__init__()
         self.config = config
         self.action_dim, self.chunk_size = action_dim, chunk_size
@@ -93,8 +91,7 @@ class ActionExpert(nn.Module):
         self.memory_in = nn.Linear(cond_dim, d)
         self.memory_pos = nn.Parameter(torch.randn(num_latents, d) * 0.02)
         self.blocks = nn.ModuleList(
-            DiTBlock(d, config.num_heads, config.mlp_ratio, cond_dim, config.use_film)
-            for _ in range(config.num_layers)
+            DiTBlock(d, config.num_heads, config.mlp_ratio, cond_dim, config.use_film) for _ in range(config.num_layers)
         )
         self.norm_out = nn.LayerNorm(d)
         self.action_out = nn.Linear(d, action_dim)
@@ -141,12 +138,22 @@ class ActionExpert(nn.Module):
         latent_actions: torch.Tensor,
         reflection: torch.Tensor | None,
         generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
+        timesteps: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """L_diff (eq. 6): x_s = alpha_s tau + sigma_s eps at a random s; MSE between eps and its prediction."""
+        """L_diff (eq. 6): x_s = alpha_s tau + sigma_s eps at a random s; MSE between eps and its prediction.
+
+        ``noise`` (B, k, action_dim) and ``timesteps`` (B,) may be given per sample (the trainer does, so that
+        multi-process runs draw what one process would); otherwise they are drawn from ``generator``.
+        """
         scheduler = self.training_scheduler()
         b = actions.shape[0]
-        noise = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
-        t = torch.randint(0, self.config.train_timesteps, (b,), generator=generator, device=actions.device)
+        if noise is None:
+            noise = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
+        if timesteps is None:
+            timesteps = torch.randint(0, self.config.train_timesteps, (b,), generator=generator, device=actions.device)
+        t = timesteps.to(actions.device)
+        noise = noise.to(device=actions.device, dtype=actions.dtype)
         noisy = scheduler.add_noise(actions, noise, t)
         return F.mse_loss(self(noisy, t, latent_actions, reflection), noise)
 

@@ -256,7 +256,14 @@ class CollabVLA(nn.Module):
             latent = self.latent_actions(hidden, ids)
             if "actions" not in batch:
                 raise InputError("batch: stage 1 needs 'actions' (the ground-truth chunk for L_diff)")
-            diff = self.action_expert.loss(batch["actions"].to(dev), latent, self._film(pooled), generator)
+            diff = self.action_expert.loss(
+                batch["actions"].to(dev),
+                latent,
+                self._film(pooled),
+                generator,
+                noise=batch.get("diffusion_noise"),
+                timesteps=batch.get("diffusion_timesteps"),
+            )
             return {"loss": w.lang * token_loss + w.act * diff, "lang": token_loss, "diff": diff}
         if "ask_label" not in batch:
             raise InputError("batch: stage 2 needs 'ask_label' (y in {0, 1} for L_ask)")

@@ -65,6 +65,16 @@ class DataOrder:
         lo = j * self.global_batch + self.rank * self.batch_size
         return perm[lo : lo + self.batch_size].tolist()
 
+    def positions(self, micro_batch: int) -> tuple[int, list[int]]:
+        """(epoch, positions in that epoch's permutation) of this process's micro-batch ``micro_batch``.
+
+        A position names a sample slot independently of the number of processes, so per-sample randomness
+        keyed by it (the diffusion noise) is the same for 2 processes with batch B and 1 with batch 2B.
+        """
+        epoch, j = divmod(micro_batch, self.batches_per_epoch)
+        lo = j * self.global_batch + self.rank * self.batch_size
+        return epoch, list(range(lo, lo + self.batch_size))
+
     def __iter__(self) -> Iterator[list[int]]:
         m = self.start
         epoch, perm = -1, None

@@ -195,6 +195,23 @@ def noise_generator(seed: int, micro_batch: int, rank: int, device: torch.device
     return torch.Generator(device=device).manual_seed((seed * 1_000_003 + micro_batch * 1_009 + rank) % 2**63)
 
 
+def diffusion_noise_for(order: DataOrder, micro_batch: int, model, seed: int) -> dict[str, torch.Tensor]:
+    """Per-sample diffusion noise and timesteps for L_diff, keyed by (seed, epoch, sample slot).
+
+    Drawn per sample slot rather than per process, so 2 processes with batch B draw exactly what 1 process
+    with batch 2B draws, and a resumed run redraws what it would have drawn.
+    """
+    epoch, positions = order.positions(micro_batch)
+    cfg = model.config
+    steps = cfg.action_expert.train_timesteps
+    noise, timesteps = [], []
+    for pos in positions:
+        g = torch.Generator().manual_seed((seed * 1_000_003 + epoch * 100_003 + pos) % 2**63)
+        noise.append(torch.randn(cfg.chunk_size, cfg.action_dim, generator=g))
+        timesteps.append(torch.randint(0, steps, (1,), generator=g))
+    return {"diffusion_noise": torch.stack(noise), "diffusion_timesteps": torch.cat(timesteps)}
+
+
 def peak_memory_mb(device: torch.device) -> float:
     if device.type == "cuda":
         return torch.cuda.max_memory_allocated(device) / 2**20
@@ -287,6 +304,8 @@ def train(
             sums = torch.zeros(len(loss_keys), device=accelerator.device)
             for _ in range(config.grad_accum):
                 batch = next(batches)
+                if config.stage == 1:
+                    batch.update(diffusion_noise_for(order, state.micro_batches, unwrapped, config.seed))
                 gen = noise_generator(config.seed, state.micro_batches, rank, accelerator.device)
                 with accelerator.accumulate(prepared):
                     out = prepared(batch, generator=gen)
