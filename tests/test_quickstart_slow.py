@@ -1,0 +1,25 @@
+"""The quickstart at its smallest budget, end to end (slow: `pytest -m slow`)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+@pytest.mark.slow
+def test_quickstart_smallest_budget_runs_end_to_end(tmp_path):
+    out = tmp_path / "qs"
+    cmd = [sys.executable, "-m", "collabvla.cli", "quickstart", "--minutes", "2", "--episodes", "2", "--demos", "4",
+           "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for model in ("collabvla", "no_ask"):
+        results = json.loads((out / model / "results.json").read_text())
+        assert results["variants"]["ambiguous"]["episodes"] == 2
+    assert "Collaboration effect" in proc.stdout and "choosing a candidate at random" in proc.stdout
+    assert (out / "report" / "table2.md").is_file()
+    no_ask = json.loads((out / "models" / "no_ask" / "config.json").read_text())
+    assert no_ask["use_ask"] is False and no_ask["ablation"] == "no_ask"
