@@ -1,0 +1,102 @@
+"""Collab-Sim throughput per family: env creation, reset time, env steps/s with one 128x128 camera, and expert
+demos per minute with 1 and 2 worker processes. Prints a table.
+
+    .venv/bin/python benchmarks/sim.py [--tasks all|T,T] [--steps 50] [--demos 6] [--workers 1,2]
+
+Families whose module does not exist yet are listed as missing. Each worker runs with one torch thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import time
+
+
+def _demo_worker(args: tuple[str, str, list[int], int]) -> int:
+    import torch
+
+    torch.set_num_threads(1)
+    from collabvla.sim.experts import close_cached_envs, run_expert
+
+    task, variant, seeds, image_size = args
+    ok = 0
+    for seed in seeds:
+        ok += int(run_expert(task, variant, seed, image_size=image_size).success)
+    close_cached_envs()
+    return ok
+
+
+def bench_env(task: str, steps: int) -> dict[str, float]:
+    import numpy as np
+
+    import collabvla.sim as sim
+
+    t0 = time.perf_counter()
+    env = sim.make(task, variant="basic", seed=0, image_size=128)
+    t_make = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for seed in range(3):
+        env.reset(seed=seed)
+    t_reset = (time.perf_counter() - t0) / 3
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        env.step(rng.uniform(-0.3, 0.3, size=env.action_space.shape).astype(np.float32))
+    sps = steps / (time.perf_counter() - t0)
+    env.close()
+    return {"make_s": t_make, "reset_s": t_reset, "steps_per_s": sps}
+
+
+def bench_demos(task: str, demos: int, workers: int) -> tuple[float, int]:
+    """Demos per minute (including each worker's env creation) and how many succeeded."""
+    seeds = list(range(demos))
+    chunks = [(task, "mix", seeds[i::workers], 64) for i in range(workers)]
+    t0 = time.perf_counter()
+    if workers == 1:
+        ok = _demo_worker(chunks[0])
+    else:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            ok = sum(pool.map(_demo_worker, chunks))
+    return demos / (time.perf_counter() - t0) * 60, ok
+
+
+def main(argv: list[str] | None = None) -> int:
+    from collabvla.sim.names import TASKS
+    from collabvla.sim.tasks import available_tasks
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", default="all")
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--demos", type=int, default=6)
+    p.add_argument("--workers", default="1,2")
+    a = p.parse_args(argv)
+    tasks = list(TASKS) if a.tasks == "all" else a.tasks.split(",")
+    bad = [t for t in tasks if t not in TASKS]
+    if bad:
+        p.error(f"unknown tasks {bad}; valid: {', '.join(TASKS)}")
+    workers = [int(w) for w in a.workers.split(",")]
+    import torch
+
+    torch.set_num_threads(1)
+    have = set(available_tasks())
+    head = f"{'task':<24} {'make s':>7} {'reset s':>8} {'steps/s':>8}" + "".join(
+        f" {f'demos/min w={w}':>16}" for w in workers)
+    print(head)
+    print("-" * len(head))
+    for task in tasks:
+        if task not in have:
+            print(f"{task:<24} (family not built)")
+            continue
+        e = bench_env(task, a.steps)
+        row = f"{task:<24} {e['make_s']:>7.1f} {e['reset_s']:>8.2f} {e['steps_per_s']:>8.1f}"
+        for w in workers:
+            rate, ok = bench_demos(task, a.demos, w)
+            row += f" {f'{rate:.1f} ({ok}/{a.demos} ok)':>16}"
+        print(row, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,324 @@
+"""The collection loop behind ``collabvla collect``: scripted experts -> LeRobot v3 datasets (issue 3 item 7).
+
+For each task it plays expert episodes with seeds ``seed, seed + 1, ...`` until ``episodes`` successful demos
+are written; a failed expert episode (``success=False``) is counted and dropped, never written, and the
+next seed is tried, up to ``max_failures`` failures per task. Episodes run in ``workers`` processes (spawned,
+one torch thread each, each keeping its envs for reuse) and are written by this process as they finish
+(so episode indices follow completion order; each episode's task, variant and seed are in meta/episodes).
+
+Tasks of one embodiment share a dataset: when the tasks span both robots (Fetch families and the Panda
+families), ``out/fetch`` and ``out/panda`` are written, because a LeRobot dataset has one action and
+proprioception shape. Otherwise ``out`` itself is the dataset.
+
+Nothing finished is lost: every written episode is committed on disk before the next (see
+``collabvla.data.lerobot_writer``); Ctrl-C stops the workers, lets a write in progress complete, and returns
+a report marked ``interrupted``; ``resume=True`` continues a dataset, skipping the seeds it already holds.
+An expert that raises (rather than failing) is a bug: collection stops with that error, keeping what was
+written.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+from collabvla.data.lerobot_writer import LeRobotWriter, WriterConfig
+from collabvla.sim.episode import EpisodeRecord
+from collabvla.sim.names import FETCH_TASKS, TASKS
+from collabvla.sim.variants import check_variant
+
+ExpertFn = Callable[..., EpisodeRecord]  # run_expert(task, variant, seed, image_size=...) -> EpisodeRecord
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What to collect; ``episodes`` counts successful demos per task."""
+
+    tasks: tuple[str, ...]
+    variant: str
+    episodes: int
+    out: Path
+    workers: int = 1
+    image_size: int = 64
+    seed: int = 0
+    image_format: str = "mp4"
+    max_failures: int | None = None  # per task; None: max(10, episodes)
+    resume: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.tasks:
+            raise ValueError("tasks: expected at least one task")
+        unknown = [t for t in self.tasks if t not in TASKS]
+        if unknown:
+            raise ValueError(f"tasks: unknown task {unknown[0]!r}; valid tasks: {', '.join(TASKS)}")
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"tasks: duplicates in {list(self.tasks)}")
+        check_variant(self.variant)
+        for name in ("episodes", "workers", "image_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: expected a positive integer, got {getattr(self, name)}")
+        if self.max_failures is not None and self.max_failures < 0:
+            raise ValueError(f"max_failures: expected >= 0, got {self.max_failures}")
+        WriterConfig(image_format=self.image_format)  # validates image_format
+        object.__setattr__(self, "out", Path(self.out))
+
+    @property
+    def failure_budget(self) -> int:
+        return self.max_failures if self.max_failures is not None else max(10, self.episodes)
+
+
+@dataclass
+class CollectReport:
+    """What a collection did."""
+
+    datasets: dict[str, Path]  # robot -> dataset folder
+    written: dict[str, int] = field(default_factory=dict)  # task -> demos in the dataset (incl. resumed ones)
+    failed_seeds: dict[str, list[int]] = field(default_factory=dict)  # task -> seeds whose expert failed
+    incomplete: list[str] = field(default_factory=list)  # tasks that ran out of failure budget
+    interrupted: bool = False
+    error: str | None = None  # an expert that raised: "task/variant/seed: message"
+    seconds: float = 0.0
+
+    @property
+    def num_failed(self) -> int:
+        return sum(len(v) for v in self.failed_seeds.values())
+
+    @property
+    def ok(self) -> bool:
+        return not (self.interrupted or self.error or self.incomplete)
+
+    def summary(self) -> str:
+        total = sum(self.written.values())
+        lines = [
+            f"{total} demos in {', '.join(str(p) for p in self.datasets.values())} ({self.seconds:.0f} s): "
+            + ", ".join(f"{t} {n}" for t, n in self.written.items())
+        ]
+        if self.num_failed:
+            lines.append(
+                f"dropped {self.num_failed} failed expert episodes: "
+                + "; ".join(f"{t} seeds {', '.join(map(str, s))}" for t, s in self.failed_seeds.items() if s)
+            )
+        if self.incomplete:
+            lines.append(f"gave up (too many failures) on: {', '.join(self.incomplete)}")
+        if self.interrupted:
+            lines.append("interrupted: the episodes above are kept; run again with --resume to continue")
+        if self.error:
+            lines.append(f"stopped: an expert raised: {self.error}")
+        return "\n".join(lines)
+
+
+def robot_of(task: str) -> str:
+    """The embodiment a family runs on (Table 2): Fetch for the first four, Panda for the last four."""
+    return "fetch" if task in FETCH_TASKS else "panda"
+
+
+def dataset_dirs(tasks: tuple[str, ...], out: Path) -> dict[str, Path]:
+    robots = sorted({robot_of(t) for t in tasks})
+    return {robots[0]: out} if len(robots) == 1 else {r: out / r for r in robots}
+
+
+@dataclass(frozen=True)
+class _Job:
+    task: str
+    seed: int
+
+
+class _Scheduler:
+    """Hands out (task, seed) jobs until each task has its demos or exhausted its failure budget."""
+
+    def __init__(self, config: CollectConfig, done_seeds: dict[str, set[int]]) -> None:
+        self.config = config
+        self.done_seeds = done_seeds
+        self.written = {t: len(done_seeds.get(t, ())) for t in config.tasks}
+        self.failed: dict[str, list[int]] = {t: [] for t in config.tasks}
+        self.in_flight = dict.fromkeys(config.tasks, 0)
+        self._next_seed = dict.fromkeys(config.tasks, config.seed)
+        self._turn = 0
+
+    def _wants_more(self, task: str) -> bool:
+        return (
+            self.written[task] + self.in_flight[task] < self.config.episodes
+            and len(self.failed[task]) < self.config.failure_budget
+        )
+
+    def next_job(self) -> _Job | None:
+        tasks = self.config.tasks
+        for k in range(len(tasks)):
+            task = tasks[(self._turn + k) % len(tasks)]
+            if self._wants_more(task):
+                self._turn = (self._turn + k + 1) % len(tasks)
+                seed = self._next_seed[task]
+                while seed in self.done_seeds.get(task, ()):
+                    seed += 1
+                self._next_seed[task] = seed + 1
+                self.in_flight[task] += 1
+                return _Job(task, seed)
+        return None
+
+    def finished(self, job: _Job, success: bool) -> None:
+        self.in_flight[job.task] -= 1
+        if success:
+            self.written[job.task] += 1
+        else:
+            self.failed[job.task].append(job.seed)
+
+    def incomplete(self) -> list[str]:
+        return [t for t in self.config.tasks if self.written[t] < self.config.episodes]
+
+
+class _SigintGuard:
+    """Ctrl-C raises KeyboardInterrupt, except inside a write, where it is deferred to the write's end."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._writing = False
+        self._previous = None
+
+    def __enter__(self) -> _SigintGuard:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+    def _handle(self, signum: int, frame: object) -> None:
+        self.requested = True
+        if not self._writing:
+            raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def writing(self) -> Iterator[None]:
+        self._writing = True
+        try:
+            yield
+        finally:
+            self._writing = False
+        if self.requested:
+            raise KeyboardInterrupt
+
+
+def _init_worker() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; workers are terminated
+    # one thread per worker (torch reads these when the expert first imports it; importing it here costs seconds)
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
+def _default_expert() -> ExpertFn:
+    from collabvla.sim.experts import run_expert
+
+    return run_expert
+
+
+def collect(config: CollectConfig, expert_fn: ExpertFn | None = None, progress: bool = True) -> CollectReport:
+    """Run the experts and write the datasets; see the module docstring. ``expert_fn`` must be picklable
+    (a module-level function) when ``workers > 1``."""
+    expert = expert_fn or _default_expert()
+    start = time.monotonic()
+    dirs = dataset_dirs(config.tasks, config.out)
+    writer_config = WriterConfig(image_format=config.image_format)
+    writers = {robot: LeRobotWriter(path, writer_config, resume=config.resume) for robot, path in dirs.items()}
+    done_seeds: dict[str, set[int]] = {}
+    for writer in writers.values():
+        for row in writer.episode_rows():
+            if row.get("collabvla/family") in config.tasks:
+                done_seeds.setdefault(row["collabvla/family"], set()).add(int(row["collabvla/seed"]))
+    sched = _Scheduler(config, done_seeds)
+    report = CollectReport(datasets=dirs)
+    total = config.episodes * len(config.tasks)
+    bar = tqdm(total=total, initial=sum(sched.written.values()), desc="collect", unit="demo", disable=not progress)
+
+    def handle(job: _Job, record: EpisodeRecord, guard: _SigintGuard) -> None:
+        if not record.success:
+            sched.finished(job, success=False)
+        else:
+            with guard.writing():
+                writers[robot_of(job.task)].add_episode(record)
+                sched.finished(job, success=True)
+                bar.update(1)
+        bar.set_postfix(failed=sum(len(v) for v in sched.failed.values()))
+
+    with _SigintGuard() as guard:
+        try:
+            if config.workers == 1:
+                _run_inline(config, expert, sched, handle, guard)
+            else:
+                _run_pool(config, expert, sched, handle, guard)
+        except KeyboardInterrupt:
+            report.interrupted = True
+        except _ExpertRaised as exc:
+            report.error = str(exc)
+        finally:
+            bar.close()
+    report.written = dict(sched.written)
+    report.failed_seeds = {t: s for t, s in sched.failed.items() if s}
+    if not report.interrupted and report.error is None:
+        report.incomplete = sched.incomplete()
+    report.seconds = time.monotonic() - start
+    return report
+
+
+class _ExpertRaised(RuntimeError):
+    pass
+
+
+def _describe(config: CollectConfig, job: _Job, exc: BaseException) -> str:
+    return f"{job.task}/{config.variant}/seed {job.seed}: {type(exc).__name__}: {exc}"
+
+
+def _run_inline(config, expert, sched, handle, guard) -> None:
+    while (job := sched.next_job()) is not None:
+        try:
+            record = expert(job.task, config.variant, job.seed, image_size=config.image_size)
+        except Exception as exc:
+            raise _ExpertRaised(_describe(config, job, exc)) from exc
+        handle(job, record, guard)
+
+
+def _run_pool(config, expert, sched, handle, guard) -> None:
+    results: queue.Queue = queue.Queue()
+    pool = mp.get_context("spawn").Pool(config.workers, initializer=_init_worker)
+    in_flight = 0
+    try:
+
+        def submit() -> bool:
+            job = sched.next_job()
+            if job is None:
+                return False
+            pool.apply_async(
+                expert,
+                (job.task, config.variant, job.seed),
+                {"image_size": config.image_size},
+                callback=lambda rec, job=job: results.put((job, rec, None)),
+                error_callback=lambda exc, job=job: results.put((job, None, exc)),
+            )
+            return True
+
+        for _ in range(2 * config.workers):  # keep every worker busy, one job queued behind each
+            in_flight += submit()
+        while in_flight:
+            try:
+                job, record, exc = results.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            in_flight -= 1
+            if exc is not None:
+                raise _ExpertRaised(_describe(config, job, exc))
+            handle(job, record, guard)
+            in_flight += submit()
+        pool.close()
+        pool.join()
+    finally:
+        pool.terminate()

@@ -1,0 +1,264 @@
+"""Scripted experts: the demonstrators of Collab-Sim (issue 3, item 6) and the ``run_expert`` API.
+
+An expert reads privileged simulator state (object poses) and the hidden script, and emits, per control
+step, an action plus what the training data needs: the current subgoal as a short plan string and, in
+ambiguous variants, an *ask event* at the decision point — a question, and the simulated human's answer
+taken from the script — after which it acts on the answer (it parses the answer; it does not peek).
+
+Writing an expert: subclass :class:`ScriptedExpert` and write :meth:`ScriptedExpert.solve`, a generator
+that yields commands — :class:`Move` (go to a point, gripper open/closed), :class:`Hold` (stay for a few
+steps) and :class:`Ask` (``answer = yield Ask(...)`` gets the human's reply). The base turns commands into
+end-effector-delta actions (``pd_ee_delta_pos`` + gripper: ``[dx, dy, dz, g]``, each in [-1, 1], 1 = 0.1 m;
+g = 1 open, -1 closed). A robot with another action layout overrides :meth:`ScriptedExpert.compose_action`
+and ``noise_mask``.
+
+``run_expert(task, variant, seed, ...)`` plays one episode and returns an
+:class:`~collabvla.sim.episode.EpisodeRecord`. It records the clean expert action while executing a slightly
+noisy one (Gaussian, ``action_noise`` in action units, on the motion dimensions only), so the demos show
+recoveries from small errors (DESIGN.md's learnability probe needed this). Steps that grasp, release or ask
+(``Hold`` / ``Ask``) and the final approach of a grasp or placement (``Move(noisy=False)``) are executed without
+noise: a jolt there drops the item beside its place.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from collabvla.sim.episode import EpisodeRecord, StepRecord
+from collabvla.sim.human import SimulatedHuman
+
+GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, -1.0
+DEFAULT_ACTION_NOISE = 0.1
+
+
+@dataclass
+class Move:
+    """Go to ``target`` (world xyz, the tool centre point) with the gripper at ``gripper``.
+
+    Done when within ``tol`` metres, or after ``max_steps`` steps (then the expert goes on from wherever it is).
+    ``noisy``: whether ``run_expert`` may perturb it (transit moves yes; the last centimetres of a grasp or a
+    placement no).
+    """
+
+    target: np.ndarray
+    gripper: float
+    plan: str
+    subgoal_index: int
+    tol: float = 0.01
+    max_steps: int = 30
+    noisy: bool = True
+
+
+@dataclass
+class Hold:
+    """Stay where the target was, gripper at ``gripper``, for ``steps`` steps (to close or open the gripper)."""
+
+    gripper: float
+    steps: int
+    plan: str
+    subgoal_index: int
+
+
+@dataclass
+class Ask:
+    """Ask the human ``question`` (one recorded step with a still robot); ``yield`` returns the answer."""
+
+    question: str
+    plan: str
+    subgoal_index: int
+
+
+@dataclass
+class ExpertStep:
+    """What an expert emits at one control step."""
+
+    action: np.ndarray
+    plan: str
+    subgoal_index: int
+    ask: bool = False
+    question: str | None = None
+    answer: str | None = None
+    noisy: bool = True  # whether run_expert may perturb the executed action (not while grasping/releasing)
+
+
+Command = Move | Hold | Ask
+
+
+class ScriptedExpert:
+    """Base of the experts: drives a :meth:`solve` generator of commands (see the module docstring)."""
+
+    gain: float = 1.0  # proportional gain from position error to action
+    action_scale: float = 0.1  # metres per unit action (pd_ee_delta_pos)
+    noise_mask: tuple[float, ...] = (1.0, 1.0, 1.0, 0.0)
+    settle_steps: int = 5  # still steps after the last command, for the last object to come to rest
+
+    def __init__(self, env, human: SimulatedHuman) -> None:
+        self.env = env  # the unwrapped CollabSimEnv
+        self.human = human
+        self.script = env.hidden_script
+        self._gen: Generator[Command, Any, None] = self.solve()
+        self._cmd: Command | None = None
+        self._cmd_steps = 0
+        self._target: np.ndarray = env.tcp_position()
+        self._gripper = GRIPPER_OPEN
+        self._pending_answer: Any = None
+        self._last_plan, self._last_index = "", 0
+        self.finished = False
+
+    # -------------------------------------------------------------- what a family writes
+    def solve(self) -> Generator[Command, Any, None]:
+        raise NotImplementedError(f"{type(self).__name__} must implement solve()")
+
+    def compose_action(self, delta: np.ndarray, gripper: float) -> np.ndarray:
+        """The robot action for a desired tool-centre-point displacement ``delta`` (metres) and gripper."""
+        a = np.clip(self.gain * np.asarray(delta) / self.action_scale, -1.0, 1.0)
+        return np.array([a[0], a[1], a[2], gripper], dtype=np.float32)
+
+    # -------------------------------------------------------------- helpers for solve()
+    @staticmethod
+    def resolve_answer(answer: str | None, candidates: list[str]) -> str:
+        """The candidate object an answer names: the one whose name, or failing that whose colour, it mentions."""
+        text = (answer or "").lower()
+        named = [c for c in candidates if c.lower() in text]
+        if len(named) == 1:
+            return named[0]
+        by_colour = [c for c in candidates if c.split()[0].lower() in text.split()]
+        if len(by_colour) == 1:
+            return by_colour[0]
+        raise ValueError(f"the answer {answer!r} does not single out one of {candidates}")
+
+    # -------------------------------------------------------------- the driver
+    def _next_command(self) -> Command | None:
+        if self.finished:
+            return None
+        try:
+            if self._pending_answer is not None:
+                answer, self._pending_answer = self._pending_answer, None
+                cmd = self._gen.send(answer)
+            else:
+                cmd = next(self._gen)
+        except StopIteration:
+            self.finished = True
+            # stay still a few steps so the last placed object settles (success needs it at rest)
+            cmd = Hold(self._gripper, self.settle_steps, self._last_plan, self._last_index)
+        self._cmd_steps = 0
+        self._last_plan, self._last_index = cmd.plan, cmd.subgoal_index
+        return cmd
+
+    def act(self) -> ExpertStep | None:
+        """The next step's action and annotations, or None when the expert has finished."""
+        for _ in range(1000):  # skip commands that are already satisfied
+            if self._cmd is None:
+                self._cmd = self._next_command()
+                if self._cmd is None:
+                    return None
+            cmd = self._cmd
+            if isinstance(cmd, Ask):
+                answer = self.human.answer(cmd.question, None)
+                self._pending_answer = answer if answer is not None else ""
+                self._cmd = None
+                return ExpertStep(self.compose_action(np.zeros(3), self._gripper), cmd.plan, cmd.subgoal_index,
+                                  ask=True, question=cmd.question, answer=answer, noisy=False)
+            if isinstance(cmd, Hold):
+                if self._cmd_steps >= cmd.steps:
+                    self._cmd = None
+                    continue
+                self._cmd_steps += 1
+                self._gripper = cmd.gripper
+                delta = self._target - self.env.tcp_position()
+                return ExpertStep(self.compose_action(delta, cmd.gripper), cmd.plan, cmd.subgoal_index, noisy=False)
+            # Move
+            delta = np.asarray(cmd.target, dtype=np.float64) - self.env.tcp_position()
+            if np.linalg.norm(delta) < cmd.tol or self._cmd_steps >= cmd.max_steps:
+                self._target = np.asarray(cmd.target, dtype=np.float64)
+                self._cmd = None
+                continue
+            self._cmd_steps += 1
+            self._gripper = cmd.gripper
+            return ExpertStep(self.compose_action(delta, cmd.gripper), cmd.plan, cmd.subgoal_index, noisy=cmd.noisy)
+        raise RuntimeError(f"{type(self).__name__}: more than 1000 commands in one step")
+
+
+# ------------------------------------------------------------------ running experts
+@dataclass
+class _Cache:
+    envs: dict[tuple[str, str, int], Any] = field(default_factory=dict)
+
+
+_CACHE = _Cache()
+
+
+def _env_for(task: str, variant: str, image_size: int):
+    """One env per (task, variant, image size) per process, reused across episodes (creation takes seconds)."""
+    key = (task, variant, image_size)
+    if key not in _CACHE.envs:
+        from collabvla.sim import make
+
+        _CACHE.envs[key] = make(task, variant=variant, image_size=image_size)
+    return _CACHE.envs[key]
+
+
+def close_cached_envs() -> None:
+    """Close the envs ``run_expert`` keeps for reuse."""
+    for env in _CACHE.envs.values():
+        env.close()
+    _CACHE.envs.clear()
+
+
+def run_expert(task: str, variant: str, seed: int, image_size: int = 64,
+               action_noise: float = DEFAULT_ACTION_NOISE, reuse_env: bool = True) -> EpisodeRecord:
+    """Play one expert episode of ``task``/``variant`` with episode seed ``seed``; return its record.
+
+    ``variant`` may be ``"mix"``: the record's ``variant`` is then the concrete one drawn from the seed.
+    ``action_noise``: std of the Gaussian noise added to the executed (not the recorded) motion actions.
+    ``reuse_env``: keep the env for the next call in this process (creating one takes seconds).
+    Deterministic given its arguments. Failed episodes come back with ``success=False``; never raises for them.
+    """
+    from collabvla.sim.tasks import family_module
+
+    if not isinstance(seed, int | np.integer):
+        raise ValueError(f"seed must be an int, got {seed!r}")
+    if action_noise < 0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    module = family_module(task)
+    env = _env_for(task, variant, image_size) if reuse_env else None
+    if env is None:
+        from collabvla.sim import make
+
+        env = make(task, variant=variant, image_size=image_size)
+    try:
+        obs, info = env.reset(seed=int(seed))
+        base = env.unwrapped
+        script = base.hidden_script
+        human = SimulatedHuman(script)
+        expert = module.EXPERT(base, human)
+        rng = np.random.default_rng([int(seed), 0xA11CE])
+        mask = np.asarray(expert.noise_mask, dtype=np.float32)
+        steps: list[StepRecord] = []
+        names = [o.name for o in script.objects]
+        while True:
+            out = expert.act()
+            if out is None:
+                break
+            steps.append(StepRecord(
+                image=obs["image"], proprio=obs["proprio"], action=out.action.astype(np.float32),
+                plan=out.plan, subgoal_index=out.subgoal_index, ask=out.ask, question=out.question,
+                answer=out.answer, object_boxes=base.object_boxes(names)))
+            noise = rng.normal(0.0, action_noise, size=out.action.shape).astype(np.float32) * mask
+            if not out.noisy:
+                noise[:] = 0.0
+            executed = np.clip(out.action + noise, -1.0, 1.0)
+            obs, _, terminated, truncated, info = env.step(executed)
+            if terminated or truncated:
+                break
+        return EpisodeRecord(
+            task=task, variant=script.variant, seed=int(seed), instruction=script.instruction,
+            script=script.to_dict(), steps=steps, success=bool(info["success"]),
+            subgoal_fraction=float(info["subgoal_fraction"]), fps=int(base.control_freq), robot=script.robot)
+    finally:
+        if not reuse_env:
+            env.close()

@@ -1,0 +1,168 @@
+"""Waypoint experts of the Fetch families (ee-delta control with the gripper pointing down).
+
+Fetch's action has Panda's layout (``collabvla.sim.fetch``), so these experts use the generic
+:class:`~collabvla.sim.experts.ScriptedExpert` driver and only decide waypoints:
+
+* :class:`FetchPickPlaceExpert` (``pick_item``, ``move_near``, ``stack_item``): per subgoal, (ask which item,
+  ambiguous "which" episodes) -> above the item -> down -> close -> lift -> (ask where, ambiguous "where"
+  episodes) -> then by relation: ``lifted`` holds the item up (or, when a later subgoal follows, puts it back
+  where it was), ``near`` sets it down beside the target on the freest side, ``on`` sets it on the target's top.
+* :class:`FetchDrawerExpert` (``open_close_drawer``): (ask which drawer) -> above the knob -> down -> close
+  on the knob -> pull it out along -x (open) or push it in along +x (close) -> let go -> up.
+
+Action noise: ``run_expert`` executes the expert's action plus Gaussian noise on the motion dimensions. Fetch's
+stiff ee-position controller follows each noisy step almost fully, so at the base's 1 cm the release point of
+a stack is off by ~1.6 cm (more than the 1.5 cm a block on a block allows); these experts scale the noise by
+``FETCH_NOISE_SCALE`` (``noise_mask``), so demos still show corrections.
+
+Plan strings: "pick up the <item>" until the item is lifted, then the subgoal's own text; ask steps
+"ask which <category> ..." as in the Panda experts. Fetch's fingers close along world y, so items lie along x.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from collabvla.sim.experts import GRIPPER_CLOSED, Ask, Hold, Move, ScriptedExpert
+from collabvla.sim.fetch import CARRY_HEIGHT, FETCH_REGION
+
+# Fetch's fingers open to 2 x 5 cm at +1, wider than the gaps between items: the expert opens to 2 x 3.5 cm.
+GRIPPER_OPEN = 0.5
+ABOVE = 0.08  # approach height above a grasp or place point (m)
+FINGER_REACH = 0.031  # the fingertips reach this far below the tool centre point (Fetch's finger mesh)
+MIN_GRASP_Z = 0.038  # so the tool centre point never goes lower than this (fingertips just above the table)
+NEAR_OFFSET = 0.08  # centre distance at which "near" puts an item beside its target (the check is < 0.10)
+PLACE_CLEARANCE = 0.012  # release height of an item's bottom above the surface it goes on
+FETCH_NOISE_SCALE = 0.5  # of run_expert's action noise, on the motion dimensions (module docstring)
+
+
+class FetchPickPlaceExpert(ScriptedExpert):
+    """Solves ``lifted``, ``near`` and ``on`` subgoals by top-down pick and place (module docstring)."""
+
+    noise_mask = (FETCH_NOISE_SCALE, FETCH_NOISE_SCALE, FETCH_NOISE_SCALE, 0.0)
+
+    def grasp_point(self, name: str) -> np.ndarray:
+        p = self.env.object_position(name)
+        return np.array([p[0], p[1], max(p[2], MIN_GRASP_Z)])
+
+    def carry_z(self, item: str) -> float:
+        """Carrying height of the tool centre point: above everything standing on the table."""
+        tops = [self.env.object_top_z(n) for n in self.env.actors if n != item]
+        need = max(tops, default=0.0) + 2 * self.env.half_extents(item)[2] + 0.04
+        return max(CARRY_HEIGHT, need)
+
+    def clear_z(self, item: str) -> float:
+        """Lowest travel height of the tool centre point that keeps the fingertips over every other object."""
+        tops = [self.env.object_top_z(n) for n in self.env.actors if n != item]
+        return max(tops, default=0.0) + FINGER_REACH + 0.02
+
+    def pick(self, item: str, index: int):
+        plan = f"pick up the {item}"
+        g = self.grasp_point(item)
+        # approach from above at a height that clears the other objects (a tower, say), then go straight down
+        yield Move(np.array([g[0], g[1], max(g[2] + ABOVE, self.clear_z(item))]), GRIPPER_OPEN, plan, index,
+                   tol=0.012, max_steps=30)
+        yield Move(self.grasp_point(item), GRIPPER_OPEN, plan, index, tol=0.008, max_steps=15)
+        yield Hold(GRIPPER_CLOSED, 4, plan, index)
+        g = self.grasp_point(item)
+        yield Move(np.array([g[0], g[1], self.carry_z(item)]), GRIPPER_CLOSED, plan, index, tol=0.02,
+                   max_steps=15)
+
+    def set_down(self, item: str, xy, surface_z: float, plan: str, index: int):
+        """Carry ``item`` over ``xy``, lower it until its bottom is just above ``surface_z``, let go, go up."""
+        env = self.env
+        # where the item sits in the hand: the tool centre point's offset from the item's centre (the fingers
+        # centre it across y, not along x), so that the item, not the hand, ends up over ``xy``
+        offset = env.tcp_position() - env.object_position(item)
+        x, y = xy[0] + offset[0], xy[1] + offset[1]
+        z = surface_z + env.half_extents(item)[2] + PLACE_CLEARANCE + offset[2]
+        carry = max(self.carry_z(item), z)
+        yield Move(np.array([x, y, carry]), GRIPPER_CLOSED, plan, index, tol=0.015, max_steps=30)
+        yield Move(np.array([x, y, z]), GRIPPER_CLOSED, plan, index, tol=0.01, max_steps=15)
+        yield Hold(GRIPPER_CLOSED, 2, plan, index)  # settle over the spot before letting go
+        yield Hold(GRIPPER_OPEN, 3, plan, index)
+        yield Move(np.array([x, y, z + ABOVE]), GRIPPER_OPEN, plan, index, tol=0.02, max_steps=10)
+
+    def near_point(self, item: str, target: str) -> np.ndarray:
+        """A spot ``NEAR_OFFSET`` from ``target`` in the workspace, as far as possible from every other object."""
+        env = self.env
+        t = env.object_position(target)[:2]
+        others = [env.object_position(n)[:2] for n in env.actors if n not in (item, target)]
+        x0, x1, y0, y1 = FETCH_REGION
+        best, best_score = None, -np.inf
+        for angle in np.linspace(0, 2 * np.pi, 16, endpoint=False):
+            p = t + NEAR_OFFSET * np.array([np.cos(angle), np.sin(angle)])
+            outside = max(x0 - 0.03 - p[0], p[0] - x1 - 0.03, y0 - 0.03 - p[1], p[1] - y1 - 0.03, 0.0)
+            clear = min((float(np.linalg.norm(p - o)) for o in others), default=1.0)
+            score = min(clear, 0.2) - 10 * outside
+            if score > best_score:
+                best, best_score = p, score
+        return np.asarray(best)
+
+    def solve(self):
+        amb = self.script.ambiguity
+        subgoals = self.script.subgoals
+        for i, sg in enumerate(subgoals):
+            item, target = sg.object, sg.target
+            if amb is not None and amb.subgoal_index == i and amb.phase == "start":
+                category = self.script.object(amb.candidates[0]).category
+                answer = yield Ask(amb.question, f"ask which {category} to pick up", i)
+                item = self.resolve_answer(answer, amb.candidates)
+            start_xy = self.env.object_position(item)[:2].copy()
+            yield from self.pick(item, i)
+            if amb is not None and amb.subgoal_index == i and amb.phase == "place":
+                category = self.script.object(amb.candidates[0]).category
+                answer = yield Ask(amb.question, f"ask which {category} to put the {item} {_prep(sg.relation)}", i)
+                target = self.resolve_answer(answer, amb.candidates)
+            if sg.relation == "lifted":
+                if i < len(subgoals) - 1:  # a later subgoal follows: put the item back where it was
+                    yield Hold(GRIPPER_CLOSED, 2, sg.text, i)
+                    yield from self.set_down(item, start_xy, 0.0, f"put down the {item}", i)
+                else:
+                    yield Hold(GRIPPER_CLOSED, 3, sg.text, i)
+            elif sg.relation == "near":
+                yield from self.set_down(item, self.near_point(item, target), 0.0, sg.text, i)
+            elif sg.relation == "on":
+                t = self.env.object_position(target)
+                yield from self.set_down(item, t[:2], self.env.object_top_z(target), sg.text, i)
+            else:
+                raise ValueError(f"FetchPickPlaceExpert cannot solve relation {sg.relation!r}")
+
+
+def _prep(relation: str) -> str:
+    return {"on": "on", "near": "near", "in": "in"}.get(relation, "to")
+
+
+class FetchDrawerExpert(ScriptedExpert):
+    """Opens or closes drawers by their knob: pinch it from above, pull it out (-x) or push it in (+x)."""
+
+    noise_mask = (FETCH_NOISE_SCALE, FETCH_NOISE_SCALE, FETCH_NOISE_SCALE, 0.0)
+
+    pull_margin = 0.01  # go this much past the target opening (the joint's limits stop the drawer)
+    # Pinch the knob this far above its centre: the palm (3 cm above the tool centre point, 8 cm deep along x)
+    # then clears the cabinet's top while the fingers (down to 3 cm below it) still hold the knob.
+    knob_grip_height = 0.015
+
+    def solve(self):
+        env = self.env
+        amb = self.script.ambiguity
+        for i, sg in enumerate(self.script.subgoals):
+            name = sg.object
+            verb = "open" if sg.relation == "open" else "close"
+            if amb is not None and amb.subgoal_index == i and amb.phase == "start":
+                answer = yield Ask(amb.question, f"ask which drawer to {verb}", i)
+                name = self.resolve_answer(answer, amb.candidates)
+            plan = f"{verb} the {name}"
+            grip = np.array([0.0, 0.0, self.knob_grip_height])
+            yield Move(env.knob_position(name) + grip + [0, 0, ABOVE], GRIPPER_OPEN, plan, i, tol=0.012, max_steps=30)
+            yield Move(env.knob_position(name) + grip, GRIPPER_OPEN, plan, i, tol=0.006, max_steps=15)
+            yield Hold(GRIPPER_CLOSED, 4, plan, i)
+            travel = env.drawer_travel(name)
+            now = env.drawer_opening(name)
+            goal = travel + self.pull_margin if sg.relation == "open" else -self.pull_margin
+            # the drawer opens towards -x: the knob moves by -(goal - now) in x
+            target = env.knob_position(name) + grip - np.array([goal - now, 0.0, 0.0])
+            yield Move(target, GRIPPER_CLOSED, plan, i, tol=0.008, max_steps=25)
+            yield Hold(GRIPPER_OPEN, 3, plan, i)
+            yield Move(env.tcp_position() * [1, 1, 0] + [0, 0, env.knob_position(name)[2] + ABOVE], GRIPPER_OPEN,
+                       plan, i, tol=0.02, max_steps=10)
