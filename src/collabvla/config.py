@@ -216,6 +216,20 @@ class CollabVLAConfig:
         return cls.from_dict(json.loads(text))
 
 
+def config_diff(expected: dict, found: dict, prefix: str = "") -> str:
+    """``"a.b: expected X, found Y; ..."`` for the fields where two (nested) config dicts differ."""
+    out = []
+    for key in sorted(set(expected) | set(found)):
+        a, b = expected.get(key), found.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            sub = config_diff(a, b, f"{prefix}{key}.")
+            if sub:
+                out.append(sub)
+        elif a != b:
+            out.append(f"{prefix}{key}: expected {a!r}, found {b!r}")
+    return "; ".join(out)
+
+
 def _from_dict(kind: type, data: Any, where: str) -> Any:
     """Rebuild a (nested) frozen dataclass, rejecting unknown keys with the path that holds them."""
     if not isinstance(data, dict):

@@ -30,7 +30,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from transformers import DynamicCache
 
-from collabvla.config import CollabVLAConfig
+from collabvla.config import CollabVLAConfig, config_diff
 from collabvla.errors import CheckpointError, InputError
 from collabvla.model.action_expert import ActionExpert
 from collabvla.model.backbone import TokenTable, build_backbone, tokens_per_image
@@ -498,7 +498,7 @@ class CollabVLA(nn.Module):
         except (json.JSONDecodeError, ValueError) as exc:
             raise CheckpointError(f"checkpoint {str(folder)!r}: unreadable {CONFIG_FILE}/{META_FILE}: {exc}") from None
         if expect_config is not None and config != expect_config:
-            diff = _config_diff(expect_config.to_dict(), config.to_dict())
+            diff = config_diff(expect_config.to_dict(), config.to_dict())
             raise CheckpointError(f"checkpoint {str(folder)!r} has another config: {diff}")
         try:
             state = load_file(str(folder / WEIGHTS_FILE))
@@ -529,19 +529,6 @@ class CollabVLA(nn.Module):
 
     def num_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
-
-
-def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
-    out = []
-    for key in sorted(set(a) | set(b)):
-        va, vb = a.get(key), b.get(key)
-        if isinstance(va, dict) and isinstance(vb, dict):
-            sub = _config_diff(va, vb, f"{prefix}{key}.")
-            if sub:
-                out.append(sub)
-        elif va != vb:
-            out.append(f"{prefix}{key}: expected {va!r}, found {vb!r}")
-    return "; ".join(out)
 
 
 __all__ = ["CollabVLA", "DecodeState", "Prediction", "Reflection"]

@@ -35,7 +35,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
-from collabvla.config import CollabVLAConfig
+from collabvla.config import CollabVLAConfig, config_diff
 from collabvla.errors import CheckpointError
 from collabvla.model.collabvla import CONFIG_FILE, META_FILE, WEIGHTS_FILE
 
@@ -299,23 +299,8 @@ def load_checkpoint(
     return state
 
 
-def config_diff(expected: dict, found: dict, prefix: str = "") -> str:
-    """``"a.b: expected X, found Y; ..."`` for the fields where two config dicts differ."""
-    out = []
-    for key in sorted(set(expected) | set(found)):
-        a, b = expected.get(key), found.get(key)
-        if isinstance(a, dict) and isinstance(b, dict):
-            sub = config_diff(a, b, f"{prefix}{key}.")
-            if sub:
-                out.append(sub)
-        elif a != b:
-            out.append(f"{prefix}{key}: expected {a!r}, found {b!r}")
-    return "; ".join(out)
-
-
 __all__ = [
     "TrainState",
-    "config_diff",
     "latest_checkpoint",
     "list_checkpoints",
     "load_checkpoint",

@@ -205,7 +205,7 @@ def _matching_config(args: argparse.Namespace, checkpoint: Path) -> CollabVLACon
     ``--preset``/``--config`` name a whole config (its dims are taken from the checkpoint); ``--ablation`` alone
     is applied to the checkpoint's own config.
     """
-    from collabvla.train.checkpoint import config_diff
+    from collabvla.config import config_diff
     from collabvla.train.stages import read_checkpoint_config
 
     saved, _ = read_checkpoint_config(checkpoint)
