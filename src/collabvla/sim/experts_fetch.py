@@ -84,7 +84,8 @@ class FetchPickPlaceExpert(ScriptedExpert):
         yield Move(np.array([x, y, z + ABOVE]), GRIPPER_OPEN, plan, index, tol=0.02, max_steps=10)
 
     def near_point(self, item: str, target: str) -> np.ndarray:
-        """A spot ``NEAR_OFFSET`` from ``target`` in the workspace, as far as possible from every other object."""
+        """A spot ``NEAR_OFFSET`` from ``target`` in the workspace, preferably along x (the fingers open along y),
+        as far as possible from every other object."""
         env = self.env
         t = env.object_position(target)[:2]
         others = [env.object_position(n)[:2] for n in env.actors if n not in (item, target)]
@@ -94,7 +95,8 @@ class FetchPickPlaceExpert(ScriptedExpert):
             p = t + NEAR_OFFSET * np.array([np.cos(angle), np.sin(angle)])
             outside = max(x0 - 0.03 - p[0], p[0] - x1 - 0.03, y0 - 0.03 - p[1], p[1] - y1 - 0.03, 0.0)
             clear = min((float(np.linalg.norm(p - o)) for o in others), default=1.0)
-            score = min(clear, 0.2) - 10 * outside
+            # the fingers open along y: beside the target along y, letting go would push the target away
+            score = min(clear, 0.2) - 10 * outside - 0.05 * abs(np.sin(angle))
             if score > best_score:
                 best, best_score = p, score
         return np.asarray(best)
