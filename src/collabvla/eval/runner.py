@@ -199,7 +199,8 @@ def _run_job(job: _Job) -> EpisodeLog:
 def _caption(frame: np.ndarray, reflection: str, question: str | None, reply: str | None) -> np.ndarray:
     from PIL import Image, ImageDraw
 
-    img = Image.fromarray(np.asarray(frame, np.uint8)[..., :3])
+    array = frame.cpu().numpy() if hasattr(frame, "cpu") else np.asarray(frame)  # ManiSkill renders (1, H, W, 3)
+    img = Image.fromarray(array.reshape(array.shape[-3:]).astype(np.uint8)[..., :3])
     w, h = img.size
     canvas = Image.new("RGB", (w, h + 36), (0, 0, 0))
     canvas.paste(img, (0, 0))

@@ -19,6 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/run", help="folder for the mp4 and the episode log")
     parser.add_argument("--no-video", action="store_true", help="do not save an mp4")
     parser.add_argument("--execute-steps", type=int, default=4)
+    parser.add_argument("--max-steps", type=int, default=None, help="cap on control steps (default: the script's)")
     parser.add_argument("--llm-url", default=None)
     parser.add_argument("--llm-model", default=None)
 
@@ -38,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
             human="none" if args.human in ("terminal", "none") else args.human,
             execute_steps=args.execute_steps,
             video=not args.no_video,
+            max_steps=args.max_steps,
             llm_url=args.llm_url,
             llm_model=args.llm_model,
         )
