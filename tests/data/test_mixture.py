@@ -196,3 +196,18 @@ def test_end_to_end_on_a_dataset_written_by_collect(tmp_path):
     for ds_ in (s1, s2):
         for i in range(0, len(ds_), 5):
             assert ds_[i].image.shape == (cfg.image_size, cfg.image_size, 3)
+
+
+def test_failed_episodes_never_feed_imitation(tmp_path_factory):
+    """Stage-1 and manipulation samples come only from successful episodes; failures feed Context Reflection."""
+    from collabvla.data.mixture import stage_dataset
+    from tests.data.scenes import scene_config, shared_scene_dataset
+
+    root = shared_scene_dataset(tmp_path_factory)
+    config = scene_config()
+    for stage in (1, 2):
+        ds = stage_dataset(config, [root], stage)
+        failed = {d for d, demo in enumerate(ds.demos) if not demo.success}
+        assert failed
+        imitation = [r for r in ds.recipes if r.source in ("text_goal", "goal_image", "interleaved", "manipulation")]
+        assert imitation and not [r for r in imitation if r.demo in failed]

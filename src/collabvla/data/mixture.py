@@ -224,6 +224,8 @@ def stage1_recipes(ctx: Context, config: CollabVLAConfig, rng: np.random.Generat
     ratios = _goal_ratios(config, ctx.data)
     out = []
     for d, demo in enumerate(ctx.demos):
+        if not demo.success:  # failed episodes (e.g. injected faults) feed Context Reflection, never imitation
+            continue
         for t in range(demo.length):
             goal = G.choose_goal(
                 d, demo, t, rng, ratios, ctx.data.interleave_mention_prob, ctx.data.goal_image_final_prob
@@ -234,7 +236,7 @@ def stage1_recipes(ctx: Context, config: CollabVLAConfig, rng: np.random.Generat
 
 def manipulation_recipes(ctx: Context, config: CollabVLAConfig, n: int, rng: np.random.Generator) -> list[Recipe]:
     ratios = _goal_ratios(config, ctx.data)
-    frames = [(d, t) for d, demo in enumerate(ctx.demos) for t in range(demo.length)]
+    frames = [(d, t) for d, demo in enumerate(ctx.demos) if demo.success for t in range(demo.length)]
     if not frames or n <= 0:
         return []
     picks = rng.choice(len(frames), size=n, replace=n > len(frames))

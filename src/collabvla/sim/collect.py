@@ -54,6 +54,7 @@ class CollectConfig:
     image_format: str = "mp4"
     max_failures: int | None = None  # per task; None: max(10, episodes)
     resume: bool = False
+    fault_fraction: float = 0.0  # share of episodes played with an injected "drop" fault and kept as failures
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -67,6 +68,8 @@ class CollectConfig:
         for name in ("episodes", "workers", "image_size"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {getattr(self, name)}")
+        if not 0.0 <= self.fault_fraction < 1.0:
+            raise ValueError(f"fault_fraction: expected a number in [0, 1), got {self.fault_fraction}")
         if self.max_failures is not None and self.max_failures < 0:
             raise ValueError(f"max_failures: expected >= 0, got {self.max_failures}")
         WriterConfig(image_format=self.image_format)  # validates image_format
@@ -131,6 +134,12 @@ def dataset_dirs(tasks: tuple[str, ...], out: Path) -> dict[str, Path]:
 class _Job:
     task: str
     seed: int
+    fault: str | None = None
+
+
+def faulted(seed: int, fraction: float) -> bool:
+    """Whether episode ``seed`` gets an injected fault: a stable hash of the seed below ``fraction``."""
+    return fraction > 0 and (seed * 2654435761 % 2**32) / 2**32 < fraction
 
 
 class _Scheduler:
@@ -162,7 +171,7 @@ class _Scheduler:
                     seed += 1
                 self._next_seed[task] = seed + 1
                 self.in_flight[task] += 1
-                return _Job(task, seed)
+                return _Job(task, seed, "drop" if faulted(seed, self.config.fault_fraction) else None)
         return None
 
     def finished(self, job: _Job, success: bool) -> None:
@@ -241,7 +250,7 @@ def collect(config: CollectConfig, expert_fn: ExpertFn | None = None, progress: 
     bar = tqdm(total=total, initial=sum(sched.written.values()), desc="collect", unit="demo", disable=not progress)
 
     def handle(job: _Job, record: EpisodeRecord, guard: _SigintGuard) -> None:
-        if not record.success:
+        if not record.success and job.fault is None:  # a failed demo is dropped; an injected failure is kept
             sched.finished(job, success=False)
         else:
             with guard.writing():
@@ -278,10 +287,17 @@ def _describe(config: CollectConfig, job: _Job, exc: BaseException) -> str:
     return f"{job.task}/{config.variant}/seed {job.seed}: {type(exc).__name__}: {exc}"
 
 
+def _expert_kwargs(config: CollectConfig, job: _Job) -> dict:
+    kwargs: dict = {"image_size": config.image_size}
+    if job.fault is not None:
+        kwargs["fault"] = job.fault
+    return kwargs
+
+
 def _run_inline(config, expert, sched, handle, guard) -> None:
     while (job := sched.next_job()) is not None:
         try:
-            record = expert(job.task, config.variant, job.seed, image_size=config.image_size)
+            record = expert(job.task, config.variant, job.seed, **_expert_kwargs(config, job))
         except Exception as exc:
             raise _ExpertRaised(_describe(config, job, exc)) from exc
         handle(job, record, guard)
@@ -300,7 +316,7 @@ def _run_pool(config, expert, sched, handle, guard) -> None:
             pool.apply_async(
                 expert,
                 (job.task, config.variant, job.seed),
-                {"image_size": config.image_size},
+                _expert_kwargs(config, job),
                 callback=lambda rec, job=job: results.put((job, rec, None)),
                 error_callback=lambda exc, job=job: results.put((job, None, exc)),
             )

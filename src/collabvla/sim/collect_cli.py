@@ -50,6 +50,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="frames as lossless MP4 (default) or PNG inside the data parquet",
     )
     parser.add_argument(
+        "--fault-fraction",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="share of episodes played with an injected fault (the gripper drops the item) and kept as real "
+        "failures for the Context Reflection data (default 0)",
+    )
+    parser.add_argument(
         "--max-failures",
         type=int,
         default=None,
@@ -87,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
             parser.error(f"--{name}: expected a positive integer, got {getattr(args, name)}")
     if not MIN_IMAGE_SIZE <= args.image_size <= MAX_IMAGE_SIZE:
         parser.error(f"--image-size: expected {MIN_IMAGE_SIZE}..{MAX_IMAGE_SIZE}, got {args.image_size}")
+    if not 0.0 <= args.fault_fraction < 1.0:
+        parser.error(f"--fault-fraction: expected a number in [0, 1), got {args.fault_fraction}")
     if args.max_failures is not None and args.max_failures < 0:
         parser.error(f"--max-failures: expected >= 0, got {args.max_failures}")
 
@@ -111,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         image_format=args.image_format,
         max_failures=args.max_failures,
         resume=args.resume,
+        fault_fraction=args.fault_fraction,
     )
     try:
         report = collect(config, progress=not args.quiet)

@@ -42,6 +42,7 @@ class EpisodeRecord:
     subgoal_fraction: float  # Table 2's LEN for this episode
     fps: int = 10
     robot: str = "panda"
+    fault: str | None = None  # an injected fault ("drop": the gripper opened while carrying), else None
 
     def meta(self) -> dict[str, Any]:
         """Everything but the per-step arrays, JSON-serialisable."""

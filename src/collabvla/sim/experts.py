@@ -33,6 +33,8 @@ from collabvla.sim.human import SimulatedHuman
 
 GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, -1.0
 DEFAULT_ACTION_NOISE = 0.1
+FAULTS = ("drop",)
+DROP_STEPS = 6  # control steps the gripper is forced open for a "drop" fault
 
 
 @dataclass
@@ -161,8 +163,15 @@ class ScriptedExpert:
                 answer = self.human.answer(cmd.question, None)
                 self._pending_answer = answer if answer is not None else ""
                 self._cmd = None
-                return ExpertStep(self.compose_action(np.zeros(3), self._gripper), cmd.plan, cmd.subgoal_index,
-                                  ask=True, question=cmd.question, answer=answer, noisy=False)
+                return ExpertStep(
+                    self.compose_action(np.zeros(3), self._gripper),
+                    cmd.plan,
+                    cmd.subgoal_index,
+                    ask=True,
+                    question=cmd.question,
+                    answer=answer,
+                    noisy=False,
+                )
             if isinstance(cmd, Hold):
                 if self._cmd_steps >= cmd.steps:
                     self._cmd = None
@@ -209,14 +218,24 @@ def close_cached_envs() -> None:
     _CACHE.envs.clear()
 
 
-def run_expert(task: str, variant: str, seed: int, image_size: int = 64,
-               action_noise: float = DEFAULT_ACTION_NOISE, reuse_env: bool = True) -> EpisodeRecord:
+def run_expert(
+    task: str,
+    variant: str,
+    seed: int,
+    image_size: int = 64,
+    action_noise: float = DEFAULT_ACTION_NOISE,
+    reuse_env: bool = True,
+    fault: str | None = None,
+) -> EpisodeRecord:
     """Play one expert episode of ``task``/``variant`` with episode seed ``seed``; return its record.
 
     ``variant`` may be ``"mix"``: the record's ``variant`` is then the concrete one drawn from the seed.
     ``action_noise``: std of the Gaussian noise added to the executed (not the recorded) motion actions.
     ``reuse_env``: keep the env for the next call in this process (creating one takes seconds).
     Deterministic given its arguments. Failed episodes come back with ``success=False``; never raises for them.
+    ``fault="drop"`` injects a real failure: after a few steps of carrying an item (gripper closed, moving), the
+    executed gripper action is forced open for ``DROP_STEPS`` steps, so the item falls; the expert goes on as if
+    it still held it. The recorded actions are the executed ones (a failure trajectory, not a demo to imitate).
     """
     from collabvla.sim.tasks import family_module
 
@@ -224,6 +243,8 @@ def run_expert(task: str, variant: str, seed: int, image_size: int = 64,
         raise ValueError(f"seed must be an int, got {seed!r}")
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    if fault is not None and fault not in FAULTS:
+        raise ValueError(f"fault must be one of {FAULTS} or None, got {fault!r}")
     module = family_module(task)
     env = _env_for(task, variant, image_size) if reuse_env else None
     if env is None:
@@ -240,25 +261,52 @@ def run_expert(task: str, variant: str, seed: int, image_size: int = 64,
         mask = np.asarray(expert.noise_mask, dtype=np.float32)
         steps: list[StepRecord] = []
         names = [o.name for o in script.objects]
+        carrying, drop_left = 0, 0
+        drop_after = int(rng.integers(2, 6)) if fault == "drop" else -1
         while True:
             out = expert.act()
             if out is None:
                 break
-            steps.append(StepRecord(
-                image=obs["image"], proprio=obs["proprio"], action=out.action.astype(np.float32),
-                plan=out.plan, subgoal_index=out.subgoal_index, ask=out.ask, question=out.question,
-                answer=out.answer, object_boxes=base.object_boxes(names)))
             noise = rng.normal(0.0, action_noise, size=out.action.shape).astype(np.float32) * mask
             if not out.noisy:
                 noise[:] = 0.0
             executed = np.clip(out.action + noise, -1.0, 1.0)
+            carrying = carrying + 1 if out.action[-1] <= GRIPPER_CLOSED + 1e-6 and out.noisy else 0
+            if carrying == drop_after:
+                drop_left, drop_after = DROP_STEPS, -1
+            if drop_left > 0:  # the injected fault: the gripper opens while carrying
+                executed[-1] = GRIPPER_OPEN
+                drop_left -= 1
+            recorded = executed if fault is not None else out.action
+            steps.append(
+                StepRecord(
+                    image=obs["image"],
+                    proprio=obs["proprio"],
+                    action=recorded.astype(np.float32),
+                    plan=out.plan,
+                    subgoal_index=out.subgoal_index,
+                    ask=out.ask,
+                    question=out.question,
+                    answer=out.answer,
+                    object_boxes=base.object_boxes(names),
+                )
+            )
             obs, _, terminated, truncated, info = env.step(executed)
             if terminated or truncated:
                 break
         return EpisodeRecord(
-            task=task, variant=script.variant, seed=int(seed), instruction=script.instruction,
-            script=script.to_dict(), steps=steps, success=bool(info["success"]),
-            subgoal_fraction=float(info["subgoal_fraction"]), fps=int(base.control_freq), robot=script.robot)
+            task=task,
+            variant=script.variant,
+            seed=int(seed),
+            instruction=script.instruction,
+            script=script.to_dict(),
+            steps=steps,
+            success=bool(info["success"]),
+            subgoal_fraction=float(info["subgoal_fraction"]),
+            fps=int(base.control_freq),
+            robot=script.robot,
+            fault=fault,
+        )
     finally:
         if not reuse_env:
             env.close()
