@@ -7,8 +7,6 @@ Scripts are checked without the simulator; one env per family is shared through 
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
@@ -17,6 +15,7 @@ from collabvla.sim.catalogue import CATEGORIES
 from collabvla.sim.human import SimulatedHuman
 from collabvla.sim.names import FETCH_TASKS
 from collabvla.sim.scripts import HiddenScript
+from tests.sim.contract import check_builds_renders_and_hides_the_script, check_seeding_is_deterministic
 
 
 def _env_class(task: str):
@@ -60,7 +59,7 @@ def test_tabletop_layouts_do_not_overlap_and_stay_in_reach(task):
         objs = cls.sample_script("clutter", seed).objects
         for i, a in enumerate(objs):
             assert x0 <= a.xy[0] <= x1 and y0 <= a.xy[1] <= y1, (seed, a.name, a.xy)
-            for b in objs[i + 1:]:
+            for b in objs[i + 1 :]:
                 fa, fb = CATEGORIES[a.category].footprint(a.yaw), CATEGORIES[b.category].footprint(b.yaw)
                 assert abs(a.xy[0] - b.xy[0]) >= fa[0] + fb[0] or abs(a.xy[1] - b.xy[1]) >= fa[1] + fb[1]
 
@@ -85,7 +84,7 @@ def test_drawer_long_horizon_toggles_and_persistence():
         for k, sg in enumerate(s.subgoals):
             assert sg.relation == ("closed" if state[sg.object] else "open")  # each subgoal changes something
             state[sg.object] = not state[sg.object]
-            assert sg.persistent == (sg.object not in [g.object for g in s.subgoals[k + 1:]])
+            assert sg.persistent == (sg.object not in [g.object for g in s.subgoals[k + 1 :]])
 
 
 # ------------------------------------------------------------------ the simulator
@@ -102,35 +101,12 @@ def envs():
 
 @pytest.mark.parametrize("task", FETCH_TASKS)
 def test_family_builds_renders_and_hides_the_script(envs, task):
-    env = envs[task]
-    obs, info = env.reset(seed=3)
-    assert set(obs) == {"image", "proprio", "instruction"}
-    assert obs["image"].shape == (64, 64, 3) and obs["image"].dtype == np.uint8
-    assert obs["image"].std() > 5  # a real frame, not blank
-    assert obs["proprio"].shape == (12,) and obs["proprio"].dtype == np.float32
-    assert env.action_space.shape == (4,)
-    assert set(info) == {"success", "subgoal_fraction", "subgoals_done", "elapsed_steps"}
-    assert not info["success"] and info["subgoal_fraction"] == 0.0
-    script = env.unwrapped.hidden_script
-    assert obs["instruction"] == script.instruction
-    obs2, _, _, truncated, info2 = env.step(np.zeros(4, np.float32))
-    assert set(info2) == set(info) and not truncated
-    leak_text = json.dumps({k: v for k, v in obs2.items() if k != "image"}, default=str) + json.dumps(info2)
-    for fact in script.facts.values():
-        assert fact not in leak_text
-    if script.ambiguity is not None:
-        assert script.ambiguity.answer not in leak_text
+    check_builds_renders_and_hides_the_script(envs[task])
 
 
 def test_seeding_is_deterministic(envs):
     env = envs["pick_item"]
-    o1, _ = env.reset(seed=7)
-    s1 = env.unwrapped.hidden_script.to_dict()
-    o2, _ = env.reset(seed=8)
-    o3, _ = env.reset(seed=7)
-    assert env.unwrapped.hidden_script.to_dict() == s1 and o3["instruction"] == o1["instruction"]
-    np.testing.assert_array_equal(o1["image"], o3["image"])
-    assert not np.array_equal(o1["image"], o2["image"])
+    check_seeding_is_deterministic(env)
 
 
 def test_base_and_torso_stay_still_while_the_arm_moves(envs):

@@ -16,6 +16,7 @@ from collabvla.sim.catalogue import CATEGORIES
 from collabvla.sim.human import SimulatedHuman
 from collabvla.sim.scripts import HiddenScript
 from collabvla.sim.variants import resolve_variant
+from tests.sim.contract import check_builds_renders_and_hides_the_script, check_seeding_is_deterministic
 
 PANDA = ("put_spoon_on_cloth", "put_carrot_on_plate", "stack_block", "put_eggplant_in_basket")
 
@@ -69,7 +70,7 @@ def test_layout_objects_do_not_overlap():
     for seed in range(30):
         objs = cls.sample_script("clutter", seed).objects
         for i, a in enumerate(objs):
-            for b in objs[i + 1:]:
+            for b in objs[i + 1 :]:
                 fa, fb = CATEGORIES[a.category].footprint(a.yaw), CATEGORIES[b.category].footprint(b.yaw)
                 apart = (abs(a.xy[0] - b.xy[0]) >= fa[0] + fb[0]) or (abs(a.xy[1] - b.xy[1]) >= fa[1] + fb[1])
                 assert apart, (seed, a.name, b.name)
@@ -113,35 +114,12 @@ def envs():
 
 @pytest.mark.parametrize("task", PANDA)
 def test_family_builds_renders_and_hides_the_script(envs, task):
-    env = envs[task]
-    obs, info = env.reset(seed=3)
-    assert set(obs) == {"image", "proprio", "instruction"}
-    assert obs["image"].shape == (64, 64, 3) and obs["image"].dtype == np.uint8
-    assert obs["image"].std() > 5  # a real frame, not blank
-    assert obs["proprio"].shape == (12,) and obs["proprio"].dtype == np.float32
-    assert set(info) == {"success", "subgoal_fraction", "subgoals_done", "elapsed_steps"}
-    assert not info["success"] and info["subgoal_fraction"] == 0.0
-    script = env.unwrapped.hidden_script
-    assert obs["instruction"] == script.instruction
-    obs2, reward, terminated, truncated, info2 = env.step(np.zeros(4, np.float32))
-    assert set(info2) == set(info) and not truncated
-    # nothing the human knows beyond the instruction leaks into obs or info
-    leak_text = json.dumps({k: v for k, v in obs2.items() if k != "image"}, default=str) + json.dumps(info2)
-    for fact in script.facts.values():
-        assert fact not in leak_text
-    if script.ambiguity is not None:
-        assert script.ambiguity.answer not in leak_text
+    check_builds_renders_and_hides_the_script(envs[task])
 
 
 def test_seeding_is_deterministic(envs):
     env = envs["put_carrot_on_plate"]
-    o1, _ = env.reset(seed=7)
-    s1 = env.unwrapped.hidden_script.to_dict()
-    o2, _ = env.reset(seed=8)
-    o3, _ = env.reset(seed=7)
-    assert env.unwrapped.hidden_script.to_dict() == s1 and o3["instruction"] == o1["instruction"]
-    np.testing.assert_array_equal(o1["image"], o3["image"])
-    assert not np.array_equal(o1["image"], o2["image"])
+    _, o2 = check_seeding_is_deterministic(env)
     o4, _ = env.reset()  # no seed: the next one after 7
     assert env.unwrapped.hidden_script.seed == 8
     np.testing.assert_array_equal(o4["image"], o2["image"])
@@ -169,5 +147,4 @@ def test_run_expert_record(envs):
     assert all(s.plan for s in rec.steps)
     assert rec.meta()["length"] == len(rec.steps)
     again = run_expert("put_spoon_on_cloth", "ambiguous", seed=1, image_size=64)
-    np.testing.assert_array_equal(np.stack([s.action for s in rec.steps]),
-                                  np.stack([s.action for s in again.steps]))
+    np.testing.assert_array_equal(np.stack([s.action for s in rec.steps]), np.stack([s.action for s in again.steps]))
