@@ -517,18 +517,22 @@ class CollabVLA(nn.Module):
                 f"checkpoint {str(folder)!r}: {WEIGHTS_FILE} does not match the config "
                 f"(missing {missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected {unexpected[:5]})"
             )
-        for key, tensor in state.items():
-            if tensor.shape != expected[key].shape:
-                raise CheckpointError(
-                    f"checkpoint {str(folder)!r}: {key} has shape {tuple(tensor.shape)}, "
-                    f"the config expects {tuple(expected[key].shape)}"
-                )
+        check_weight_shapes(state, expected, f"checkpoint {str(folder)!r}")
         model.load_state_dict(state, strict=not config.backbone.pretrained_path)
         model.norm_stats = meta.get("norm_stats")
         return model
 
     def num_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+
+def check_weight_shapes(weights: dict[str, torch.Tensor], expected: dict[str, torch.Tensor], where: str) -> None:
+    """A ``CheckpointError`` naming the first tensor whose shape differs from the model's."""
+    for key, tensor in weights.items():
+        if tensor.shape != expected[key].shape:
+            raise CheckpointError(
+                f"{where}: {key} has shape {tuple(tensor.shape)}, the model expects {tuple(expected[key].shape)}"
+            )
 
 
 __all__ = ["CollabVLA", "DecodeState", "Prediction", "Reflection"]

@@ -37,7 +37,7 @@ from safetensors.torch import load_file
 
 from collabvla.config import CollabVLAConfig, config_diff
 from collabvla.errors import CheckpointError
-from collabvla.model.collabvla import CONFIG_FILE, META_FILE, WEIGHTS_FILE
+from collabvla.model.collabvla import CONFIG_FILE, META_FILE, WEIGHTS_FILE, check_weight_shapes
 
 CHECKPOINTS_DIR = "checkpoints"
 PREFIX = "step-"
@@ -280,12 +280,7 @@ def load_checkpoint(
             f"training checkpoint {str(folder)!r}: weights do not match the model "
             f"(unknown {unknown[:5]}, missing trainable {missing[:5]})"
         )
-    for name, tensor in weights.items():
-        if tensor.shape != own[name].shape:
-            raise CheckpointError(
-                f"training checkpoint {str(folder)!r}: {name} has shape {tuple(tensor.shape)}, "
-                f"the model has {tuple(own[name].shape)}"
-            )
+    check_weight_shapes(weights, own, f"training checkpoint {str(folder)!r}")
     optimizer_state = torch.load(folder / OPTIMIZER_FILE, map_location="cpu", weights_only=True)
     scheduler_state = torch.load(folder / SCHEDULER_FILE, map_location="cpu", weights_only=True)
     rng = torch.load(rng_tensors, map_location="cpu", weights_only=True)
