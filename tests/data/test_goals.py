@@ -21,7 +21,7 @@ def test_stage1_has_every_goal_kind_in_ratio(stage1):
     counts = stage1.source_counts
     assert set(counts) == {"text_goal", "goal_image", "interleaved"}
     n = len(stage1)
-    assert n == sum(d.length for d in stage1.demos)  # one sample per training frame
+    assert n == sum(d.length for d in stage1.demos if d.success)  # one sample per frame of a successful demo
     # configured 0.4 / 0.3 / 0.3; interleaved falls back to text where no mention has a box (never here)
     for kind, share in (("text_goal", 0.4), ("goal_image", 0.3), ("interleaved", 0.3)):
         assert abs(counts[kind] / n - share) < 0.1, (kind, counts)
