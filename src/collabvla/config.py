@@ -15,6 +15,7 @@ from typing import Any, Literal
 
 from collabvla.errors import ConfigError
 
+PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 
 
@@ -96,6 +97,13 @@ class ActionExpertConfig:
     train_timesteps: int = 100  # DDPM training schedule length
     inference_steps: int = 10  # DDIM sampling steps
     beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: Literal["epsilon", "sample", "v_prediction"] = "sample"  # L_diff's target (action_expert.py)
+
+    def __post_init__(self) -> None:
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ConfigError(
+                f"action_expert.prediction_type: expected one of {PREDICTION_TYPES}, got {self.prediction_type!r}"
+            )
 
 
 @dataclass(frozen=True)

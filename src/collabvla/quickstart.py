@@ -3,12 +3,14 @@
 1. ``collabvla collect``: scripted-expert demos of one Collab-Sim family, ``ambiguous`` and ``basic`` episodes;
 2. ``collabvla train --stage 1`` (action grounding) and ``--stage 2`` (reflection tuning) of ``tiny``;
 3. the No-Ask model: the same trained weights with question triggering disabled (the paper's No-Ask);
-4. ``collabvla eval`` of both on the same ``ambiguous`` episodes with the scripted human;
-5. ``collabvla report``: the Table 2-style comparison, plus the SR of a competent policy that picks one of the
+4. ``collabvla eval --open-loop`` of the stage-1 and stage-2 models: the held-out action error per dimension
+   beside no-vision baselines (what the action path learned, and whether stage 2 kept it);
+5. ``collabvla eval`` of both models on the same ``ambiguous`` episodes with the scripted human;
+6. ``collabvla report``: the Table 2-style comparison, plus the SR of a competent policy that picks one of the
    plausible targets at random (from the episodes' hidden scripts), so the gain of asking is read against it.
 
 Every step is an ordinary CLI command, printed before it runs, so the quickstart is also a recipe to copy.
-Output: ``runs/quickstart/{data,stage1,stage2,collabvla,no_ask,report}``; each evaluated model's
+Output: ``runs/quickstart/{data,stage1,stage2,open_loop,collabvla,no_ask,report}``; each evaluated model's
 ``results.json`` is in ``runs/quickstart/<model>/``. The time budget (``--minutes``) is split across stages.
 """
 
@@ -27,7 +29,7 @@ from collabvla.sim.names import TASKS
 
 DEFAULT_TASK = "put_carrot_on_plate"
 # Shares of the time budget: stage 1, stage 2 (collection and evaluation are sized by episode counts).
-STAGE1_SHARE, STAGE2_SHARE = 0.42, 0.10
+STAGE1_SHARE, STAGE2_SHARE = 0.55, 0.10
 # Stage-1 optimiser settings for tiny (LoRA, DiT and vision tower from scratch learn faster at 1e-3 than at 3e-4).
 STAGE1_LR, BATCH_SIZE = "1e-3", "16"
 
@@ -42,20 +44,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
 
 
-def _threads() -> int:
-    """torch threads per training process: 1 on a small or busy machine, where 2 threads collapse throughput
-    (measured on 2 cores under load: 11.7 -> 1.5 steps/s with 2 threads; 1 thread held 6.2)."""
+def idle_cpus(interval: float = 1.0) -> float:
+    """CPUs idle right now: measured from ``/proc/stat`` over ``interval`` seconds (Linux), else from the
+    1-minute load average. (The load average lags: just after collection it still counts the finished workers.)"""
     cpus = os.cpu_count() or 1
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
-    return 2 if cpus >= 4 and load < cpus / 2 else 1
+
+    def read() -> tuple[int, int] | None:
+        try:
+            fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+        except (OSError, ValueError, IndexError):
+            return None
+        return sum(fields), fields[3] + (fields[4] if len(fields) > 4 else 0)  # total, idle + iowait
+
+    a = read()
+    if a is None:
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+        return max(0.0, cpus - load)
+    time.sleep(interval)
+    b = read() or a
+    total = b[0] - a[0]
+    return cpus * (b[1] - a[1]) / total if total > 0 else float(cpus)
 
 
-def _run(cmd: list[str], log: Path) -> None:
+def choose_threads(idle: float) -> int:
+    """torch threads for the one training process: the CPUs that are idle, at least 1.
+
+    Oversubscribing collapses throughput (measured on 2 busy cores: 11.7 -> 1.5 steps/s with 2 threads where
+    1 held 6.2); on 2 idle cores 2 threads ran a tiny stage-1 step 1.4x faster than 1 (0.44 vs 0.63 s).
+    """
+    return max(1, int(idle + 0.25))
+
+
+def _run(cmd: list[str], log: Path, required: bool = True) -> None:
+    """Run one CLI step; a failed ``required`` step stops the quickstart, a failed diagnostic only warns."""
     print(f"\n$ {shlex.join(cmd)}", flush=True)
     t = time.monotonic()
     proc = subprocess.run(cmd)
-    if proc.returncode != 0:
+    if proc.returncode != 0 and required:
         raise SystemExit(f"quickstart: step failed (exit {proc.returncode}): {shlex.join(cmd)}")
+    if proc.returncode != 0:
+        print(f"quickstart: diagnostic step failed (exit {proc.returncode}); going on", flush=True)
     with log.open("a") as f:
         f.write(json.dumps({"cmd": cmd, "seconds": round(time.monotonic() - t, 1)}) + "\n")
 
@@ -86,10 +114,9 @@ def run(args: argparse.Namespace) -> int:
     log = out / "steps.jsonl"
     exe = [sys.executable, "-m", "collabvla.cli"]
     demos = args.demos or max(6, round(args.minutes * 1.6))
-    threads = str(_threads())
     print(
         f"CollabVLA quickstart: task {args.task}, {demos} demos per variant, budget {args.minutes:g} min, "
-        f"{args.episodes} eval episodes per model, torch threads per process {threads}"
+        f"{args.episodes} eval episodes per model"
     )
 
     data = [out / "data" / v for v in ("ambiguous", "basic")]
@@ -117,6 +144,8 @@ def run(args: argparse.Namespace) -> int:
         )
     roots = [str(p) for p in data]
     minutes = args.minutes
+    threads = str(choose_threads(idle_cpus()))
+    print(f"training with {threads} torch thread(s): the CPUs idle now")
     _run(
         exe
         + [
@@ -161,6 +190,14 @@ def run(args: argparse.Namespace) -> int:
         ],
         log,
     )
+    for stage in ("stage1", "stage2"):  # what the action path learned, and whether stage 2 kept it (Sec. 3.4)
+        _run(
+            exe
+            + ["eval", "--checkpoint", str(out / stage / "model"), "--open-loop", *roots, "--out",
+               str(out / "open_loop" / stage), "--seed", str(args.seed)],
+            log,
+            required=False,
+        )
     models = {
         "collabvla": out / "stage2" / "model",
         "no_ask": _no_ask_copy(out / "stage2" / "model", out / "models" / "no_ask"),

@@ -91,3 +91,24 @@ def test_denoising_loss_trains(inputs):
         opt.step()
     assert loss().item() < before
     assert dataclasses.is_dataclass(dit.config)
+
+
+@pytest.mark.parametrize("kind", ["epsilon", "sample", "v_prediction"])
+def test_loss_regresses_the_configured_target(inputs, kind, monkeypatch):
+    """L_diff compares the DiT's output with eps, the clean chunk tau, or the velocity, per prediction_type; a
+    denoiser that outputs exactly that target has zero loss, and the sampler reads its output the same way."""
+    _, _, z, r = inputs
+    dit = _expert(prediction_type=kind)
+    actions = torch.rand(2, 8, 4) * 2 - 1
+    noise, steps = torch.randn(2, 8, 4), torch.tensor([5, 70])
+    scheduler = dit.training_scheduler()
+    assert scheduler.config.prediction_type == dit.sampling_scheduler().config.prediction_type == kind
+    target = {
+        "epsilon": noise,
+        "sample": actions,
+        "v_prediction": scheduler.get_velocity(actions, noise, steps),
+    }[kind]
+    monkeypatch.setattr(ActionExpert, "forward", lambda self, *a: target)
+    assert float(dit.loss(actions, z, r, noise=noise, timesteps=steps)) == pytest.approx(0.0, abs=1e-10)
+    monkeypatch.setattr(ActionExpert, "forward", lambda self, *a: target + 0.5)
+    assert float(dit.loss(actions, z, r, noise=noise, timesteps=steps)) == pytest.approx(0.25, rel=1e-5)

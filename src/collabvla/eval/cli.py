@@ -32,6 +32,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="instead of closed-loop runs: score reflections and asks on the held-out split of "
         "these datasets (and scene-question retention); writes context_reflection.json",
     )
+    parser.add_argument(
+        "--open-loop",
+        nargs="+",
+        metavar="DATA",
+        default=None,
+        help="instead of closed-loop runs: the action error on the held-out split of the datasets the model "
+        "was trained on, per action dimension, beside no-vision baselines; writes open_loop.json",
+    )
     parser.add_argument("--llm-url", default=None, help="OpenAI-compatible endpoint for --human llm / the judge")
     parser.add_argument("--llm-model", default=None, help="model name at --llm-url")
 
@@ -42,8 +50,15 @@ def run(args: argparse.Namespace) -> int:
     if not (Path(args.checkpoint) / "config.json").is_file():
         sys.stderr.write(f"collabvla eval: error: no checkpoint at {args.checkpoint!r} (missing config.json)\n")
         return 2
+    for datasets in (args.context_reflection, args.open_loop):
+        missing = [d for d in datasets or () if not (Path(d) / "meta" / "info.json").is_file()]
+        if missing:
+            sys.stderr.write(f"collabvla eval: error: not a LeRobot dataset: {missing[0]!r} (no meta/info.json)\n")
+            return 2
     if args.context_reflection:
         return _context_reflection(args)
+    if args.open_loop:
+        return _open_loop(args)
     tasks = TASKS if args.tasks == ["all"] else tuple(args.tasks)
     try:
         config = EvalConfig(
@@ -81,14 +96,26 @@ def _context_reflection(args: argparse.Namespace) -> int:
     from collabvla.eval.judge import JudgeConfig, LLMJudge
     from collabvla.model.collabvla import CollabVLA
 
-    missing = [d for d in args.context_reflection if not (Path(d) / "meta" / "info.json").is_file()]
-    if missing:
-        sys.stderr.write(f"collabvla eval: error: not a LeRobot dataset: {missing[0]!r} (no meta/info.json)\n")
-        return 2
     judge = LLMJudge(JudgeConfig(args.llm_url, args.llm_model)) if args.llm_url and args.llm_model else None
     model = CollabVLA.from_pretrained(args.checkpoint)
     results = evaluate_context_reflection(model, args.context_reflection, judge=judge, seed=args.seed)
     path = write_context_reflection(results, args.out)
     print(json.dumps({k: v for k, v in results.items() if k != "examples"}, indent=2))
+    print(f"results: {path}")
+    return 0
+
+
+def _open_loop(args: argparse.Namespace) -> int:
+    from collabvla.eval.open_loop import evaluate_open_loop, render_open_loop, write_open_loop
+    from collabvla.model.collabvla import CollabVLA
+
+    model = CollabVLA.from_pretrained(args.checkpoint)
+    try:
+        results = evaluate_open_loop(model, args.open_loop, seed=args.seed % 2**31)
+    except ValueError as exc:
+        sys.stderr.write(f"collabvla eval: error: {exc}\n")
+        return 2
+    path = write_open_loop(results, args.out)
+    print(render_open_loop(results))
     print(f"results: {path}")
     return 0

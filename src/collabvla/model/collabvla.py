@@ -238,18 +238,11 @@ class CollabVLA(nn.Module):
         self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
     ) -> dict[str, torch.Tensor]:
         """Losses of the current stage: {"loss", "lang", "diff"} (stage 1) or {"loss", "ref", "ask"} (stage 2)."""
-        self._check_batch(batch)
         dev = self.device
-        ids = batch["input_ids"].to(dev)
-        labels = batch["labels"].to(dev)
-        feats = self.encode_images(batch["pixel_values"])
-        emb = self.embed(ids, feats, batch["proprio"].to(dev))
-        ctx = RoutingContext(self.routing_mode, context_mask=batch["context_mask"].to(dev))
-        hidden = self.run_language_model(emb, ctx, attention_mask=batch["attention_mask"].to(dev))
-        logits = self.logits(hidden)
-        token_loss = F.cross_entropy(
-            logits[:, :-1].flatten(0, 1).float(), labels[:, 1:].flatten(), ignore_index=IGNORE_INDEX
-        )
+        hidden, ids, labels = self._teacher_forced_hidden(batch)
+        targets = labels[:, 1:]
+        supervised = targets != IGNORE_INDEX  # the LM head runs only where a next token is supervised
+        token_loss = F.cross_entropy(self.logits(hidden[:, :-1][supervised]).float(), targets[supervised])
         pooled = self.pool_reflection(hidden, ids, labels, batch["context_mask"].to(dev))
         w = self.config.loss
         if self.stage == 1:
@@ -269,6 +262,28 @@ class CollabVLA(nn.Module):
             raise InputError("batch: stage 2 needs 'ask_label' (y in {0, 1} for L_ask)")
         ask = F.binary_cross_entropy_with_logits(self.ask_head(pooled).float(), batch["ask_label"].to(dev).float())
         return {"loss": w.ref * token_loss + w.ask * ask, "ref": token_loss, "ask": ask}
+
+    def _teacher_forced_hidden(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        """Final hidden states (B, L, d) of a collated batch, with its input ids and labels on the device."""
+        self._check_batch(batch)
+        dev = self.device
+        ids = batch["input_ids"].to(dev)
+        feats = self.encode_images(batch["pixel_values"])
+        emb = self.embed(ids, feats, batch["proprio"].to(dev))
+        ctx = RoutingContext(self.routing_mode, context_mask=batch["context_mask"].to(dev))
+        hidden = self.run_language_model(emb, ctx, attention_mask=batch["attention_mask"].to(dev))
+        return hidden, ids, batch["labels"].to(dev)
+
+    @torch.no_grad()
+    def teacher_forced_actions(
+        self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """Action chunks (B, k, action_dim), normalised, sampled after each sample's own reflection text
+        (teacher forcing, no decoding): the open-loop check of the action path (``collabvla.eval.open_loop``)."""
+        hidden, ids, labels = self._teacher_forced_hidden(batch)
+        pooled = self.pool_reflection(hidden, ids, labels, batch["context_mask"].to(self.device))
+        latent = self.latent_actions(hidden, ids)
+        return self.action_expert.sample(latent, self._film(pooled), generator=generator)
 
     def _film(self, pooled: torch.Tensor) -> torch.Tensor | None:
         return pooled if self.config.action_expert.use_film else None

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from collabvla.sim.catalogue import CATEGORIES
 from collabvla.sim.experts import GRIPPER_CLOSED, Ask, Hold, Move, ScriptedExpert
 from collabvla.sim.fetch import CARRY_HEIGHT, FETCH_REGION
 
@@ -33,6 +34,10 @@ FINGER_REACH = 0.031  # the fingertips reach this far below the tool centre poin
 MIN_GRASP_Z = 0.038  # so the tool centre point never goes lower than this (fingertips just above the table)
 NEAR_OFFSET = 0.08  # centre distance at which "near" puts an item beside its target (the check is < 0.10)
 PLACE_CLEARANCE = 0.012  # release height of an item's bottom above the surface it goes on
+# A sphere (the apple) is released almost touching: PhysX has no rolling friction, so any speed it picks up
+# falling 1.2 cm off the opening fingers keeps it rolling (away from where "near" put it).
+ROUND_PLACE_CLEARANCE = 0.002
+APPROACH_CLEARANCE = 0.03  # the open fingertips pass this far over the top of the item they go down to
 FETCH_NOISE_SCALE = 0.5  # of run_expert's action noise, on the motion dimensions (module docstring)
 
 
@@ -59,8 +64,10 @@ class FetchPickPlaceExpert(ScriptedExpert):
     def pick(self, item: str, index: int):
         plan = f"pick up the {item}"
         g = self.grasp_point(item)
-        # approach from above at a height that clears the other objects (a tower, say), then go straight down
-        yield Move(np.array([g[0], g[1], max(g[2] + ABOVE, self.clear_z(item))]), GRIPPER_OPEN, plan, index,
+        # approach from above at a height that clears the other objects (a tower, say) and the item itself (a
+        # can is 8 cm tall: sweeping in 1 cm over its top, a noisy step tips it over), then go straight down
+        own = self.env.object_top_z(item) + FINGER_REACH + APPROACH_CLEARANCE
+        yield Move(np.array([g[0], g[1], max(g[2] + ABOVE, own, self.clear_z(item))]), GRIPPER_OPEN, plan, index,
                    tol=0.012, max_steps=30)
         yield Move(self.grasp_point(item), GRIPPER_OPEN, plan, index, tol=0.008, max_steps=15)
         yield Hold(GRIPPER_CLOSED, 4, plan, index)
@@ -75,7 +82,9 @@ class FetchPickPlaceExpert(ScriptedExpert):
         # centre it across y, not along x), so that the item, not the hand, ends up over ``xy``
         offset = env.tcp_position() - env.object_position(item)
         x, y = xy[0] + offset[0], xy[1] + offset[1]
-        z = surface_z + env.half_extents(item)[2] + PLACE_CLEARANCE + offset[2]
+        round_item = CATEGORIES[env.hidden_script.object(item).category].shape == "sphere"
+        z = surface_z + env.half_extents(item)[2] + (ROUND_PLACE_CLEARANCE if round_item else PLACE_CLEARANCE) \
+            + offset[2]
         carry = max(self.carry_z(item), z)
         yield Move(np.array([x, y, carry]), GRIPPER_CLOSED, plan, index, tol=0.015, max_steps=30)
         yield Move(np.array([x, y, z]), GRIPPER_CLOSED, plan, index, tol=0.01, max_steps=15)
