@@ -163,7 +163,12 @@ class ActionExpert(nn.Module):
         noisy = scheduler.add_noise(actions, noise, t)
         pred = self(noisy, t, latent_actions, reflection)
         kind = self.config.prediction_type
-        target = noise if kind == "epsilon" else actions if kind == "sample" else scheduler.get_velocity(actions, noise, t)
+        if kind == "epsilon":
+            target = noise
+        elif kind == "sample":
+            target = actions
+        else:
+            target = scheduler.get_velocity(actions, noise, t)
         return F.mse_loss(pred, target)
 
     @torch.no_grad()
