@@ -59,3 +59,17 @@ def test_cli_refuses_a_folder_that_is_not_a_dataset(tmp_path):
            "--out", str(tmp_path / "o")]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     assert proc.returncode == 2 and "not a LeRobot dataset" in proc.stderr
+
+
+def test_sensitivity_finds_the_input_the_actions_depend_on(scene, monkeypatch):
+    root, model = scene
+    k, dims = model.config.chunk_size, model.config.action_dim
+
+    def reads_proprio_only(self, batch, generator=None):
+        return batch["proprio"][:, None, :dims].expand(-1, k, -1)
+
+    monkeypatch.setattr(CollabVLA, "teacher_forced_actions", reads_proprio_only)
+    out = evaluate_open_loop(model, [root], max_samples=12, progress=False)["sensitivity"]
+    assert set(out) == {"image", "goal", "proprio"}
+    assert out["image"] == [0.0] * dims and out["goal"] == [0.0] * dims
+    assert max(out["proprio"]) > 0.0

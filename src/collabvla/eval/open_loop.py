@@ -13,10 +13,16 @@ action dimension and for the chunk's first step. Beside it, three baselines that
 A model that beats ``nearest_proprio`` on the motion dimensions has learned something from the image and the
 goal (where the target is); one that only matches it has learned the phase from proprioception (e.g. when to
 close the gripper) and nothing else.
+
+``sensitivity`` says which inputs the action path reads: for each of the camera images (``[NOW]`` and
+``[PAST]`` together), the goal text and the proprioception, the inputs of every sample are swapped with another
+sample's and the chunks sampled again with the same noise; the mean |change| per action dimension is reported
+(0: the input is ignored).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from collections.abc import Sequence
@@ -77,6 +83,7 @@ def evaluate_open_loop(
         proprio.append(batch["proprio"].numpy())
     pred, gt, prop = np.concatenate(preds), np.concatenate(gts), np.concatenate(proprio)
 
+    sensitivity = _sensitivity(model, [heldout[int(i)] for i in picks[:batch_size]], seed)
     train_prop, train_act = _proprio_and_actions(train)
     nearest = ((prop[:, None] - train_prop[None]) ** 2).sum(-1).argmin(1)
     mean_chunk = np.broadcast_to(train_act.mean(0), gt.shape)
@@ -90,7 +97,31 @@ def evaluate_open_loop(
             "mean": _l1(mean_chunk, gt),
             "nearest_proprio": _l1(train_act[nearest], gt),
         },
+        "sensitivity": sensitivity,
     }
+
+
+SWAPS = {"image": ("image", "past_image"), "goal": ("goal_text", "goal_images"), "proprio": ("proprio",)}
+
+
+def _sensitivity(model: Any, samples: list, seed: int) -> dict[str, list[float]]:
+    """Mean |change| of the sampled chunk per action dimension when one input is swapped across samples."""
+    if len(samples) < 2:
+        return {}
+
+    def sample(batch_samples: list) -> torch.Tensor:
+        batch = model.processor.collate(batch_samples)
+        return model.teacher_forced_actions(batch, generator=torch.Generator().manual_seed(seed)).float()
+
+    base = sample(samples)
+    out = {}
+    for name, fields in SWAPS.items():
+        swapped = [
+            dataclasses.replace(s, **{f: getattr(samples[(i + 1) % len(samples)], f) for f in fields})
+            for i, s in enumerate(samples)
+        ]
+        out[name] = [float(v) for v in (sample(swapped) - base).abs().mean(dim=(0, 1))]
+    return out
 
 
 def render_open_loop(results: dict[str, Any]) -> str:
@@ -104,6 +135,8 @@ def render_open_loop(results: dict[str, Any]) -> str:
         rows.append(f"| {name} | {r['chunk_l1']:.3f} | {r['first_step_l1']:.3f} | {cells} |")
     mean_abs = " | ".join(f"{v:.3f}" for v in results["mean_abs_action"])
     rows.append(f"| mean abs action | | | {mean_abs} |")
+    for name, change in results.get("sensitivity", {}).items():
+        rows.append(f"| change when the {name} is swapped | | | " + " | ".join(f"{v:.3f}" for v in change) + " |")
     return "\n".join(rows) + f"\n\n{results['samples']} held-out samples from {results['heldout_episodes']} episodes"
 
 

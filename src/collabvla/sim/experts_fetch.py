@@ -7,8 +7,9 @@ Fetch's action has Panda's layout (``collabvla.sim.fetch``), so these experts us
   ambiguous "which" episodes) -> above the item -> down -> close -> lift -> (ask where, ambiguous "where"
   episodes) -> then by relation: ``lifted`` holds the item up (or, when a later subgoal follows, puts it back
   where it was), ``near`` sets it down beside the target on the freest side, ``on`` sets it on the target's top.
-* :class:`FetchDrawerExpert` (``open_close_drawer``): (ask which drawer) -> above the knob -> down -> close
-  on the knob -> pull it out along -x (open) or push it in along +x (close) -> let go -> up.
+* :class:`FetchDrawerExpert` (``open_close_drawer``): (ask which drawer) -> above the knob's outer half ->
+  down (without noise) -> close on the knob -> pull it out along -x (open) or push it in along +x (close)
+  -> let go -> up.
 
 Action noise: ``run_expert`` executes the expert's action plus Gaussian noise on the motion dimensions. Fetch's
 stiff ee-position controller follows each noisy step almost fully, so at the base's 1 cm the release point of
@@ -153,6 +154,10 @@ class FetchDrawerExpert(ScriptedExpert):
     # Pinch the knob this far above its centre: the palm (3 cm above the tool centre point, 8 cm deep along x)
     # then clears the cabinet's top while the fingers (down to 3 cm below it) still hold the knob.
     knob_grip_height = 0.015
+    # ... and this far out from its centre (towards -x, its free end; the knob sticks out 5 cm): pinched at the
+    # centre, a noisy approach 1 cm towards the cabinet set a fingertip on the cabinet's front edge, and the
+    # hand, pressing down on it, stuck there (3 of 10 long-horizon episodes failed so)
+    knob_grip_out = 0.01
 
     def solve(self):
         env = self.env
@@ -164,9 +169,9 @@ class FetchDrawerExpert(ScriptedExpert):
                 answer = yield Ask(amb.question, f"ask which drawer to {verb}", i)
                 name = self.resolve_answer(answer, amb.candidates)
             plan = f"{verb} the {name}"
-            grip = np.array([0.0, 0.0, self.knob_grip_height])
+            grip = np.array([-self.knob_grip_out, 0.0, self.knob_grip_height])
             yield Move(env.knob_position(name) + grip + [0, 0, ABOVE], GRIPPER_OPEN, plan, i, tol=0.012, max_steps=30)
-            yield Move(env.knob_position(name) + grip, GRIPPER_OPEN, plan, i, tol=0.006, max_steps=15)
+            yield Move(env.knob_position(name) + grip, GRIPPER_OPEN, plan, i, tol=0.006, max_steps=15, noisy=False)
             yield Hold(GRIPPER_CLOSED, 4, plan, i)
             travel = env.drawer_travel(name)
             now = env.drawer_opening(name)
