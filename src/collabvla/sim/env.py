@@ -39,6 +39,7 @@ from collabvla.sim.catalogue import CATEGORIES
 from collabvla.sim.primitives import build_scene_object
 from collabvla.sim.scripts import HiddenScript, Subgoal
 from collabvla.sim.variants import resolve_variant
+from collabvla.sim.vulkan import default_render_backend
 
 POLICY_CAMERA = "policy_camera"
 _TEXT_CHARSET = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.;:'?!-()")
@@ -90,7 +91,7 @@ class CollabSimEnv(BaseEnv):
         kwargs.setdefault("robot_uids", self.robot_uid)
         kwargs.setdefault("control_mode", self.control_mode_default)
         kwargs.setdefault("sim_backend", "physx_cpu")
-        kwargs.setdefault("render_backend", "cpu")
+        kwargs.setdefault("render_backend", default_render_backend())
         kwargs.setdefault("obs_mode", "rgb")
         kwargs.setdefault("reconfiguration_freq", 1)
         super().__init__(*args, **kwargs)

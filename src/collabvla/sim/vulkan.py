@@ -49,6 +49,15 @@ def configure_vulkan() -> str:
     return "no Vulkan driver found"
 
 
+def default_render_backend() -> str:
+    """ManiSkill's ``render_backend`` for Collab-Sim envs: ``"gpu"`` when the Vulkan driver in use is NVIDIA's
+    (``VK_ICD_FILENAMES`` names it, or it is unset and NVIDIA's ICD is installed), else ``"cpu"`` (lavapipe)."""
+    icd = os.environ.get("VK_ICD_FILENAMES")
+    if icd:
+        return "gpu" if "nvidia" in icd.lower() else "cpu"
+    return "gpu" if gpu_icd_present() else "cpu"
+
+
 def vulkan_help() -> str:
     """What to do when SAPIEN cannot create a Vulkan device."""
     return (
