@@ -23,3 +23,7 @@ def test_quickstart_smallest_budget_runs_end_to_end(tmp_path):
     assert (out / "report" / "table2.md").is_file()
     no_ask = json.loads((out / "models" / "no_ask" / "config.json").read_text())
     assert no_ask["use_ask"] is False and no_ask["ablation"] == "no_ask"
+    steps = [json.loads(line)["cmd"] for line in (out / "steps.jsonl").read_text().splitlines()]
+    stage1 = next(c for c in steps if "train" in c and c[c.index("--stage") + 1] == "1")
+    assert stage1[stage1.index("--lr") + 1] == "1e-3" and stage1[stage1.index("--batch-size") + 1] == "16"
+    assert any("--open-loop" in c for c in steps)
