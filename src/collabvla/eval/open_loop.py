@@ -68,23 +68,22 @@ def evaluate_open_loop(
         raise ValueError(f"max_samples and batch_size must be positive, got {max_samples}, {batch_size}")
     model.eval()
     heldout = stage_dataset(model.config, roots, 1, split="heldout", seed=seed)
-    train = stage_dataset(model.config, roots, 1, split="train", seed=seed)
     if len(heldout) == 0:
         raise ValueError("the held-out split has no successful demo frames to compare with (collect more episodes)")
     rng = np.random.default_rng(seed)
     picks = np.sort(rng.choice(len(heldout), size=min(max_samples, len(heldout)), replace=False))
+    chosen = [heldout[int(i)] for i in picks]
     generator = torch.Generator().manual_seed(seed)
     preds, gts, proprio = [], [], []
-    for start in tqdm(range(0, len(picks), batch_size), desc="open-loop actions", disable=not progress):
-        samples = [heldout[int(i)] for i in picks[start : start + batch_size]]
-        batch = model.processor.collate(samples)
+    for start in tqdm(range(0, len(chosen), batch_size), desc="open-loop actions", disable=not progress):
+        batch = model.processor.collate(chosen[start : start + batch_size])
         preds.append(model.teacher_forced_actions(batch, generator=generator).float().cpu().numpy())
         gts.append(batch["actions"].numpy())
         proprio.append(batch["proprio"].numpy())
     pred, gt, prop = np.concatenate(preds), np.concatenate(gts), np.concatenate(proprio)
 
-    sensitivity = _sensitivity(model, [heldout[int(i)] for i in picks[:batch_size]], seed)
-    train_prop, train_act = _proprio_and_actions(train)
+    sensitivity = _sensitivity(model, chosen[:batch_size], seed)
+    train_prop, train_act = _proprio_and_actions(stage_dataset(model.config, roots, 1, split="train", seed=seed))
     nearest = ((prop[:, None] - train_prop[None]) ** 2).sum(-1).argmin(1)
     mean_chunk = np.broadcast_to(train_act.mean(0), gt.shape)
     return {

@@ -84,8 +84,8 @@ class FetchPickPlaceExpert(ScriptedExpert):
         offset = env.tcp_position() - env.object_position(item)
         x, y = xy[0] + offset[0], xy[1] + offset[1]
         round_item = CATEGORIES[env.hidden_script.object(item).category].shape == "sphere"
-        z = surface_z + env.half_extents(item)[2] + (ROUND_PLACE_CLEARANCE if round_item else PLACE_CLEARANCE) \
-            + offset[2]
+        clearance = ROUND_PLACE_CLEARANCE if round_item else PLACE_CLEARANCE
+        z = surface_z + env.half_extents(item)[2] + clearance + offset[2]
         carry = max(self.carry_z(item), z)
         yield Move(np.array([x, y, carry]), GRIPPER_CLOSED, plan, index, tol=0.015, max_steps=30)
         yield Move(np.array([x, y, z]), GRIPPER_CLOSED, plan, index, tol=0.01, max_steps=15)
