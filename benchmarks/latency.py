@@ -70,7 +70,9 @@ def floor_ms(model: CollabVLA, steps: int, instruction: str) -> float:
         with torch.no_grad():
             now = model.encode_images(p.pixels([o.image]))
             state = model.prefill(p.context_ids(instruction, 0), torch.cat([now, now]), torch.as_tensor(o.proprio))
-            model.sample_actions(state.last_hidden[None].expand(model.config.num_act_queries, -1), state.last_hidden)
+            model.sample_actions(
+                state.last_hidden[None].expand(model.config.num_act_queries, -1), state.last_hidden, now_features=now[0]
+            )
         if i >= 3:
             times.append(time.perf_counter() - t)
     return 1000 * statistics.median(times)

@@ -74,9 +74,12 @@ def main() -> None:
         rows.append((f"training forward+backward, batch {batch_size}", f"{_median_ms(train_step, args.runs):.1f} ms"))
         latent = torch.randn(batch_size, cfg.num_act_queries, model.hidden_size)
         refl = torch.randn(batch_size, model.hidden_size)
+        obs = torch.randn(batch_size, model.processor.tokens_per_image, model.hidden_size)
+        obs = obs if model.action_expert.num_observation_tokens else None
         g = torch.Generator().manual_seed(0)
         sample_ms = _median_ms(
-            lambda lt=latent, r=refl, gen=g: model.action_expert.sample(lt, r, generator=gen), args.runs
+            lambda lt=latent, r=refl, o=obs, gen=g: model.action_expert.sample(lt, r, generator=gen, observation=o),
+            args.runs,
         )
         rows.append(
             (

@@ -98,8 +98,14 @@ class ActionExpertConfig:
     inference_steps: int = 10  # DDIM sampling steps
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: Literal["epsilon", "sample", "v_prediction"] = "sample"  # L_diff's target (action_expert.py)
+    # Also cross-attend to the current frame's projected vision features (our addition for models trained from
+    # scratch, off in the paper's preset; action_expert.py): the actions then read the image directly.
+    observation_memory: bool = False
+    noise_samples: int = 1  # noisy copies of each chunk per step in L_diff (action_expert.py)
 
     def __post_init__(self) -> None:
+        if self.noise_samples < 1:
+            raise ConfigError(f"action_expert.noise_samples: must be >= 1, got {self.noise_samples}")
         if self.prediction_type not in PREDICTION_TYPES:
             raise ConfigError(
                 f"action_expert.prediction_type: expected one of {PREDICTION_TYPES}, got {self.prediction_type!r}"
@@ -266,6 +272,7 @@ def _tiny() -> CollabVLAConfig:
         name="tiny",
         image_size=64,
         backbone=BackboneConfig(train_vision=True),
+        action_expert=ActionExpertConfig(observation_memory=True, noise_samples=4),
     )
 
 

@@ -29,7 +29,7 @@ from collabvla.sim.names import TASKS
 
 DEFAULT_TASK = "put_carrot_on_plate"
 # Shares of the time budget: stage 1, stage 2 (collection and evaluation are sized by episode counts).
-STAGE1_SHARE, STAGE2_SHARE = 0.55, 0.10
+STAGE1_SHARE, STAGE2_SHARE = 0.52, 0.10
 # Stage-1 optimiser settings for tiny (LoRA, DiT and vision tower from scratch learn faster at 1e-3 than at 3e-4).
 STAGE1_LR, BATCH_SIZE = "1e-3", "16"
 
@@ -113,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     log = out / "steps.jsonl"
     exe = [sys.executable, "-m", "collabvla.cli"]
-    demos = args.demos or max(6, round(args.minutes * 1.6))
+    demos = args.demos or max(6, round(args.minutes * 3.2))
     print(
         f"CollabVLA quickstart: task {args.task}, {demos} demos per variant, budget {args.minutes:g} min, "
         f"{args.episodes} eval episodes per model"

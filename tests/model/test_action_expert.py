@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from collabvla.config import ActionExpertConfig
+from collabvla.errors import ConfigError
 from collabvla.model.action_expert import ActionExpert
 
 D = 32
@@ -53,6 +54,28 @@ def test_cross_attention_conditions_the_output(inputs):
     with torch.no_grad():
         a, b = dit(x, t, z, r), dit(x, t, z + torch.randn_like(z), r)
     assert not torch.allclose(a, b, atol=1e-4)
+
+
+def test_observation_memory_conditions_the_output(inputs):
+    x, t, z, r = inputs
+    torch.manual_seed(0)
+    cfg = ActionExpertConfig(hidden_size=32, num_layers=2, num_heads=4, observation_memory=True)
+    dit = ActionExpert(cfg, action_dim=4, chunk_size=8, num_latents=3, cond_dim=D, num_observation_tokens=5).eval()
+    obs = torch.randn(2, 5, D, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        a, b = dit(x, t, z, r, obs), dit(x, t, z, r, obs + torch.randn_like(obs))
+        c = dit(x, t, z + torch.randn_like(z), r, obs)
+    assert not torch.allclose(a, b, atol=1e-4)  # the image features reach the actions
+    assert not torch.allclose(a, c, atol=1e-4)  # and z still does
+    with pytest.raises(ValueError, match="observation memory needs"):
+        dit(x, t, z, r)
+    with pytest.raises(ValueError, match="observation memory needs"):
+        dit(x, t, z, r, obs[:, :4])
+    # off (the paper's expert): no observation parameters, and the features are not used
+    off = _expert()
+    assert off.num_observation_tokens == 0 and not hasattr(off, "observation_in")
+    with torch.no_grad():
+        torch.testing.assert_close(off(x, t, z, r, obs), off(x, t, z, r))
 
 
 def test_timestep_conditions_the_output(inputs):
@@ -112,3 +135,21 @@ def test_loss_regresses_the_configured_target(inputs, kind, monkeypatch):
     assert float(dit.loss(actions, z, r, noise=noise, timesteps=steps)) == pytest.approx(0.0, abs=1e-10)
     monkeypatch.setattr(ActionExpert, "forward", lambda self, *a: target + 0.5)
     assert float(dit.loss(actions, z, r, noise=noise, timesteps=steps)) == pytest.approx(0.25, rel=1e-5)
+
+
+def test_noise_samples_average_the_loss_over_draws(inputs):
+    """With noise_samples = R, L_diff is the mean of the R single-draw losses, each with its own noise and
+    timestep; the conditioning is shared (repeated per draw)."""
+    _, _, z, r = inputs
+    single = _expert()
+    multi = _expert(noise_samples=3)
+    multi.load_state_dict(single.state_dict())
+    actions = torch.rand(2, 8, 4) * 2 - 1
+    noise = torch.randn(2, 3, 8, 4, generator=torch.Generator().manual_seed(7))
+    steps = torch.tensor([[5, 40, 90], [70, 1, 30]])
+    with torch.no_grad():
+        got = multi.loss(actions, z, r, noise=noise, timesteps=steps)
+        each = [single.loss(actions, z, r, noise=noise[:, i], timesteps=steps[:, i]) for i in range(3)]
+    torch.testing.assert_close(got, torch.stack(each).mean())
+    with pytest.raises(ConfigError, match="noise_samples"):
+        ActionExpertConfig(noise_samples=0)

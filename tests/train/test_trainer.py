@@ -37,8 +37,9 @@ def test_stage1_loss_decreases_over_30_steps(tmp_path):
     result = train(model, dataset, _cfg(steps=30, lr=5e-3, warmup_steps=3, plot=True), tmp_path)
     rows = _rows(tmp_path)
     assert [r["step"] for r in rows] == list(range(1, 31))
-    # Measured here: loss 7.03 -> 5.20, lang 5.70 -> 4.98 (only the Control LoRA learns it), diff 1.33 -> 0.21.
-    for key, factor in (("loss", 0.85), ("lang", 0.92), ("diff", 0.5)):
+    # Measured here (means of the first and last 5 steps): loss 6.09 -> 5.20, lang 5.65 -> 4.95 (only the Control
+    # LoRA learns it), diff 0.44 -> 0.25 (4 noise draws per chunk; 8 random-action samples to memorise).
+    for key, factor in (("loss", 0.9), ("lang", 0.92), ("diff", 0.7)):
         first = sum(r[key] for r in rows[:5]) / 5
         last = sum(r[key] for r in rows[-5:]) / 5
         assert last < factor * first, (key, first, last)

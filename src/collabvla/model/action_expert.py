@@ -13,6 +13,13 @@ reached a held-out chunk L1 of 0.17 with it against 0.37 with ``"epsilon"`` (the
 0.28; docs/model.md): with few training steps an epsilon-predictor's small errors at high noise become large
 errors in the sampled chunk, while an x0-predictor starts from the conditional mean.
 
+Observation memory (``ActionExpertConfig.observation_memory``, our addition, on in ``tiny``): the memory also
+holds the current frame's projected vision features (the [NOW] image tokens as the LM receives them, with
+their own position embeddings), as pi0's action expert attends to the image prefix. The paper's expert reads the
+image only through z, which works when z comes from a pretrained VLM; a VLM trained from scratch on ~100 demos
+did not learn to route the image into z (on the quickstart data the sampled actions moved by 0.003 when the
+images were swapped, by 0.2 when the proprio was; docs/model.md).
+
 Schedules and samplers are diffusers': DDPM for training (many timesteps), DDIM for sampling (few steps).
 Schedulers hold per-call state, so one is created per sampling call and never kept on the module.
 """
@@ -36,6 +43,17 @@ def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -
     args = t.float()[:, None] * freqs[None]
     emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
     return F.pad(emb, (0, dim % 2))
+
+
+def grid_embedding(n: int, dim: int) -> torch.Tensor:
+    """2-D sin-cos position codes (n, dim) of a square grid of n tokens in row-major order (half per axis)."""
+    side = math.isqrt(n)
+    if side * side != n:
+        return torch.randn(n, dim) * 0.02  # not a square grid: learned from small random values
+    rows, cols = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
+    half = dim // 2
+    emb = torch.cat([timestep_embedding(rows.flatten(), half), timestep_embedding(cols.flatten(), dim - half)], -1)
+    return emb
 
 
 class FiLM(nn.Module):
@@ -86,7 +104,15 @@ class DiTBlock(nn.Module):
 class ActionExpert(nn.Module):
     """epsilon_phi(x_s, z, s | reflection): the DiT denoiser with its training loss and sampler."""
 
-    def __init__(self, config: ActionExpertConfig, action_dim: int, chunk_size: int, num_latents: int, cond_dim: int):
+    def __init__(
+        self,
+        config: ActionExpertConfig,
+        action_dim: int,
+        chunk_size: int,
+        num_latents: int,
+        cond_dim: int,
+        num_observation_tokens: int = 0,
+    ):
         super().__init__()
         self.config = config
         self.action_dim, self.chunk_size = action_dim, chunk_size
@@ -96,6 +122,11 @@ class ActionExpert(nn.Module):
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         self.memory_in = nn.Linear(cond_dim, d)
         self.memory_pos = nn.Parameter(torch.randn(num_latents, d) * 0.02)
+        self.num_observation_tokens = num_observation_tokens if config.observation_memory else 0
+        if self.num_observation_tokens:
+            self.observation_in = nn.Linear(cond_dim, d)
+            # initialised with 2-D sin-cos codes of the token grid (MAE's), so attention can read where a token is
+            self.observation_pos = nn.Parameter(grid_embedding(self.num_observation_tokens, d))
         self.blocks = nn.ModuleList(
             DiTBlock(d, config.num_heads, config.mlp_ratio, cond_dim, config.use_film) for _ in range(config.num_layers)
         )
@@ -109,12 +140,21 @@ class ActionExpert(nn.Module):
         timesteps: torch.Tensor,
         latent_actions: torch.Tensor,
         reflection: torch.Tensor | None,
+        observation: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Predicted noise (B, k, action_dim). ``latent_actions``: (B, K, cond_dim); ``reflection``: (B, cond_dim)."""
+        """The prediction (B, k, action_dim) of ``prediction_type``. ``latent_actions``: (B, K, cond_dim);
+        ``reflection``: (B, cond_dim); ``observation``: (B, T, cond_dim), required with the observation memory."""
         d = self.config.hidden_size
         x = self.action_in(noisy_actions) + self.action_pos[None]
         x = x + self.time_mlp(timestep_embedding(timesteps, d))[:, None, :]
         memory = self.memory_in(latent_actions) + self.memory_pos[None, : latent_actions.shape[1]]
+        if self.num_observation_tokens:
+            n = self.num_observation_tokens
+            if observation is None or observation.ndim != 3 or observation.shape[1] != n:
+                got = None if observation is None else tuple(observation.shape)
+                raise ValueError(f"observation: the observation memory needs (B, {n}, cond_dim) features, got {got}")
+            obs = self.observation_in(observation.to(memory.dtype)) + self.observation_pos[None]
+            memory = torch.cat([memory, obs], dim=1)
         for block in self.blocks:
             x = block(x, memory, reflection)
         return self.action_out(self.norm_out(x))
@@ -146,22 +186,34 @@ class ActionExpert(nn.Module):
         generator: torch.Generator | None = None,
         noise: torch.Tensor | None = None,
         timesteps: torch.Tensor | None = None,
+        observation: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """L_diff (eq. 6): x_s = alpha_s tau + sigma_s eps at a random s; MSE between eps and its prediction.
 
-        ``noise`` (B, k, action_dim) and ``timesteps`` (B,) may be given per sample (the trainer does, so that
-        multi-process runs draw what one process would); otherwise they are drawn from ``generator``.
+        Each chunk is noised ``config.noise_samples`` (R) times, at R timesteps: the DiT then learns R times
+        per forward of the VLM, which costs far more than the DiT. ``noise`` (B, R, k, action_dim) or, for
+        R = 1, (B, k, action_dim), and ``timesteps`` (B, R) or (B,) may be given per sample (the trainer does,
+        so that multi-process runs draw what one process would); otherwise they are drawn from ``generator``.
         """
         scheduler = self.training_scheduler()
-        b = actions.shape[0]
+        b, r = actions.shape[0], self.config.noise_samples
         if noise is None:
-            noise = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
+            shape = (b, r, *actions.shape[1:])
+            noise = torch.randn(shape, generator=generator, device=actions.device, dtype=actions.dtype)
         if timesteps is None:
-            timesteps = torch.randint(0, self.config.train_timesteps, (b,), generator=generator, device=actions.device)
-        t = timesteps.to(actions.device)
-        noise = noise.to(device=actions.device, dtype=actions.dtype)
+            steps = self.config.train_timesteps
+            timesteps = torch.randint(0, steps, (b, r), generator=generator, device=actions.device)
+        noise = noise.to(device=actions.device, dtype=actions.dtype).reshape(b * r, *actions.shape[1:])
+        t = timesteps.to(actions.device).reshape(b * r)
+
+        def rep(x: torch.Tensor | None) -> torch.Tensor | None:
+            return None if x is None or r == 1 else x.repeat_interleave(r, dim=0)
+
+        if r > 1:
+            actions, latent_actions = rep(actions), rep(latent_actions)
+            reflection, observation = rep(reflection), rep(observation)
         noisy = scheduler.add_noise(actions, noise, t)
-        pred = self(noisy, t, latent_actions, reflection)
+        pred = self(noisy, t, latent_actions, reflection, observation)
         kind = self.config.prediction_type
         if kind == "epsilon":
             target = noise
@@ -178,6 +230,7 @@ class ActionExpert(nn.Module):
         reflection: torch.Tensor | None,
         generator: torch.Generator | None = None,
         num_steps: int | None = None,
+        observation: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """An action chunk (B, k, action_dim) in normalised units, from Gaussian noise by DDIM."""
         scheduler = self.sampling_scheduler(num_steps)
@@ -186,6 +239,6 @@ class ActionExpert(nn.Module):
         x = torch.randn((b, self.chunk_size, self.action_dim), generator=generator, dtype=torch.float32)
         x = x.to(device=latent_actions.device, dtype=dtype)
         for t in scheduler.timesteps:
-            eps = self(x, t.expand(b).to(x.device), latent_actions, reflection)
+            eps = self(x, t.expand(b).to(x.device), latent_actions, reflection, observation)
             x = scheduler.step(eps, t, x).prev_sample
         return x.clamp(-1.0, 1.0)

@@ -115,10 +115,15 @@ class CollabVLA(nn.Module):
         self.proprio_encoder = ProprioEncoder(config.proprio_dim, d)
         self.act_queries = ActQueries(config.num_act_queries, d)
         self.ask_head = AskHead(d)
-        self.action_expert = ActionExpert(
-            config.action_expert, config.action_dim, config.chunk_size, config.num_act_queries, cond_dim=d
-        )
         self.processor = CollabProcessor(config, tokenizer, tokens_per_image(self.backbone, config.image_size))
+        self.action_expert = ActionExpert(
+            config.action_expert,
+            config.action_dim,
+            config.chunk_size,
+            config.num_act_queries,
+            cond_dim=d,
+            num_observation_tokens=self.processor.tokens_per_image,
+        )
         self.norm_stats: dict[str, Any] | None = None  # action/proprio normalisation, saved with the weights
         self.stage = 0
         self.set_stage(1)
@@ -239,7 +244,7 @@ class CollabVLA(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """Losses of the current stage: {"loss", "lang", "diff"} (stage 1) or {"loss", "ref", "ask"} (stage 2)."""
         dev = self.device
-        hidden, ids, labels = self._teacher_forced_hidden(batch)
+        hidden, ids, labels, observation = self._teacher_forced_hidden(batch)
         targets = labels[:, 1:]
         supervised = targets != IGNORE_INDEX  # the LM head runs only where a next token is supervised
         token_loss = F.cross_entropy(self.logits(hidden[:, :-1][supervised]).float(), targets[supervised])
@@ -256,6 +261,7 @@ class CollabVLA(nn.Module):
                 generator,
                 noise=batch.get("diffusion_noise"),
                 timesteps=batch.get("diffusion_timesteps"),
+                observation=observation,
             )
             return {"loss": w.lang * token_loss + w.act * diff, "lang": token_loss, "diff": diff}
         if "ask_label" not in batch:
@@ -264,7 +270,8 @@ class CollabVLA(nn.Module):
         return {"loss": w.ref * token_loss + w.ask * ask, "ref": token_loss, "ask": ask}
 
     def _teacher_forced_hidden(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
-        """Final hidden states (B, L, d) of a collated batch, with its input ids and labels on the device."""
+        """Final hidden states (B, L, d) of a collated batch, with its input ids and labels on the device, and the
+        [NOW] frames' vision features (B, T, d) for the DiT's observation memory (None when it is off)."""
         self._check_batch(batch)
         dev = self.device
         ids = batch["input_ids"].to(dev)
@@ -272,7 +279,17 @@ class CollabVLA(nn.Module):
         emb = self.embed(ids, feats, batch["proprio"].to(dev))
         ctx = RoutingContext(self.routing_mode, context_mask=batch["context_mask"].to(dev))
         hidden = self.run_language_model(emb, ctx, attention_mask=batch["attention_mask"].to(dev))
-        return hidden, ids, batch["labels"].to(dev)
+        return hidden, ids, batch["labels"].to(dev), self.now_features(emb, ids)
+
+    def now_features(self, embeds: torch.Tensor, ids: torch.Tensor) -> torch.Tensor | None:
+        """The [NOW] frame's image-slot embeddings (B, T, d), i.e. its projected vision features, for the
+        observation memory (None when it is off). The [NOW] image is every row's second image slot."""
+        if not self.action_expert.num_observation_tokens:
+            return None
+        t = self.processor.tokens_per_image
+        img = ids == self.processor.image_token_id
+        rank = img.cumsum(1) - 1
+        return embeds[img & (rank >= t) & (rank < 2 * t)].reshape(ids.shape[0], t, -1)
 
     @torch.no_grad()
     def teacher_forced_actions(
@@ -280,10 +297,10 @@ class CollabVLA(nn.Module):
     ) -> torch.Tensor:
         """Action chunks (B, k, action_dim), normalised, sampled after each sample's own reflection text
         (teacher forcing, no decoding): the open-loop check of the action path (``collabvla.eval.open_loop``)."""
-        hidden, ids, labels = self._teacher_forced_hidden(batch)
+        hidden, ids, labels, observation = self._teacher_forced_hidden(batch)
         pooled = self.pool_reflection(hidden, ids, labels, batch["context_mask"].to(self.device))
         latent = self.latent_actions(hidden, ids)
-        return self.action_expert.sample(latent, self._film(pooled), generator=generator)
+        return self.action_expert.sample(latent, self._film(pooled), generator=generator, observation=observation)
 
     def _film(self, pooled: torch.Tensor) -> torch.Tensor | None:
         return pooled if self.config.action_expert.use_film else None
@@ -422,10 +439,15 @@ class CollabVLA(nn.Module):
         pooled_reflection: torch.Tensor,
         generator: torch.Generator | None = None,
         num_steps: int | None = None,
+        now_features: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """An action chunk (k, action_dim), normalised, from the DiT conditioned on z and the reflection."""
+        """An action chunk (k, action_dim), normalised, from the DiT conditioned on z and the reflection.
+        ``now_features``: the current frame's vision features (T, d), which the observation memory needs."""
         film = self._film(pooled_reflection[None])
-        return self.action_expert.sample(latent[None], film, generator=generator, num_steps=num_steps)[0]
+        obs = None if now_features is None or not self.action_expert.num_observation_tokens else now_features[None]
+        return self.action_expert.sample(
+            latent[None], film, generator=generator, num_steps=num_steps, observation=obs
+        )[0]
 
     @torch.no_grad()
     def predict_step(
@@ -455,7 +477,7 @@ class CollabVLA(nn.Module):
             empty = torch.zeros(0)
             return Prediction(refl.text, prob, empty, empty, refl.pooled)
         latent = self.act_latents(state)
-        actions = self.sample_actions(latent, refl.pooled, generator)
+        actions = self.sample_actions(latent, refl.pooled, generator, now_features=feats[1])
         return Prediction(refl.text, prob, actions, latent, refl.pooled)
 
     # ------------------------------------------------------------------ save / load

@@ -142,7 +142,7 @@ class CollabPolicy:
             )
             timing["act"] = time.perf_counter() - t
         t = time.perf_counter()
-        actions = self.model.sample_actions(st.latent, st.pooled, self._generator, cfg.diffusion_steps)
+        actions = self.model.sample_actions(st.latent, st.pooled, self._generator, cfg.diffusion_steps, now[0])
         actions = actions.float().cpu().numpy()
         timing["dit"] = time.perf_counter() - t
         t = time.perf_counter()

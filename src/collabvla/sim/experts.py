@@ -95,6 +95,10 @@ class ScriptedExpert:
 
     gain: float = 1.0  # proportional gain from position error to action
     action_scale: float = 0.1  # metres per unit action (pd_ee_delta_pos)
+    # Top speed of the tool centre point (metres per control step); None: only the action bound limits it.
+    # A speed limit makes transit moves long runs of one steady action instead of a jump of two or three
+    # saturated steps, which is what a learned policy can imitate (docs/sim.md, "Expert speed").
+    max_speed: float | None = None
     noise_mask: tuple[float, ...] = (1.0, 1.0, 1.0, 0.0)
     settle_steps: int = 5  # still steps after the last command, for the last object to come to rest
 
@@ -117,7 +121,11 @@ class ScriptedExpert:
 
     def compose_action(self, delta: np.ndarray, gripper: float) -> np.ndarray:
         """The robot action for a desired tool-centre-point displacement ``delta`` (metres) and gripper."""
-        a = np.clip(self.gain * np.asarray(delta) / self.action_scale, -1.0, 1.0)
+        delta = np.asarray(delta, dtype=np.float64)
+        norm = float(np.linalg.norm(delta))
+        if self.max_speed is not None and norm > self.max_speed:
+            delta = delta * (self.max_speed / norm)
+        a = np.clip(self.gain * delta / self.action_scale, -1.0, 1.0)
         return np.array([a[0], a[1], a[2], gripper], dtype=np.float32)
 
     # -------------------------------------------------------------- helpers for solve()

@@ -19,6 +19,7 @@ ABOVE = 0.07  # approach height above a grasp or place point
 MIN_GRASP_Z = 0.008  # never drive the fingertips into the table
 RELEASE_CLEARANCE = 0.012  # on release the fingers open to the item's width plus this, not fully (neighbours)
 APPROACH_CLEARANCE = 0.026  # on approach the fingers open to the item's width plus this (room for small errors)
+MAX_SPEED = 0.03  # top tool-centre-point speed, metres per control step (ScriptedExpert.max_speed)
 
 
 def opening_command(opening: float) -> float:
@@ -31,6 +32,8 @@ def opening_command(opening: float) -> float:
 
 class PickPlaceExpert(ScriptedExpert):
     """Solves every subgoal of a put-on/in or stack script by pick and place (see the module docstring)."""
+
+    max_speed = MAX_SPEED
 
     def grasp_point(self, name: str) -> np.ndarray:
         p = self.env.object_position(name)

@@ -203,13 +203,13 @@ def diffusion_noise_for(order: DataOrder, micro_batch: int, model, seed: int) ->
     """
     epoch, positions = order.positions(micro_batch)
     cfg = model.config
-    steps = cfg.action_expert.train_timesteps
+    steps, r = cfg.action_expert.train_timesteps, cfg.action_expert.noise_samples
     noise, timesteps = [], []
     for pos in positions:
         g = torch.Generator().manual_seed((seed * 1_000_003 + epoch * 100_003 + pos) % 2**63)
-        noise.append(torch.randn(cfg.chunk_size, cfg.action_dim, generator=g))
-        timesteps.append(torch.randint(0, steps, (1,), generator=g))
-    return {"diffusion_noise": torch.stack(noise), "diffusion_timesteps": torch.cat(timesteps)}
+        noise.append(torch.randn(r, cfg.chunk_size, cfg.action_dim, generator=g))
+        timesteps.append(torch.randint(0, steps, (r,), generator=g))
+    return {"diffusion_noise": torch.stack(noise), "diffusion_timesteps": torch.stack(timesteps)}
 
 
 def peak_memory_mb(device: torch.device) -> float:
