@@ -74,7 +74,7 @@ def main() -> None:
         rows.append((f"training forward+backward, batch {batch_size}", f"{_median_ms(train_step, args.runs):.1f} ms"))
         latent = torch.randn(batch_size, cfg.num_act_queries, model.hidden_size)
         refl = torch.randn(batch_size, model.hidden_size)
-        obs = torch.randn(batch_size, model.processor.tokens_per_image, model.hidden_size)
+        obs = model.encode_images(torch.zeros(batch_size, 3, cfg.image_size, cfg.image_size), with_patches=True)[1]
         obs = obs if model.action_expert.num_observation_tokens else None
         g = torch.Generator().manual_seed(0)
         sample_ms = _median_ms(

@@ -50,22 +50,24 @@ def test_lang_loss_covers_only_the_reflection_and_stop_token(tiny_model, toy_bat
 
 
 def test_observation_memory_reads_each_rows_now_frame(tiny_model):
-    """The DiT's observation memory gets each row's [NOW] frame features, also in rows with goal images, and
-    the sampled actions react to the [NOW] frame through it (tiny has it on; the paper's preset off)."""
+    """The DiT's observation memory gets each row's [NOW] frame patch features, also in rows with goal images,
+    and the sampled actions react to the [NOW] frame through it (tiny has it on; the paper's preset off)."""
     assert tiny_model.config.action_expert.observation_memory
     assert not CollabVLAConfig.preset("internvl2_5_4b").action_expert.observation_memory
     rng = np.random.default_rng(4)
-    samples = [make_sample(rng, tiny_model.config, goal_images=i) for i in range(3)]
+    samples = [make_sample(rng, tiny_model.config, goal_images=i) for i in (2, 0, 1)]
     batch = tiny_model.processor.collate(samples)
     with torch.no_grad():
-        _, ids, _, now = tiny_model._teacher_forced_hidden(batch)
-        want = tiny_model.encode_images(tiny_model.processor.pixels([s.image for s in samples]))
+        now = tiny_model._teacher_forced_hidden(batch)[3]
+        feats, want = tiny_model.encode_images(tiny_model.processor.pixels([s.image for s in samples]), True)
+    assert want.shape == (3, tiny_model.num_patches, tiny_model.backbone.config.vision_config.hidden_size)
+    assert tiny_model.num_patches == 4 * feats.shape[1]  # patches before the pixel shuffle: 4x the LM tokens
     torch.testing.assert_close(now, want)
-    # only the observation path changes: the same z and reflection, another [NOW] frame's features
+    # only the observation path changes: the same z and reflection, another [NOW] frame's patches
     latent = torch.randn(tiny_model.config.num_act_queries, tiny_model.hidden_size)
     pooled = torch.randn(tiny_model.hidden_size)
     a, b = (
-        tiny_model.sample_actions(latent, pooled, torch.Generator().manual_seed(0), now_features=f)
+        tiny_model.sample_actions(latent, pooled, torch.Generator().manual_seed(0), observation=f)
         for f in (want[0], want[1])
     )
     assert not torch.allclose(a, b, atol=1e-4)

@@ -14,8 +14,9 @@ reached a held-out chunk L1 of 0.17 with it against 0.37 with ``"epsilon"`` (the
 errors in the sampled chunk, while an x0-predictor starts from the conditional mean.
 
 Observation memory (``ActionExpertConfig.observation_memory``, our addition, on in ``tiny``): the memory also
-holds the current frame's projected vision features (the [NOW] image tokens as the LM receives them, with
-their own position embeddings), as pi0's action expert attends to the image prefix. The paper's expert reads the
+holds the current frame's patch features from the vision tower (before the pixel shuffle that merges 2x2
+patches into one LM token, so 4x finer), with 2-D sin-cos position embeddings, as pi0's action expert attends
+to the image prefix. The paper's expert reads the
 image only through z, which works when z comes from a pretrained VLM; a VLM trained from scratch on ~100 demos
 did not learn to route the image into z (on the quickstart data the sampled actions moved by 0.003 when the
 images were swapped, by 0.2 when the proprio was; docs/model.md).
@@ -112,6 +113,7 @@ class ActionExpert(nn.Module):
         num_latents: int,
         cond_dim: int,
         num_observation_tokens: int = 0,
+        observation_dim: int | None = None,
     ):
         super().__init__()
         self.config = config
@@ -124,7 +126,7 @@ class ActionExpert(nn.Module):
         self.memory_pos = nn.Parameter(torch.randn(num_latents, d) * 0.02)
         self.num_observation_tokens = num_observation_tokens if config.observation_memory else 0
         if self.num_observation_tokens:
-            self.observation_in = nn.Linear(cond_dim, d)
+            self.observation_in = nn.Linear(observation_dim or cond_dim, d)
             # initialised with 2-D sin-cos codes of the token grid (MAE's), so attention can read where a token is
             self.observation_pos = nn.Parameter(grid_embedding(self.num_observation_tokens, d))
         self.blocks = nn.ModuleList(
@@ -143,7 +145,8 @@ class ActionExpert(nn.Module):
         observation: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The prediction (B, k, action_dim) of ``prediction_type``. ``latent_actions``: (B, K, cond_dim);
-        ``reflection``: (B, cond_dim); ``observation``: (B, T, cond_dim), required with the observation memory."""
+        ``reflection``: (B, cond_dim); ``observation``: (B, P, observation_dim), required with the observation
+        memory."""
         d = self.config.hidden_size
         x = self.action_in(noisy_actions) + self.action_pos[None]
         x = x + self.time_mlp(timestep_embedding(timesteps, d))[:, None, :]
@@ -152,7 +155,7 @@ class ActionExpert(nn.Module):
             n = self.num_observation_tokens
             if observation is None or observation.ndim != 3 or observation.shape[1] != n:
                 got = None if observation is None else tuple(observation.shape)
-                raise ValueError(f"observation: the observation memory needs (B, {n}, cond_dim) features, got {got}")
+                raise ValueError(f"observation: the observation memory needs (B, {n}, dim) features, got {got}")
             obs = self.observation_in(observation.to(memory.dtype)) + self.observation_pos[None]
             memory = torch.cat([memory, obs], dim=1)
         for block in self.blocks:

@@ -122,7 +122,8 @@ class CollabVLA(nn.Module):
             config.chunk_size,
             config.num_act_queries,
             cond_dim=d,
-            num_observation_tokens=self.processor.tokens_per_image,
+            num_observation_tokens=self.num_patches,
+            observation_dim=self.backbone.config.vision_config.hidden_size,
         )
         self.norm_stats: dict[str, Any] | None = None  # action/proprio normalisation, saved with the weights
         self.stage = 0
@@ -184,12 +185,25 @@ class CollabVLA(nn.Module):
             p.requires_grad_(True)
 
     # ------------------------------------------------------------------ building blocks
-    def encode_images(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        """Projected vision features (N, tokens_per_image, d) for (N, 3, S, S) pixels."""
+    @property
+    def num_patches(self) -> int:
+        """The vision tower's patches per image (before the pixel shuffle merges them into LM tokens)."""
+        patch = self.backbone.config.vision_config.patch_size
+        patch = patch[0] if isinstance(patch, (tuple, list)) else patch
+        return (self.config.image_size // patch) ** 2
+
+    def encode_images(
+        self, pixel_values: torch.Tensor, with_patches: bool = False
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """Projected vision features (N, tokens_per_image, d) for (N, 3, S, S) pixels; ``with_patches``: also
+        the vision tower's patch features (N, num_patches, d_vision), which the observation memory reads."""
         if pixel_values.shape[0] == 0:
-            return pixel_values.new_zeros(0, self.processor.tokens_per_image, self.hidden_size)
-        out = self.backbone.model.get_image_features(pixel_values=pixel_values.to(self.device))
-        return out.pooler_output
+            feats = pixel_values.new_zeros(0, self.processor.tokens_per_image, self.hidden_size)
+            patches = pixel_values.new_zeros(0, self.num_patches, self.backbone.config.vision_config.hidden_size)
+        else:
+            out = self.backbone.model.get_image_features(pixel_values=pixel_values.to(self.device))
+            feats, patches = out.pooler_output, out.last_hidden_state[:, -self.num_patches :]
+        return (feats, patches) if with_patches else feats
 
     @property
     def device(self) -> torch.device:
@@ -275,21 +289,20 @@ class CollabVLA(nn.Module):
         self._check_batch(batch)
         dev = self.device
         ids = batch["input_ids"].to(dev)
-        feats = self.encode_images(batch["pixel_values"])
+        feats, patches = self.encode_images(batch["pixel_values"], with_patches=True)
         emb = self.embed(ids, feats, batch["proprio"].to(dev))
         ctx = RoutingContext(self.routing_mode, context_mask=batch["context_mask"].to(dev))
         hidden = self.run_language_model(emb, ctx, attention_mask=batch["attention_mask"].to(dev))
-        return hidden, ids, batch["labels"].to(dev), self.now_features(emb, ids)
+        return hidden, ids, batch["labels"].to(dev), self.now_patches(patches, ids)
 
-    def now_features(self, embeds: torch.Tensor, ids: torch.Tensor) -> torch.Tensor | None:
-        """The [NOW] frame's image-slot embeddings (B, T, d), i.e. its projected vision features, for the
-        observation memory (None when it is off). The [NOW] image is every row's second image slot."""
+    def now_patches(self, patches: torch.Tensor, ids: torch.Tensor) -> torch.Tensor | None:
+        """Each row's [NOW] frame patch features (B, num_patches, d_vision) for the observation memory (None when
+        it is off), from the patches of all the batch's images (collated row by row: [PAST], [NOW], goals)."""
         if not self.action_expert.num_observation_tokens:
             return None
-        t = self.processor.tokens_per_image
-        img = ids == self.processor.image_token_id
-        rank = img.cumsum(1) - 1
-        return embeds[img & (rank >= t) & (rank < 2 * t)].reshape(ids.shape[0], t, -1)
+        per_row = (ids == self.processor.image_token_id).sum(1) // self.processor.tokens_per_image
+        first = per_row.cumsum(0) - per_row  # index of each row's [PAST] image
+        return patches[first + 1]
 
     @torch.no_grad()
     def teacher_forced_actions(
@@ -439,12 +452,13 @@ class CollabVLA(nn.Module):
         pooled_reflection: torch.Tensor,
         generator: torch.Generator | None = None,
         num_steps: int | None = None,
-        now_features: torch.Tensor | None = None,
+        observation: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """An action chunk (k, action_dim), normalised, from the DiT conditioned on z and the reflection.
-        ``now_features``: the current frame's vision features (T, d), which the observation memory needs."""
+        ``observation``: the current frame's patch features (num_patches, d_vision), which the observation
+        memory needs (``encode_images(..., with_patches=True)``)."""
         film = self._film(pooled_reflection[None])
-        obs = None if now_features is None or not self.action_expert.num_observation_tokens else now_features[None]
+        obs = None if observation is None or not self.action_expert.num_observation_tokens else observation[None]
         return self.action_expert.sample(
             latent[None], film, generator=generator, num_steps=num_steps, observation=obs
         )[0]
@@ -465,7 +479,7 @@ class CollabVLA(nn.Module):
             sample.image,
             *sample.goal_images,
         ]
-        feats = self.encode_images(p.pixels(images))
+        feats, patches = self.encode_images(p.pixels(images), with_patches=True)
         state = self.prefill(
             p.context_ids(sample.goal_text, len(sample.goal_images), sample.human_tip),
             feats,
@@ -477,7 +491,7 @@ class CollabVLA(nn.Module):
             empty = torch.zeros(0)
             return Prediction(refl.text, prob, empty, empty, refl.pooled)
         latent = self.act_latents(state)
-        actions = self.sample_actions(latent, refl.pooled, generator, now_features=feats[1])
+        actions = self.sample_actions(latent, refl.pooled, generator, observation=patches[1])
         return Prediction(refl.text, prob, actions, latent, refl.pooled)
 
     # ------------------------------------------------------------------ save / load

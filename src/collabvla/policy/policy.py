@@ -106,7 +106,7 @@ class CollabPolicy:
             raise ValueError("instruction: call reset(instruction) before step()")
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
-        now = self._encode([obs.image])
+        now, now_patches = self.model.encode_images(self.model.processor.pixels([obs.image]), with_patches=True)
         if st.past_features is None:
             past = now
         elif cfg.cache_past_frame:
@@ -142,7 +142,7 @@ class CollabPolicy:
             )
             timing["act"] = time.perf_counter() - t
         t = time.perf_counter()
-        actions = self.model.sample_actions(st.latent, st.pooled, self._generator, cfg.diffusion_steps, now[0])
+        actions = self.model.sample_actions(st.latent, st.pooled, self._generator, cfg.diffusion_steps, now_patches[0])
         actions = actions.float().cpu().numpy()
         timing["dit"] = time.perf_counter() - t
         t = time.perf_counter()
