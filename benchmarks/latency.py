@@ -71,7 +71,9 @@ def floor_ms(model: CollabVLA, steps: int, instruction: str) -> float:
             now, patches = model.encode_images(p.pixels([o.image]), with_patches=True)
             state = model.prefill(p.context_ids(instruction, 0), torch.cat([now, now]), torch.as_tensor(o.proprio))
             model.sample_actions(
-                state.last_hidden[None].expand(model.config.num_act_queries, -1), state.last_hidden, observation=patches[0]
+                state.last_hidden[None].expand(model.config.num_act_queries, -1),
+                state.last_hidden,
+                observation=patches[0],
             )
         if i >= 3:
             times.append(time.perf_counter() - t)
