@@ -98,7 +98,7 @@ class ActionExpertConfig:
     inference_steps: int = 10  # DDIM sampling steps
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: Literal["epsilon", "sample", "v_prediction"] = "sample"  # L_diff's target (action_expert.py)
-    # Also cross-attend to the current frame's projected vision features (our addition for models trained from
+    # Also cross-attend to the current frame's vision-tower patch features (our addition for models trained from
     # scratch, off in the paper's preset; action_expert.py): the actions then read the image directly.
     observation_memory: bool = False
     noise_samples: int = 1  # noisy copies of each chunk per step in L_diff (action_expert.py)

@@ -16,10 +16,10 @@ errors in the sampled chunk, while an x0-predictor starts from the conditional m
 Observation memory (``ActionExpertConfig.observation_memory``, our addition, on in ``tiny``): the memory also
 holds the current frame's patch features from the vision tower (before the pixel shuffle that merges 2x2
 patches into one LM token, so 4x finer), with 2-D sin-cos position embeddings, as pi0's action expert attends
-to the image prefix. The paper's expert reads the
-image only through z, which works when z comes from a pretrained VLM; a VLM trained from scratch on ~100 demos
-did not learn to route the image into z (on the quickstart data the sampled actions moved by 0.003 when the
-images were swapped, by 0.2 when the proprio was; docs/model.md).
+to the image prefix. The paper's expert reads the image only through z, which works when z comes from a
+pretrained VLM; a VLM trained from scratch on ~100 demos did not learn to route the image into z (on the
+quickstart data the sampled actions moved by 0.003 when the images were swapped, by 0.2 when the proprio was;
+docs/model.md).
 
 Schedules and samplers are diffusers': DDPM for training (many timesteps), DDIM for sampling (few steps).
 Schedulers hold per-call state, so one is created per sampling call and never kept on the module.
@@ -53,8 +53,7 @@ def grid_embedding(n: int, dim: int) -> torch.Tensor:
         return torch.randn(n, dim) * 0.02  # not a square grid: learned from small random values
     rows, cols = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
     half = dim // 2
-    emb = torch.cat([timestep_embedding(rows.flatten(), half), timestep_embedding(cols.flatten(), dim - half)], -1)
-    return emb
+    return torch.cat([timestep_embedding(rows.flatten(), half), timestep_embedding(cols.flatten(), dim - half)], -1)
 
 
 class FiLM(nn.Module):
@@ -210,7 +209,7 @@ class ActionExpert(nn.Module):
         t = timesteps.to(actions.device).reshape(b * r)
 
         def rep(x: torch.Tensor | None) -> torch.Tensor | None:
-            return None if x is None or r == 1 else x.repeat_interleave(r, dim=0)
+            return None if x is None else x.repeat_interleave(r, dim=0)
 
         if r > 1:
             actions, latent_actions = rep(actions), rep(latent_actions)

@@ -66,13 +66,16 @@ def build_backbone(config: CollabVLAConfig, vocab_size: int) -> InternVLForCondi
     )
 
 
+def patches_per_image(backbone: InternVLForConditionalGeneration, image_size: int) -> int:
+    """The vision tower's patches per image (before the pixel shuffle)."""
+    patch = backbone.config.vision_config.patch_size
+    patch = patch[0] if isinstance(patch, (tuple, list)) else patch
+    return (image_size // patch) ** 2
+
+
 def tokens_per_image(backbone: InternVLForConditionalGeneration, image_size: int) -> int:
     """Vision tokens per image after InternVL's pixel shuffle."""
-    cfg = backbone.config
-    patch = cfg.vision_config.patch_size
-    patch = patch[0] if isinstance(patch, (tuple, list)) else patch
-    grid = image_size // patch
-    return int(grid * grid * cfg.downsample_ratio**2)
+    return int(patches_per_image(backbone, image_size) * backbone.config.downsample_ratio**2)
 
 
 class TokenTable(nn.Module):

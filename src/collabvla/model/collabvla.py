@@ -33,7 +33,7 @@ from transformers import DynamicCache
 from collabvla.config import CollabVLAConfig, config_diff
 from collabvla.errors import CheckpointError, InputError
 from collabvla.model.action_expert import ActionExpert
-from collabvla.model.backbone import TokenTable, build_backbone, tokens_per_image
+from collabvla.model.backbone import TokenTable, build_backbone, patches_per_image, tokens_per_image
 from collabvla.model.experts import CONTROL, REFLECTION, SHARED, RoutingContext, inject_gated_lora, routing
 from collabvla.model.heads import ActQueries, AskHead, ProprioEncoder
 from collabvla.model.processor import IGNORE_INDEX, CollabProcessor, Sample
@@ -188,9 +188,7 @@ class CollabVLA(nn.Module):
     @property
     def num_patches(self) -> int:
         """The vision tower's patches per image (before the pixel shuffle merges them into LM tokens)."""
-        patch = self.backbone.config.vision_config.patch_size
-        patch = patch[0] if isinstance(patch, (tuple, list)) else patch
-        return (self.config.image_size // patch) ** 2
+        return patches_per_image(self.backbone, self.config.image_size)
 
     def encode_images(
         self, pixel_values: torch.Tensor, with_patches: bool = False
@@ -285,7 +283,7 @@ class CollabVLA(nn.Module):
 
     def _teacher_forced_hidden(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
         """Final hidden states (B, L, d) of a collated batch, with its input ids and labels on the device, and the
-        [NOW] frames' vision features (B, T, d) for the DiT's observation memory (None when it is off)."""
+        [NOW] frames' patch features (B, num_patches, d_vision) for the DiT's observation memory (None when off)."""
         self._check_batch(batch)
         dev = self.device
         ids = batch["input_ids"].to(dev)
@@ -458,7 +456,7 @@ class CollabVLA(nn.Module):
         ``observation``: the current frame's patch features (num_patches, d_vision), which the observation
         memory needs (``encode_images(..., with_patches=True)``)."""
         film = self._film(pooled_reflection[None])
-        obs = None if observation is None or not self.action_expert.num_observation_tokens else observation[None]
+        obs = None if observation is None else observation[None]  # the DiT ignores it when its memory is off
         return self.action_expert.sample(
             latent[None], film, generator=generator, num_steps=num_steps, observation=obs
         )[0]

@@ -106,7 +106,7 @@ class CollabPolicy:
             raise ValueError("instruction: call reset(instruction) before step()")
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
-        now, now_patches = self.model.encode_images(self.model.processor.pixels([obs.image]), with_patches=True)
+        now, now_patches = self._encode([obs.image], with_patches=True)
         if st.past_features is None:
             past = now
         elif cfg.cache_past_frame:
@@ -164,8 +164,10 @@ class CollabPolicy:
         )
 
     # ------------------------------------------------------------------ pieces
-    def _encode(self, images: list[np.ndarray]) -> torch.Tensor:
-        return self.model.encode_images(self.model.processor.pixels(images))
+    def _encode(
+        self, images: list[np.ndarray], with_patches: bool = False
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        return self.model.encode_images(self.model.processor.pixels(images), with_patches=with_patches)
 
     def _features(self, past: torch.Tensor, now: torch.Tensor) -> torch.Tensor:
         goals = self._state.goal_features
