@@ -27,7 +27,10 @@ from pathlib import Path
 
 from collabvla.sim.names import TASKS
 
-DEFAULT_TASK = "put_carrot_on_plate"
+# The drawer family: its ambiguity (which of two drawers) is a choice between two fixed places, so the asking effect
+# shows once the model can pinch a knob. The pick-and-place families also need a grasp precise to ~1.5 cm, which
+# `tiny` did not reach within this budget (docs/quickstart.md, session 4).
+DEFAULT_TASK = "open_close_drawer"
 # Shares of the time budget: stage 1, stage 2 (collection and evaluation are sized by episode counts).
 STAGE1_SHARE, STAGE2_SHARE = 0.52, 0.10
 # Stage-1 optimiser settings for tiny (LoRA, DiT and vision tower from scratch learn faster at 1e-3 than at 3e-4).

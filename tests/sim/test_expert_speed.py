@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from collabvla.sim.experts import ScriptedExpert
-from collabvla.sim.experts_fetch import FetchPickPlaceExpert
+from collabvla.sim.experts_fetch import DRAWER_MAX_SPEED, FetchDrawerExpert, FetchPickPlaceExpert
 from collabvla.sim.experts_panda import MAX_SPEED, PickPlaceExpert
 
 
@@ -13,13 +14,14 @@ def _expert(cls):
     return object.__new__(cls)  # compose_action reads only class attributes (no env needed)
 
 
-def test_panda_expert_caps_the_step_and_keeps_the_direction():
-    expert = _expert(PickPlaceExpert)
-    assert expert.max_speed == MAX_SPEED == 0.03
+@pytest.mark.parametrize("cls, cap", [(PickPlaceExpert, MAX_SPEED), (FetchDrawerExpert, DRAWER_MAX_SPEED)])
+def test_capped_expert_caps_the_step_and_keeps_the_direction(cls, cap):
+    expert = _expert(cls)
+    assert expert.max_speed == cap == 0.03
     far = np.array([0.3, -0.4, 0.0])  # 0.5 m away
     a = expert.compose_action(far, -1.0)
     step = a[:3] * expert.action_scale
-    np.testing.assert_allclose(np.linalg.norm(step), MAX_SPEED, rtol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(step), cap, rtol=1e-6)
     np.testing.assert_allclose(step / np.linalg.norm(step), far / np.linalg.norm(far), rtol=1e-6)
     assert a[3] == -1.0
     near = np.array([0.01, 0.0, -0.005])  # closer than one capped step: proportional, as before

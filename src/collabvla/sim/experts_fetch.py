@@ -145,10 +145,16 @@ def _prep(relation: str) -> str:
     return {"on": "on", "near": "near", "in": "in"}.get(relation, "to")
 
 
+DRAWER_MAX_SPEED = 0.03
+
+
 class FetchDrawerExpert(ScriptedExpert):
     """Opens or closes drawers by their knob: pinch it from above, pull it out (-x) or push it in (+x)."""
 
     noise_mask = (FETCH_NOISE_SCALE, FETCH_NOISE_SCALE, FETCH_NOISE_SCALE, 0.0)
+    # Top speed, metres per control step: uncapped, the reach to the knob was one or two saturated steps, too few
+    # frames for a policy to learn the approach from (docs/sim.md, "Expert speed").
+    max_speed = DRAWER_MAX_SPEED
 
     pull_margin = 0.01  # go this much past the target opening (the joint's limits stop the drawer)
     # Pinch the knob this far above its centre: the palm (3 cm above the tool centre point, 8 cm deep along x)
