@@ -114,12 +114,18 @@ class ActionExpertConfig:
 
 @dataclass(frozen=True)
 class LossWeights:
-    """lambda_lang, lambda_act (stage 1, eq. 4) and lambda_ref, lambda_ask (stage 2, eq. 7)."""
+    """lambda_lang, lambda_act (stage 1, eq. 4) and lambda_ref, lambda_ask (stage 2, eq. 7).
+
+    ``keep_act`` (our addition; 0 is eq. 7 as written): in stage 2 also L_diff on the manipulation rows, through
+    the frozen DiT, so that the LoRA experts and the gate, which L_ref moves, keep producing the [ACT] latents
+    and reflection embedding the DiT was trained on (docs/training.md, "Keeping the actions in stage 2").
+    """
 
     lang: float = 1.0
     act: float = 1.0
     ref: float = 1.0
     ask: float = 1.0
+    keep_act: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -273,6 +279,7 @@ def _tiny() -> CollabVLAConfig:
         image_size=64,
         backbone=BackboneConfig(train_vision=True),
         action_expert=ActionExpertConfig(observation_memory=True, noise_samples=4),
+        loss=LossWeights(keep_act=1.0),
     )
 
 

@@ -68,6 +68,13 @@ def test_stage2_mixture_follows_the_ratios(stage2):
         assert abs(groups[key] / n - share) < 0.03, groups
 
 
+def test_only_manipulation_rows_are_imitated(root, stage2):
+    """Stage 1 imitates every row; stage 2's L_diff (``keep_act``) only its manipulation rows."""
+    assert all(s.imitate for s in stage_dataset(scene_config(), [root], 1))
+    for i, r in enumerate(stage2.recipes):
+        assert stage2[i].imitate == (r.source == "manipulation"), r.source
+
+
 def test_ask_event_then_tip_in_ambiguous_episodes(root):
     ds = stage_dataset(scene_config(), [root], 1, data=DataConfig(goal_ratios=(("text_goal", 1.0),)))
     for r in ds.recipes:

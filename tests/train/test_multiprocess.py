@@ -52,7 +52,7 @@ def test_two_process_ddp_equals_one_process_with_the_doubled_batch(tmp_path, sta
     dataset = make_dataset(config, 16, same_length=True)  # equal token counts: the mean of means is the mean
     init = tmp_path / "stage1"
     fresh_model(config, 1, norm_stats=dataset.norm_stats).save_pretrained(init)
-    keys = ("loss", "lang", "diff", "samples", "lr") if stage == 1 else ("loss", "ref", "ask", "samples", "lr")
+    keys = ("loss", "lang", "diff", "samples", "lr") if stage == 1 else ("loss", "ref", "ask", "keep", "samples", "lr")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(_free_port())]
     cmd += [str(SCRIPT), str(tmp_path / "ddp"), "--stage", str(stage), "--steps", "4", "--batch-size", "4"]
     cmd += ["--same-length", "--init", str(init)]

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import pytest
 import torch
 
 from collabvla import CollabVLA
+from collabvla.config import LossWeights
 from collabvla.errors import CheckpointError, ConfigError
 from collabvla.train.stages import ParameterGroups, fresh_model, prepare_model
 from collabvla.train.trainer import TrainConfig, train
@@ -86,6 +90,53 @@ def test_ask_loss_reaches_only_the_ask_head():
     out["ask"].backward()
     touched = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
     assert touched and all(n.startswith("ask_head.") for n in touched)
+
+
+def _keep(model, samples, seed=0):
+    return model(model.processor.collate(samples), generator=torch.Generator().manual_seed(seed))["keep"]
+
+
+def test_stage2_keep_loss_reaches_only_what_stage2_trains():
+    """keep_act: stage 2's L_diff on manipulation rows trains the LoRA experts through the frozen DiT; the DiT,
+    the [ACT] queries, the backbone and the ask head get no gradient from it."""
+    config = small_config()
+    assert config.loss.keep_act > 0 and LossWeights().keep_act == 0  # on in tiny; eq. 7 as written by default
+    dataset = make_dataset(config, 4)
+    model = fresh_model(config, 2, norm_stats=dataset.norm_stats)
+    keep = _keep(model, dataset.samples)
+    assert keep > 0
+    keep.backward()
+    touched = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert any(CONTROL in n for n in touched) and any(REFLECTION in n for n in touched)
+    assert all(CONTROL in n or REFLECTION in n or GATE in n for n in touched)
+    assert all(p.grad is None for p in model.action_expert.parameters())
+
+
+def test_stage2_keep_loss_reads_only_the_imitated_rows():
+    """Rows with ``imitate=False`` (reflection and LLaVA rows) never feed L_diff; a marked row does."""
+    config = small_config()
+    samples = make_dataset(config, 3, same_length=True).samples
+    samples = [dataclasses.replace(s, imitate=i != 1) for i, s in enumerate(samples)]
+    model = fresh_model(config, 2, norm_stats=make_dataset(config, 1).norm_stats).eval()
+    with torch.no_grad():
+        base = _keep(model, samples)
+        other = [dataclasses.replace(s, actions=-s.actions) if i == 1 else s for i, s in enumerate(samples)]
+        assert torch.equal(_keep(model, other), base)
+        zeroed = dataclasses.replace(samples[0], actions=np.zeros_like(samples[0].actions))
+        marked = [zeroed, *samples[1:]]
+        assert not torch.equal(_keep(model, marked), base)
+        none = [dataclasses.replace(s, imitate=False) for s in samples]
+        assert _keep(model, none) == 0
+
+
+def test_stage2_without_keep_is_eq7():
+    config = small_config(loss=LossWeights(keep_act=0.0))
+    dataset = make_dataset(config, 4)
+    model = fresh_model(config, 2, norm_stats=dataset.norm_stats)
+    with torch.no_grad():
+        out = model(model.processor.collate(dataset.samples))
+    assert out["keep"] == 0
+    torch.testing.assert_close(out["loss"], out["ref"] + out["ask"])
 
 
 def test_stage2_needs_a_stage1_checkpoint_of_the_same_config(tmp_path):

@@ -74,7 +74,7 @@ def test_resume_equals_uninterrupted(tmp_path, stage):
     result = train(resumed, dataset, _cfg(stage, steps=8, save_every=4, keep_checkpoints=0), cut, resume=True)
     assert result.state.step == 8 and result.state.micro_batches == 8
     rows = _rows(cut)
-    keys = ("loss", *(("lang", "diff") if stage == 1 else ("ref", "ask")), "lr", "samples", "epoch")
+    keys = ("loss", *(("lang", "diff") if stage == 1 else ("ref", "ask", "keep")), "lr", "samples", "epoch")
     assert [r["step"] for r in rows] == list(range(1, 9))
     for a, b in zip(rows, full_rows):
         for k in keys:

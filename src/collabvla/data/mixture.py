@@ -166,6 +166,7 @@ class StageDataset(torch.utils.data.Dataset):
                 reflection=r.reflection,
                 actions=np.zeros((self.chunk_size, self.action_dim), np.float32),
                 ask=float(r.ask),
+                imitate=False,
             )
         demo = self.demos[r.demo]
         image = demo.frames[r.t]
@@ -191,6 +192,9 @@ class StageDataset(torch.utils.data.Dataset):
             reflection=r.reflection,
             actions=chunk,
             ask=float(r.ask),
+            # stage 2 imitates only its manipulation rows; reflection rows' inputs are edited (pasted copies,
+            # shuffled or foreign [PAST] frames, perturbed goals) and their chunks may be perturbed
+            imitate=self.stage == 1 or r.source == "manipulation",
         )
 
 

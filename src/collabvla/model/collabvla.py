@@ -254,7 +254,8 @@ class CollabVLA(nn.Module):
     def forward(
         self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
     ) -> dict[str, torch.Tensor]:
-        """Losses of the current stage: {"loss", "lang", "diff"} (stage 1) or {"loss", "ref", "ask"} (stage 2)."""
+        """Losses of the current stage: {"loss", "lang", "diff"} (stage 1) or {"loss", "ref", "ask", "keep"} (stage
+        2; "keep" is 0 unless ``config.loss.keep_act``)."""
         dev = self.device
         hidden, ids, labels, observation = self._teacher_forced_hidden(batch)
         targets = labels[:, 1:]
@@ -279,7 +280,28 @@ class CollabVLA(nn.Module):
         if "ask_label" not in batch:
             raise InputError("batch: stage 2 needs 'ask_label' (y in {0, 1} for L_ask)")
         ask = F.binary_cross_entropy_with_logits(self.ask_head(pooled).float(), batch["ask_label"].to(dev).float())
-        return {"loss": w.ref * token_loss + w.ask * ask, "ref": token_loss, "ask": ask}
+        keep = self._keep_actions_loss(batch, hidden, ids, pooled, observation, generator) if w.keep_act else None
+        total = w.ref * token_loss + w.ask * ask + (w.keep_act * keep if keep is not None else 0.0)
+        return {"loss": total, "ref": token_loss, "ask": ask, "keep": keep if keep is not None else ask.new_zeros(())}
+
+    def _keep_actions_loss(self, batch, hidden, ids, pooled, observation, generator) -> torch.Tensor | None:
+        """Stage 2's L_diff on the rows marked ``action_mask`` (its manipulation rows), through the frozen DiT:
+        the gradient reaches only what stage 2 trains (LoRA experts, gate). None when no row is marked."""
+        if "actions" not in batch:
+            return None
+        rows = batch.get("action_mask", torch.ones(ids.shape[0], dtype=torch.bool)).to(self.device)
+        if not bool(rows.any()):
+            return None
+        noise, steps = batch.get("diffusion_noise"), batch.get("diffusion_timesteps")
+        return self.action_expert.loss(
+            batch["actions"].to(self.device)[rows],
+            self.latent_actions(hidden[rows], ids[rows]),
+            self._film(pooled[rows]),
+            generator,
+            noise=None if noise is None else noise.to(self.device)[rows],
+            timesteps=None if steps is None else steps.to(self.device)[rows],
+            observation=None if observation is None else observation[rows],
+        )
 
     def _teacher_forced_hidden(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
         """Final hidden states (B, L, d) of a collated batch, with its input ids and labels on the device, and the

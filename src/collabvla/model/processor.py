@@ -42,6 +42,7 @@ class Sample:
     reflection: str = ""  # target plan / reflection text (training)
     actions: np.ndarray | None = None  # (chunk_size, action_dim), normalised to [-1, 1] (training)
     ask: float | None = None  # ask label y in {0, 1} (training)
+    imitate: bool = True  # whether L_diff may train on ``actions`` (stage 2: only its manipulation rows)
 
 
 def check_image(image: object, field: str, image_size: int | None = None) -> np.ndarray:
@@ -200,6 +201,7 @@ class CollabProcessor:
         }
         if all(s.actions is not None for s in samples):
             out["actions"] = torch.as_tensor(np.stack([np.asarray(s.actions, np.float32) for s in samples]))
+            out["action_mask"] = torch.tensor([bool(s.imitate) for s in samples])
         if all(s.ask is not None for s in samples):
             out["ask_label"] = torch.tensor([float(s.ask) for s in samples])
         return out

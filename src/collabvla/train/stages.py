@@ -27,7 +27,8 @@ from collabvla.model.collabvla import CONFIG_FILE, META_FILE, CollabVLA
 
 STAGES = (1, 2)
 # The loss terms ``CollabVLA.forward`` returns in each stage (besides the weighted total "loss").
-STAGE_LOSSES: dict[int, tuple[str, ...]] = {1: ("lang", "diff"), 2: ("ref", "ask")}
+# Stage 2's "keep" is L_diff on its manipulation rows, weighted by ``LossWeights.keep_act`` (0: not computed).
+STAGE_LOSSES: dict[int, tuple[str, ...]] = {1: ("lang", "diff"), 2: ("ref", "ask", "keep")}
 STAGE_NAMES = {1: "action grounding", 2: "reflection tuning"}
 
 

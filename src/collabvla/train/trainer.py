@@ -304,7 +304,7 @@ def train(
             sums = torch.zeros(len(loss_keys), device=accelerator.device)
             for _ in range(config.grad_accum):
                 batch = next(batches)
-                if config.stage == 1:
+                if config.stage == 1 or unwrapped.config.loss.keep_act:  # L_diff in stage 1, keep_act's in stage 2
                     batch.update(diffusion_noise_for(order, state.micro_batches, unwrapped, config.seed))
                 gen = noise_generator(config.seed, state.micro_batches, rank, accelerator.device)
                 with accelerator.accumulate(prepared):
