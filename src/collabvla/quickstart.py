@@ -27,9 +27,9 @@ from pathlib import Path
 
 from collabvla.sim.names import TASKS
 
-# The drawer family: its ambiguity (which of two drawers) is a choice between two fixed places, so the asking effect
-# shows once the model can pinch a knob. The pick-and-place families also need a grasp precise to ~1.5 cm, which
-# `tiny` did not reach within this budget (docs/quickstart.md, session 4).
+# The drawer family: its ambiguity (which of two drawers) is a choice between two fixed places, and `tiny` learns its
+# motions within the budget (basic SR 60-90%). The pick-and-place families also need a grasp precise to ~1.5 cm,
+# which neither `tiny` nor a CNN probe reached within this budget (docs/quickstart.md, session 4).
 DEFAULT_TASK = "open_close_drawer"
 # Shares of the time budget: stage 1, stage 2 (collection and evaluation are sized by episode counts).
 STAGE1_SHARE, STAGE2_SHARE = 0.52, 0.10
