@@ -284,7 +284,15 @@ class CollabVLA(nn.Module):
         total = w.ref * token_loss + w.ask * ask + (w.keep_act * keep if keep is not None else 0.0)
         return {"loss": total, "ref": token_loss, "ask": ask, "keep": keep if keep is not None else ask.new_zeros(())}
 
-    def _keep_actions_loss(self, batch, hidden, ids, pooled, observation, generator) -> torch.Tensor | None:
+    def _keep_actions_loss(
+        self,
+        batch: dict[str, torch.Tensor],
+        hidden: torch.Tensor,
+        ids: torch.Tensor,
+        pooled: torch.Tensor,
+        observation: torch.Tensor | None,
+        generator: torch.Generator | None,
+    ) -> torch.Tensor | None:
         """Stage 2's L_diff on the rows marked ``action_mask`` (its manipulation rows), through the frozen DiT:
         the gradient reaches only what stage 2 trains (LoRA experts, gate). None when no row is marked."""
         if "actions" not in batch:
