@@ -281,8 +281,9 @@ class CollabVLA(nn.Module):
             raise InputError("batch: stage 2 needs 'ask_label' (y in {0, 1} for L_ask)")
         ask = F.binary_cross_entropy_with_logits(self.ask_head(pooled).float(), batch["ask_label"].to(dev).float())
         keep = self._keep_actions_loss(batch, hidden, ids, pooled, observation, generator) if w.keep_act else None
-        total = w.ref * token_loss + w.ask * ask + (w.keep_act * keep if keep is not None else 0.0)
-        return {"loss": total, "ref": token_loss, "ask": ask, "keep": keep if keep is not None else ask.new_zeros(())}
+        keep = ask.new_zeros(()) if keep is None else keep
+        total = w.ref * token_loss + w.ask * ask + w.keep_act * keep
+        return {"loss": total, "ref": token_loss, "ask": ask, "keep": keep}
 
     def _keep_actions_loss(
         self,
