@@ -16,14 +16,22 @@ def test_quickstart_smallest_budget_runs_end_to_end(tmp_path):
            "--out", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    for model in ("collabvla", "no_ask"):
+    for model in ("collabvla", "no_ask", "misleading"):
         results = json.loads((out / model / "results.json").read_text())
         assert results["variants"]["ambiguous"]["episodes"] == 2
     assert "Collaboration effect" in proc.stdout and "choosing a candidate at random" in proc.stdout
+    assert "misleading human" in proc.stdout
+    humans = {c[c.index("--out") + 1].rsplit("/", 1)[-1]: c[c.index("--human") + 1] for c in steps_of(out)
+              if "--human" in c}
+    assert humans == {"collabvla": "scripted", "no_ask": "scripted", "misleading": "misleading"}
     assert (out / "report" / "table2.md").is_file()
     no_ask = json.loads((out / "models" / "no_ask" / "config.json").read_text())
     assert no_ask["use_ask"] is False and no_ask["ablation"] == "no_ask"
-    steps = [json.loads(line)["cmd"] for line in (out / "steps.jsonl").read_text().splitlines()]
+    steps = steps_of(out)
     stage1 = next(c for c in steps if "train" in c and c[c.index("--stage") + 1] == "1")
     assert stage1[stage1.index("--lr") + 1] == "1e-3" and stage1[stage1.index("--batch-size") + 1] == "16"
     assert any("--open-loop" in c for c in steps)
+
+
+def steps_of(out):
+    return [json.loads(line)["cmd"] for line in (out / "steps.jsonl").read_text().splitlines()]

@@ -63,6 +63,9 @@ class BackboneConfig:
     # The paper freezes the whole backbone (W0). A tiny random backbone has no pretrained vision to freeze,
     # so the `tiny` preset trains its vision tower and projector in stage 1 (documented in docs/model.md).
     train_vision: bool = False
+    # Likewise its word embeddings are random vectors of norm ~0.2 beside image features of norm ~16, so a goal
+    # word barely shows in its own residual stream: `tiny` trains the LM's input embeddings in stage 1 too.
+    train_embeddings: bool = False
     image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
     image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
 
@@ -277,7 +280,7 @@ def _tiny() -> CollabVLAConfig:
     return CollabVLAConfig(
         name="tiny",
         image_size=64,
-        backbone=BackboneConfig(train_vision=True),
+        backbone=BackboneConfig(train_vision=True, train_embeddings=True),
         action_expert=ActionExpertConfig(observation_memory=True, noise_samples=4),
         loss=LossWeights(keep_act=1.0),
     )

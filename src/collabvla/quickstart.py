@@ -5,13 +5,15 @@
 3. the No-Ask model: the same trained weights with question triggering disabled (the paper's No-Ask);
 4. ``collabvla eval --open-loop`` of the stage-1 and stage-2 models: the held-out action error per dimension
    beside no-vision baselines (what the action path learned, and whether stage 2 kept it);
-5. ``collabvla eval`` of both models on the same ``ambiguous`` episodes with the scripted human;
+5. ``collabvla eval`` of both models on the same ``ambiguous`` episodes with the scripted human, and of
+   CollabVLA once more with a *misleading* human (``--human misleading``: the same words for another candidate),
+   which shows whether the actions follow the answer at all;
 6. ``collabvla report``: the Table 2-style comparison, plus the SR of a competent policy that picks one of the
    plausible targets at random (from the episodes' hidden scripts), so the gain of asking is read against it.
 
 Every step is an ordinary CLI command, printed before it runs, so the quickstart is also a recipe to copy.
-Output: ``runs/quickstart/{data,stage1,stage2,open_loop,collabvla,no_ask,report}``; each evaluated model's
-``results.json`` is in ``runs/quickstart/<model>/``. The time budget (``--minutes``) is split across stages.
+Output: ``runs/quickstart/{data,stage1,stage2,open_loop,collabvla,no_ask,misleading,report}``; each evaluated
+model's ``results.json`` is in ``runs/quickstart/<model>/``. The time budget (``--minutes``) is split across stages.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from collabvla.sim.names import TASKS
 # which neither `tiny` nor a CNN probe reached within this budget (docs/quickstart.md, session 4).
 DEFAULT_TASK = "open_close_drawer"
 # Shares of the time budget: stage 1, stage 2 (collection and evaluation are sized by episode counts).
-STAGE1_SHARE, STAGE2_SHARE = 0.52, 0.10
+STAGE1_SHARE, STAGE2_SHARE = 0.48, 0.10
 # Stage-1 optimiser settings for tiny (LoRA, DiT and vision tower from scratch learn faster at 1e-3 than at 3e-4).
 STAGE1_LR, BATCH_SIZE = "1e-3", "16"
 
@@ -205,11 +207,13 @@ def run(args: argparse.Namespace) -> int:
             log,
             required=False,
         )
+    # name -> (checkpoint, who answers): the same ambiguous episodes for all three
     models = {
-        "collabvla": out / "stage2" / "model",
-        "no_ask": _no_ask_copy(out / "stage2" / "model", out / "models" / "no_ask"),
+        "collabvla": (out / "stage2" / "model", "scripted"),
+        "no_ask": (_no_ask_copy(out / "stage2" / "model", out / "models" / "no_ask"), "scripted"),
+        "misleading": (out / "stage2" / "model", "misleading"),
     }
-    for name, ckpt in models.items():
+    for name, (ckpt, human) in models.items():
         _run(
             exe
             + [
@@ -223,7 +227,7 @@ def run(args: argparse.Namespace) -> int:
                 "--episodes",
                 str(args.episodes),
                 "--human",
-                "scripted",
+                human,
                 "--workers",
                 str(args.workers),
                 "--out",
@@ -233,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
             ],
             log,
         )
-    _run(exe + ["report", str(out / "collabvla"), str(out / "no_ask"), "--out", str(out / "report")], log)
+    _run(exe + ["report", *(str(out / n) for n in models), "--out", str(out / "report")], log)
 
     sr = {n: json.loads((out / n / "results.json").read_text())["variants"]["ambiguous"]["sr"] for n in models}
     chance = random_choice_sr(out / "no_ask")
@@ -245,9 +249,12 @@ def run(args: argparse.Namespace) -> int:
         "|---|---|",
         f"| CollabVLA (asks the scripted human) | {sr['collabvla']:.1f} |",
         f"| No-Ask (same weights, never asks) | {sr['no_ask']:.1f} |",
+        f"| CollabVLA asking a misleading human (names another candidate) | {sr['misleading']:.1f} |",
         f"| competent policy choosing a candidate at random | {chance:.1f} |" if chance is not None else "",
         "",
         f"Asking changes SR by {sr['collabvla'] - sr['no_ask']:+.1f} points over No-Ask (measured, not asserted).",
+        f"A misleading answer changes it by {sr['misleading'] - sr['no_ask']:+.1f} points: below No-Ask, the actions "
+        "follow the answer; level with it, they ignore it.",
         f"Report (Markdown, LaTeX, plots): {out / 'report'}; results: {out}/<model>/results.json",
         f"Total time: {(time.monotonic() - start) / 60:.1f} min",
     ]

@@ -54,3 +54,21 @@ def test_no_answer_before_the_question(stage1):
             assert amb["answer_object"] not in r.reflection, r.reflection
             checked += 1
     assert checked > 5
+
+
+def test_reflections_restate_the_place_the_human_gave():
+    from types import SimpleNamespace
+
+    from collabvla.data.rationales import with_place
+
+    answer = "the white drawer, the one on your left"
+    hinted = SimpleNamespace(ambiguity={"answer_object": "white drawer", "answer": answer})
+    assert with_place(hinted, "open the white drawer") == "open the white drawer on your left"
+    assert with_place(hinted, "OK, the white drawer: open the white drawer.") == (
+        "OK, the white drawer on your left: open the white drawer."  # once: the first mention
+    )
+    assert with_place(hinted, "open the white drawer on your left") == "open the white drawer on your left"
+    assert with_place(hinted, "open the blue drawer") == "open the blue drawer"  # another object: nothing to add
+    plain = SimpleNamespace(ambiguity={"answer_object": "white drawer", "answer": "the white drawer"})
+    assert with_place(plain, "open the white drawer") == "open the white drawer"
+    assert with_place(SimpleNamespace(ambiguity=None), "open the white drawer") == "open the white drawer"

@@ -173,3 +173,27 @@ def test_no_ref_drops_the_corpus(tmp_path_factory):
 def test_unknown_kind_is_rejected():
     with pytest.raises(ValueError, match="reflection_weights"):
         DataConfig(reflection_weights=(("hallucination", 1.0),))
+
+
+def test_which_questions_ask_for_what_the_subgoal_does():
+    """A drawer question asks which one to open / close, an item question which one to pick up."""
+    from types import SimpleNamespace
+
+    def demo(relation: str, category: str) -> SimpleNamespace:
+        names = [f"white {category}", f"blue {category}"]
+        script = {
+            "ambiguity": {"kind": "which", "candidates": names, "subgoal_index": 0},
+            "subgoals": [{"relation": relation, "object": names[0], "target": None, "text": "x"}],
+            "objects": [{"name": n, "category": category} for n in names],
+        }
+        return SimpleNamespace(
+            ambiguity=script["ambiguity"], questions=["Which one?"], subgoals=script["subgoals"],
+            objects=script["objects"], script=script,
+        )
+
+    for relation, category, verb in (("open", "drawer", "open"), ("closed", "drawer", "close"),
+                                     ("lifted", "spoon", "pick up")):
+        asked = {R.real_question(demo(relation, category), 0, np.random.default_rng(s)) for s in range(40)}
+        with_verb = [q for q in asked if "should I" in q]
+        assert with_verb and all(f"should I {verb}" in q for q in with_verb), asked
+        assert not any("pick up" in q for q in asked) or verb == "pick up"

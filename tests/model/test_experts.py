@@ -91,16 +91,30 @@ def _grads(model):
 
 def test_w0_never_receives_gradients_in_either_stage(tiny_model, toy_batch):
     base = tiny_model.base_parameter_names()
-    lm_w0 = {n for n in base if ".language_model." in n or "lm_head" in n}
-    assert lm_w0
+    embeddings = {n for n in base if ".language_model.embed_tokens." in n}
+    lm_w0 = {n for n in base if ".language_model." in n or "lm_head" in n} - embeddings
+    assert lm_w0 and embeddings
     for stage in (1, 2):
         tiny_model.zero_grad(set_to_none=True)
         tiny_model.set_stage(stage)
         tiny_model(toy_batch)["loss"].backward()
         got = set(_grads(tiny_model))
         assert not got & lm_w0, f"stage {stage}: W0 got gradients"
-        if stage == 2:  # the whole backbone is frozen in stage 2, vision included
+        if stage == 1:  # tiny's random word embeddings train in stage 1 (train_embeddings), nothing else of the LM
+            assert tiny_model.config.backbone.train_embeddings and embeddings <= got
+        if stage == 2:  # the whole backbone is frozen in stage 2, vision and embeddings included
             assert not got & base
+
+
+def test_word_embeddings_stay_frozen_without_train_embeddings(tiny_model, toy_batch):
+    import dataclasses
+
+    c = tiny_model.config
+    tiny_model.config = dataclasses.replace(c, backbone=dataclasses.replace(c.backbone, train_embeddings=False))
+    tiny_model.set_stage(1)
+    tiny_model(toy_batch)["loss"].backward()
+    got = set(_grads(tiny_model))
+    assert any(".experts.control." in n for n in got) and not any(".embed_tokens." in n for n in got)
 
 
 def test_stage1_trains_only_the_control_expert(tiny_model, toy_batch):

@@ -24,6 +24,7 @@ STAGE1_PARTS = (
     "tokens.",
     "backbone.model.vision_tower.",
     "backbone.model.multi_modal_projector.",
+    "backbone.model.language_model.embed_tokens.",  # tiny's random word embeddings (train_embeddings)
 )
 
 
@@ -66,7 +67,9 @@ def test_each_stage_changes_exactly_its_parameters(tmp_path, ablation):
     assert changed == set(groups.trainable)  # every trained tensor moved; every other one is bit-identical
     assert not any(REFLECTION in n or GATE in n or n.startswith("ask_head.") for n in changed)
     assert not any(
-        n in changed for n in model.base_parameter_names() if "vision_tower" not in n and "projector" not in n
+        n in changed
+        for n in model.base_parameter_names()
+        if "vision_tower" not in n and "projector" not in n and "embed_tokens" not in n
     )
 
     stage2 = prepare_model(config, 2, init=result.model_dir, norm_stats=dataset.norm_stats)

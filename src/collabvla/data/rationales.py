@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from collabvla.data.demos import Demo
+from collabvla.sim.scripts import HINT_SEP
 
 # {plan}: the current step; {next}: the step after it; {why}: the subgoal it serves; {i}/{n}: subgoal numbers
 NOW_ONLY = (
@@ -92,9 +93,25 @@ def frame_rationale(demo: Demo, t: int, rng: np.random.Generator, plan: str | No
     if not reveal:
         return rationale_for(plan, rng, None, None, i if subgoals else None, len(subgoals) or None)
     why = sub["text"] if sub is not None else None
+    plan, next_plan, why = (None if x is None else with_place(demo, x) for x in (plan, next_plan, why))
     return rationale_for(plan, rng, next_plan, why, i if subgoals else None, len(subgoals) or None, last)
 
 
 def hides_answer(demo: Demo, t: int) -> bool:
     """Frame ``t`` of an ambiguous episode comes at or before its ask event (the answer is not known yet)."""
     return demo.ambiguity is not None and any(u >= t for u in demo.ask_frames)
+
+
+def with_place(demo: Demo, text: str) -> str:
+    """``text`` with the object the demo's ambiguity meant followed by where the human said it stands ("open
+    the white drawer" -> "open the white drawer on your left"), when the answer said so
+    (``collabvla.sim.scripts.with_place_hint``). The reflection restates the hint, so the FiLM conditioning of
+    the actions (eq. 5) carries the place as well as the name. Other texts come back unchanged."""
+    amb = demo.ambiguity or {}
+    name, answer = amb.get("answer_object"), str(amb.get("answer") or "")
+    if not name or HINT_SEP not in answer:
+        return text
+    place = answer.split(HINT_SEP, 1)[1].strip()
+    if not place or place in text:
+        return text
+    return text.replace(f"the {name}", f"the {name} {place}", 1)

@@ -39,6 +39,7 @@ import numpy as np
 
 from collabvla.data.demos import HOLDING, REACHING, Context, Demo, ImageRef, Paste, Recipe
 from collabvla.data.goals import find_mentions, usable_box
+from collabvla.data.rationales import with_place
 from collabvla.sim.catalogue import CATEGORIES, COLOURS
 
 PREFIX = "context_reflection/"
@@ -74,10 +75,13 @@ FAILED = (
     "That failed. Then: {plan}.",
 )
 QUESTION_WHICH = (
-    "Which {cat} should I pick up: the {options}?",
+    "Which {cat} should I {verb}: the {options}?",
     "Which {cat}, the {options}?",
-    "There are {n} {cat}s. Which one should I pick up?",
+    "There are {n} {cat}s. Which one should I {verb}?",
 )
+# what a "which" question asks to do with the object, by the relation of the subgoal it decides
+WHICH_VERBS = {"open": "open", "closed": "close"}
+DEFAULT_WHICH_VERB = "pick up"
 QUESTION_WHERE = (
     "Which {cat} should I put it {prep}: the {options}?",
     "Which {cat}, the {options}?",
@@ -345,24 +349,32 @@ def _ambiguous_case(ctx: Context, d: int, t: int) -> dict | None:
         "colour": info.get("colour", name.split()[0]),
         "item": sg.get("object", "item"),
         "prep": "in" if sg.get("relation") == "in" else "on",
+        "verb": WHICH_VERBS.get(sg.get("relation", ""), DEFAULT_WHICH_VERB),
     }
 
 
 def question_for(
-    rng: np.random.Generator, decision: str, category: str, names: list[str], item: str = "item", prep: str = "on"
+    rng: np.random.Generator,
+    decision: str,
+    category: str,
+    names: list[str],
+    item: str = "item",
+    prep: str = "on",
+    verb: str = DEFAULT_WHICH_VERB,
 ) -> str:
-    """A question that asks which of ``names`` (all of ``category``) is meant."""
+    """A question that asks which of ``names`` (all of ``category``) is meant (``verb``: what to do with it)."""
     options = QUESTION_WHICH if decision == "which" else QUESTION_WHERE
-    return _say(
-        rng, options, cat=category, options=_options(names), n=NUMBERS.get(len(names), len(names)), item=item, prep=prep
-    )
+    n = NUMBERS.get(len(names), len(names))
+    return _say(rng, options, cat=category, options=_options(names), n=n, item=item, prep=prep, verb=verb)
 
 
 def _make_ambiguity(ctx: Context, d: int, t: int, rng: np.random.Generator) -> Recipe | None:
     case = _ambiguous_case(ctx, d, t)
     if case is None:
         return None
-    question = question_for(rng, case["decision"], case["category"], case["names"], case["item"], case["prep"])
+    question = question_for(
+        rng, case["decision"], case["category"], case["names"], case["item"], case["prep"], case["verb"]
+    )
     return _recipe(
         "ambiguity",
         ctx,
@@ -524,7 +536,8 @@ def real_question(demo: Demo, t: int, rng: np.random.Generator) -> str:
     decision = "which" if amb.get("kind") == "which" else "where"
     sg = demo.subgoals[int(amb.get("subgoal_index", 0))] if demo.subgoals else {}
     prep = "in" if sg.get("relation") == "in" else "on"
-    return question_for(rng, decision, category, names, sg.get("object", "item"), prep)
+    verb = WHICH_VERBS.get(sg.get("relation", ""), DEFAULT_WHICH_VERB)
+    return question_for(rng, decision, category, names, sg.get("object", "item"), prep, verb)
 
 
 def _real_ask_candidates(ctx: Context) -> list[tuple[int, int]]:
@@ -557,6 +570,7 @@ def _make_tip(ctx: Context, d: int, t: int, rng: np.random.Generator) -> Recipe:
     plan = demo.plans[t + 1] if demo.ask[t] and t + 1 < demo.length else demo.plans[t]
     name = (demo.ambiguity or {}).get("answer_object")
     text = _say(rng, USE_TIP, name=name, plan=_plan(plan)) if name else _say(rng, ("{plan}.",), plan=_plan(plan))
+    text = with_place(demo, text)
     return _recipe("tip", ctx, d, t, demo.instruction, text, 0, human_tip=tips_before(demo, t, include=True))
 
 

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from collabvla.eval.runner import HUMANS
 from collabvla.sim.names import TASKS
 
 
@@ -14,7 +15,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tasks", nargs="+", default=["all"], help=f"task names or 'all' ({', '.join(TASKS)})")
     parser.add_argument("--episodes", type=int, default=10, help="episodes per task (fixed seeds)")
     parser.add_argument("--variant", default="mix", help="basic, long_horizon, ambiguous, clutter or mix")
-    parser.add_argument("--human", default="scripted", choices=("scripted", "llm", "none"))
+    parser.add_argument(
+        "--human",
+        default="scripted",
+        choices=HUMANS,
+        help="who answers questions: the script, an LLM, nobody, or a misleading script (names another candidate)",
+    )
     parser.add_argument("--out", required=True, help="output folder (results.json, episodes.jsonl, videos/)")
     parser.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     parser.add_argument("--seed", type=int, default=100_000, help="base seed; episode i plays seed + i")

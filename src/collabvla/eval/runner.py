@@ -25,7 +25,8 @@ import numpy as np
 
 from collabvla.eval.metrics import EpisodeLog, results_from_episodes
 
-HUMANS = ("scripted", "llm", "none")
+# "misleading": the scripted human answering for another candidate (scripts.decoy_script): does the hint steer?
+HUMANS = ("scripted", "llm", "none", "misleading")
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,10 @@ def _make_human(config: EvalConfig, script: Any):
 
     if config.human == "scripted":
         return ScriptedHuman(script)
+    if config.human == "misleading":
+        from collabvla.sim.scripts import decoy_script
+
+        return ScriptedHuman(decoy_script(script))
     if config.human == "llm":
         from collabvla.llm import ChatEndpoint
 

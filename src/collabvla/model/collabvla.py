@@ -157,8 +157,9 @@ class CollabVLA(nn.Module):
 
         Stage 1 (action grounding): only the Control expert is active and trains, with the DiT, the [ACT]
         queries, the proprio MLP and the added token rows (and, for ``train_vision`` configs, the vision tower
-        and projector). Stage 2 (reflection tuning): both experts are gated; the experts and the gate train with
-        L_ref and the ask head with L_ask; the backbone and the DiT are frozen.
+        and projector; for ``train_embeddings`` configs, the LM's input embeddings). Stage 2 (reflection
+        tuning): both experts are gated; the experts and the gate train with L_ref and the ask head with L_ask;
+        the backbone and the DiT are frozen.
         """
         if stage not in (1, 2):
             raise ValueError(f"stage must be 1 or 2, got {stage!r}")
@@ -179,6 +180,8 @@ class CollabVLA(nn.Module):
             if self.config.backbone.train_vision:
                 trainable += list(self.backbone.model.vision_tower.parameters())
                 trainable += list(self.backbone.model.multi_modal_projector.parameters())
+            if self.config.backbone.train_embeddings:
+                trainable += list(self.language_model.embed_tokens.parameters())
         else:
             trainable += list(self.ask_head.parameters())
         for p in trainable:
@@ -530,6 +533,8 @@ class CollabVLA(nn.Module):
             skip = self.base_parameter_names()
             if self.config.backbone.train_vision:
                 skip = {n for n in skip if ".vision_tower." not in n and ".multi_modal_projector." not in n}
+            if self.config.backbone.train_embeddings:
+                skip = {n for n in skip if ".embed_tokens." not in n}
             state = {k: v for k, v in state.items() if k not in skip}
         return {k: v.detach().contiguous().cpu() for k, v in state.items()}
 

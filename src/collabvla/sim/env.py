@@ -37,7 +37,7 @@ from mani_skill.utils.structs.types import SimConfig
 
 from collabvla.sim.catalogue import CATEGORIES
 from collabvla.sim.primitives import build_scene_object
-from collabvla.sim.scripts import HiddenScript, Subgoal
+from collabvla.sim.scripts import HiddenScript, Subgoal, with_place_hint
 from collabvla.sim.variants import resolve_variant
 from collabvla.sim.vulkan import default_render_backend
 
@@ -125,7 +125,8 @@ class CollabSimEnv(BaseEnv):
             seed = seed[0]
         seed = int(seed)
         self._next_seed = seed + 1
-        self._script = self.sample_script(resolve_variant(self.variant, seed), seed)
+        # the human names the meant object and says where it stands (scripts.with_place_hint)
+        self._script = with_place_hint(self.sample_script(resolve_variant(self.variant, seed), seed))
         options = dict(options or {})
         options["reconfigure"] = True  # episodes differ in their objects, so the scene is rebuilt
         return super().reset(seed=seed, options=options)

@@ -11,7 +11,7 @@ Pure Python (no simulator import).
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 from collabvla.sim.catalogue import SceneObject
@@ -149,3 +149,60 @@ class HiddenScript:
     @classmethod
     def from_json(cls, text: str) -> HiddenScript:
         return cls.from_dict(json.loads(text))
+
+
+# ---------------------------------------------------------------------------------------------- place hints
+# Words for where a candidate stands among the others, from the robot's point of view (every Collab-Sim robot
+# stands at -x facing +x, so its left is +y). Ordered by rising y, or by rising x (distance from the robot).
+HINT_SEP = ", the one "  # between the name and the place in a hinted answer
+SIDE_WORDS = ("on your right", "in the middle", "on your left")
+DEPTH_WORDS = ("nearest to you", "in the middle", "furthest from you")
+
+
+def place_hint(target: SceneObject, candidates: list[SceneObject]) -> str:
+    """Where ``target`` stands among ``candidates`` (itself included), as a person would point it out:
+    "on your left" / "in the middle" / "on your right", or by distance when the candidates spread more along
+    the robot's line of sight than across it. Empty when there is nothing to tell apart."""
+    if len(candidates) < 2:
+        return ""
+    ys, xs = [c.xy[1] for c in candidates], [c.xy[0] for c in candidates]
+    axis, words = (1, SIDE_WORDS) if max(ys) - min(ys) >= max(xs) - min(xs) else (0, DEPTH_WORDS)
+    rank = sorted(candidates, key=lambda c: c.xy[axis]).index(target)
+    return words[0] if rank == 0 else words[2] if rank == len(candidates) - 1 else words[1]
+
+
+def with_place_hint(script: HiddenScript) -> HiddenScript:
+    """``script`` with the human's answer to its ambiguity saying where the meant object stands as well as
+    naming it ("the white drawer, the one on your left"): the short, free-form hint of the paper (Sec. 3.1).
+    The same answer goes into ``facts``. Unambiguous scripts come back unchanged."""
+    amb = script.ambiguity
+    names = {o.name for o in script.objects}
+    if amb is None or not {amb.answer_object, *amb.candidates} <= names:
+        return script
+    hint = place_hint(script.object(amb.answer_object), [script.object(n) for n in amb.candidates])
+    if not hint or HINT_SEP in amb.answer:
+        return script
+    return _with_answer(script, amb.answer_object, f"{amb.answer}{HINT_SEP}{hint}")
+
+
+def decoy_script(script: HiddenScript) -> HiddenScript:
+    """What a *misleading* human believes: ``script`` with its ambiguity resolved to another candidate (the
+    next one in the list), named and placed the same way. Only the human's side changes: the episode is still
+    scored against the true script. It checks that the actions follow the answer: a policy that uses the hint
+    scores below No-Ask with this human, one that ignores it scores the same (``collabvla eval --human
+    misleading``). Unambiguous scripts come back unchanged."""
+    amb = script.ambiguity
+    if amb is None or len(amb.candidates) < 2 or amb.answer_object not in amb.candidates:
+        return script
+    decoy = amb.candidates[(amb.candidates.index(amb.answer_object) + 1) % len(amb.candidates)]
+    plain = amb.answer.split(HINT_SEP)[0].replace(amb.answer_object, decoy)
+    hinted = HINT_SEP in amb.answer
+    script = _with_answer(script, decoy, plain)
+    return with_place_hint(script) if hinted else script
+
+
+def _with_answer(script: HiddenScript, answer_object: str, answer: str) -> HiddenScript:
+    """``script`` whose ambiguity is answered by ``answer`` (naming ``answer_object``), in ``facts`` too."""
+    amb = script.ambiguity
+    facts = {k: (answer if v == amb.answer else v) for k, v in script.facts.items()}
+    return replace(script, ambiguity=replace(amb, answer_object=answer_object, answer=answer), facts=facts)
