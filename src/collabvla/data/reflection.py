@@ -348,9 +348,15 @@ def _ambiguous_case(ctx: Context, d: int, t: int) -> dict | None:
         "paste": paste,
         "colour": info.get("colour", name.split()[0]),
         "item": sg.get("object", "item"),
-        "prep": "in" if sg.get("relation") == "in" else "on",
-        "verb": WHICH_VERBS.get(sg.get("relation", ""), DEFAULT_WHICH_VERB),
+        **_wording(sg),
     }
+
+
+def _wording(subgoal: dict) -> dict[str, str]:
+    """How a question about ``subgoal`` puts it: the preposition of a "where" question ("in" / "on") and the
+    verb of a "which" question ("open" / "close" / "pick up")."""
+    relation = subgoal.get("relation", "")
+    return {"prep": "in" if relation == "in" else "on", "verb": WHICH_VERBS.get(relation, DEFAULT_WHICH_VERB)}
 
 
 def question_for(
@@ -535,9 +541,7 @@ def real_question(demo: Demo, t: int, rng: np.random.Generator) -> str:
     category = _category(demo, names[0]) or names[0].split()[-1]
     decision = "which" if amb.get("kind") == "which" else "where"
     sg = demo.subgoals[int(amb.get("subgoal_index", 0))] if demo.subgoals else {}
-    prep = "in" if sg.get("relation") == "in" else "on"
-    verb = WHICH_VERBS.get(sg.get("relation", ""), DEFAULT_WHICH_VERB)
-    return question_for(rng, decision, category, names, sg.get("object", "item"), prep, verb)
+    return question_for(rng, decision, category, names, sg.get("object", "item"), **_wording(sg))
 
 
 def _real_ask_candidates(ctx: Context) -> list[tuple[int, int]]:

@@ -177,15 +177,22 @@ class CollabVLA(nn.Module):
         if stage == 1:
             trainable += list(self.action_expert.parameters()) + list(self.act_queries.parameters())
             trainable += list(self.proprio_encoder.parameters()) + list(self.tokens.parameters())
-            if self.config.backbone.train_vision:
-                trainable += list(self.backbone.model.vision_tower.parameters())
-                trainable += list(self.backbone.model.multi_modal_projector.parameters())
-            if self.config.backbone.train_embeddings:
-                trainable += list(self.language_model.embed_tokens.parameters())
+            trainable += [p for m in self.trained_backbone_parts() for p in m.parameters()]
         else:
             trainable += list(self.ask_head.parameters())
         for p in trainable:
             p.requires_grad_(True)
+
+    def trained_backbone_parts(self) -> list[nn.Module]:
+        """The backbone modules stage 1 trains although they belong to ``W0``: for a random backbone
+        (``tiny``), the vision tower and projector (``train_vision``) and the LM's input embeddings
+        (``train_embeddings``). A checkpoint of a pretrained backbone saves them with the rest it trained."""
+        b, parts = self.config.backbone, []
+        if b.train_vision:
+            parts += [self.backbone.model.vision_tower, self.backbone.model.multi_modal_projector]
+        if b.train_embeddings:
+            parts.append(self.language_model.embed_tokens)
+        return parts
 
     # ------------------------------------------------------------------ building blocks
     @property
@@ -530,11 +537,9 @@ class CollabVLA(nn.Module):
     def _saved_state(self) -> dict[str, torch.Tensor]:
         state = self.state_dict()
         if self.config.backbone.pretrained_path:
-            skip = self.base_parameter_names()
-            if self.config.backbone.train_vision:
-                skip = {n for n in skip if ".vision_tower." not in n and ".multi_modal_projector." not in n}
-            if self.config.backbone.train_embeddings:
-                skip = {n for n in skip if ".embed_tokens." not in n}
+            trained = {id(p) for m in self.trained_backbone_parts() for p in m.parameters()}
+            base = self.base_parameter_names()
+            skip = {n for n, p in self.named_parameters() if n in base and id(p) not in trained}
             state = {k: v for k, v in state.items() if k not in skip}
         return {k: v.detach().contiguous().cpu() for k, v in state.items()}
 
