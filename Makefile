@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.setup-done
 # torch is installed first from its own pin; every later install takes it as a constraint so it is never replaced.
 PIP     := $(BIN)/pip install --disable-pip-version-check -q -c constraints.txt
 
-.PHONY: setup test test-slow quickstart lint bench clean
+.PHONY: setup test test-slow quickstart benchmark lint bench clean
 
 setup: $(STAMP)
 
@@ -29,6 +29,9 @@ test-slow: setup
 
 quickstart: setup
 	$(BIN)/collabvla quickstart
+
+benchmark: setup
+	$(BIN)/collabvla benchmark
 
 lint: setup
 	$(BIN)/ruff check src tests benchmarks examples

@@ -17,3 +17,16 @@ def test_threads_follow_the_idle_cpus():
 def test_idle_cpus_is_measured_within_the_machine():
     idle = idle_cpus(interval=0.2)
     assert 0.0 <= idle <= (os.cpu_count() or 1) + 1e-6
+
+
+def test_the_budget_fixes_steps_not_wall_time():
+    from collabvla.quickstart import STAGE1_SHARE, STAGE2_SHARE, STEPS_PER_MINUTE, stage_steps
+
+    steps = stage_steps(30.0)
+    assert steps == {
+        1: round(30 * STAGE1_SHARE * STEPS_PER_MINUTE[1]),
+        2: round(30 * STAGE2_SHARE * STEPS_PER_MINUTE[2]),
+    }
+    assert stage_steps(30.0) == steps  # the same budget always gives the same work
+    assert stage_steps(0.01) == {1: 10, 2: 10}  # never fewer than 10 steps
+    assert stage_steps(60.0)[1] > steps[1]

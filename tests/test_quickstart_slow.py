@@ -30,6 +30,12 @@ def test_quickstart_smallest_budget_runs_end_to_end(tmp_path):
     steps = steps_of(out)
     stage1 = next(c for c in steps if "train" in c and c[c.index("--stage") + 1] == "1")
     assert stage1[stage1.index("--lr") + 1] == "1e-3" and stage1[stage1.index("--batch-size") + 1] == "16"
+    # the budget fixes the work: both stages run a number of steps, never a wall-clock bound
+    from collabvla.quickstart import stage_steps
+
+    trains = [c for c in steps if "train" in c]
+    assert [int(c[c.index("--steps") + 1]) for c in trains] == [stage_steps(2.0)[1], stage_steps(2.0)[2]]
+    assert not any("--minutes" in c for c in trains)
     assert any("--open-loop" in c for c in steps)
 
 

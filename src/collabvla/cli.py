@@ -16,13 +16,14 @@ from collections.abc import Sequence
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("collabvla.sim.collect_cli", "run the scripted experts and write a LeRobot v3 dataset"),
     "data": ("collabvla.data.cli", "inspect training data (counts per source, contact sheet)"),
-    "train": ("collabvla.train.cli", "train stage 1 (action grounding) or stage 2 (reflection tuning)"),
+    "train": ("collabvla.train.cli", "train stage 0 (visual pre-training), 1 (action grounding) or 2 (reflection)"),
     "eval": ("collabvla.eval.cli", "closed-loop evaluation in Collab-Sim with a simulated human"),
     "report": ("collabvla.eval.report_cli", "render Table 2-style reports from results.json files"),
     "serve": ("collabvla.serving.cli", "serve a checkpoint over the openpi websocket protocol"),
     "run": ("collabvla.policy.run_cli", "run one episode in Collab-Sim, printing reflections and questions"),
     "bench": ("collabvla.bench_cli", "run a benchmark script from benchmarks/"),
     "quickstart": ("collabvla.quickstart", "demos -> stage 1 -> stage 2 -> evaluation -> results table"),
+    "benchmark": ("collabvla.benchmark", "one multi-task model on all eight families: demos -> stages 0-2 -> eval"),
 }
 
 

@@ -13,7 +13,11 @@
 
 Every step is an ordinary CLI command, printed before it runs, so the quickstart is also a recipe to copy.
 Output: ``runs/quickstart/{data,stage1,stage2,open_loop,collabvla,no_ask,misleading,report}``; each evaluated
-model's ``results.json`` is in ``runs/quickstart/<model>/``. The time budget (``--minutes``) is split across stages.
+model's ``results.json`` is in ``runs/quickstart/<model>/``.
+
+The budget fixes the *work*, never the wall time: ``--minutes`` names how long the run takes on a quiet 2-core
+machine and sets the demos per variant, the optimiser steps of each stage and nothing else, so a slower or busier
+machine trains the same model, only later (``STEPS_PER_MINUTE`` holds the rates measured here).
 """
 
 from __future__ import annotations
@@ -35,18 +39,34 @@ from collabvla.sim.names import TASKS
 DEFAULT_TASK = "open_close_drawer"
 # Shares of the time budget: stage 1, stage 2 (collection and evaluation are sized by episode counts).
 STAGE1_SHARE, STAGE2_SHARE = 0.48, 0.10
+# Optimiser steps per minute of each stage on a quiet 2-core machine (measured: 1662 stage-1 steps of batch 16 in
+# 14.4 min, 818 stage-2 steps in 3.0 min). They turn the nominal budget into a fixed number of steps.
+STEPS_PER_MINUTE = {1: 115.0, 2: 270.0}
+# Constant learning rate after warm-up: the schedule the measured quickstart results were trained with.
+SCHEDULER = "constant_with_warmup"
 # Stage-1 optimiser settings for tiny (LoRA, DiT and vision tower from scratch learn faster at 1e-3 than at 3e-4).
 STAGE1_LR, BATCH_SIZE = "1e-3", "16"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--minutes", type=float, default=30.0, help="overall time budget (default 30)")
+    parser.add_argument(
+        "--minutes",
+        type=float,
+        default=30.0,
+        help="nominal budget on a quiet 2-core machine (default 30); fixes demos and steps, not wall time",
+    )
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per model (ambiguous)")
     parser.add_argument("--demos", type=int, default=None, help="expert demos per variant (default from --minutes)")
     parser.add_argument("--task", default=DEFAULT_TASK, choices=TASKS, help="the Collab-Sim family to use")
     parser.add_argument("--workers", type=int, default=2, help="processes for collection and evaluation")
     parser.add_argument("--out", default="runs/quickstart", help="output folder")
     parser.add_argument("--seed", type=int, default=0)
+
+
+def stage_steps(minutes: float) -> dict[int, int]:
+    """Optimiser steps of stage 1 and stage 2 for a nominal budget of ``minutes`` (at least 10 each)."""
+    shares = {1: STAGE1_SHARE, 2: STAGE2_SHARE}
+    return {stage: max(10, round(minutes * shares[stage] * STEPS_PER_MINUTE[stage])) for stage in (1, 2)}
 
 
 def idle_cpus(interval: float = 1.0) -> float:
@@ -93,7 +113,7 @@ def _run(cmd: list[str], log: Path, required: bool = True) -> None:
         f.write(json.dumps({"cmd": cmd, "seconds": round(time.monotonic() - t, 1)}) + "\n")
 
 
-def _no_ask_copy(checkpoint: Path, target: Path) -> Path:
+def no_ask_copy(checkpoint: Path, target: Path) -> Path:
     """The No-Ask model: the trained weights, with ``use_ask`` off (Sec. 4: question triggering disabled)."""
     from collabvla import CollabVLA
 
@@ -119,9 +139,11 @@ def run(args: argparse.Namespace) -> int:
     log = out / "steps.jsonl"
     exe = [sys.executable, "-m", "collabvla.cli"]
     demos = args.demos or max(6, round(args.minutes * 3.2))
+    steps = stage_steps(args.minutes)
     print(
-        f"CollabVLA quickstart: task {args.task}, {demos} demos per variant, budget {args.minutes:g} min, "
-        f"{args.episodes} eval episodes per model"
+        f"CollabVLA quickstart: task {args.task}, {demos} demos per variant, {steps[1]} stage-1 and {steps[2]} "
+        f"stage-2 steps (a {args.minutes:g}-minute budget on a quiet 2-core machine), {args.episodes} eval "
+        "episodes per model"
     )
 
     data = [out / "data" / v for v in ("ambiguous", "basic")]
@@ -148,7 +170,6 @@ def run(args: argparse.Namespace) -> int:
             log,
         )
     roots = [str(p) for p in data]
-    minutes = args.minutes
     threads = str(choose_threads(idle_cpus()))
     print(f"training with {threads} torch thread(s): the CPUs idle now")
     _run(
@@ -167,8 +188,10 @@ def run(args: argparse.Namespace) -> int:
             STAGE1_LR,
             "--batch-size",
             BATCH_SIZE,
-            "--minutes",
-            f"{minutes * STAGE1_SHARE:.2f}",
+            "--steps",
+            str(steps[1]),
+            "--scheduler",
+            SCHEDULER,
             "--threads",
             threads,
             "--seed",
@@ -189,8 +212,10 @@ def run(args: argparse.Namespace) -> int:
             str(out / "stage1" / "model"),
             "--out",
             str(out / "stage2"),
-            "--minutes",
-            f"{minutes * STAGE2_SHARE:.2f}",
+            "--steps",
+            str(steps[2]),
+            "--scheduler",
+            SCHEDULER,
             "--threads",
             threads,
             "--seed",
@@ -210,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
     # name -> (checkpoint, who answers): the same ambiguous episodes for all three
     models = {
         "collabvla": (out / "stage2" / "model", "scripted"),
-        "no_ask": (_no_ask_copy(out / "stage2" / "model", out / "models" / "no_ask"), "scripted"),
+        "no_ask": (no_ask_copy(out / "stage2" / "model", out / "models" / "no_ask"), "scripted"),
         "misleading": (out / "stage2" / "model", "misleading"),
     }
     for name, (ckpt, human) in models.items():

@@ -152,7 +152,7 @@ def test_resume_refuses_another_run_shape_or_config(tmp_path):
         ({"lr": -1.0}, "lr: expected a positive number"),
         ({"mixed_precision": "fp8"}, "mixed_precision: expected one of"),
         ({"scheduler": "cosine", "steps": None, "minutes": 1.0}, "decays over --steps"),
-        ({"stage": 3}, "stage: expected 1 or 2"),
+        ({"stage": 3}, "stage: expected 0, 1 or 2"),
     ],
 )
 def test_train_config_names_the_bad_field(changes, message):

@@ -8,6 +8,10 @@ a goal image or an interleaved prompt (``goals``; No-MG: text only), its reflect
 * ``manipulation`` - frames as in stage 1;
 * general multimodal data: ``scene_qa`` and ``caption`` (``scene_qa``) and ``llava`` (``llava``, JSONL files).
 
+Stage 0, visual pre-training (ours, for random backbones): one scene question per frame of every episode —
+grounding boxes, colours, counts, captions — with the frame's object boxes for the localisation head
+(``scene_labels``).
+
 In ambiguous episodes the expert's ask event is the ask-1 sample (the reflection is its question); every
 later frame carries the human's answer as ``<HumanTip>`` (the policy keeps a tip for the rest of the episode),
 unless the sample's goal already resolves the ambiguity (a goal image or crop of the intended object).
@@ -34,6 +38,7 @@ from collabvla.data.demos import Context, Demo, Recipe, load_demos
 from collabvla.data.heldout import split_indices
 from collabvla.data.llava import LlavaItem, load_llava_jsonl
 from collabvla.data.rationales import frame_rationale, hides_answer
+from collabvla.data.scene_labels import frame_objects, stage0_recipes
 from collabvla.data.scene_qa import caption_recipes, scene_qa_recipes
 from collabvla.model.processor import Sample
 
@@ -170,6 +175,17 @@ class StageDataset(torch.utils.data.Dataset):
             )
         demo = self.demos[r.demo]
         image = demo.frames[r.t]
+        if self.stage == 0:  # seeing only: [PAST] is the frame itself, no proprioception, the frame's objects
+            return Sample(
+                image=image,
+                proprio=np.zeros(self.proprio_dim, np.float32),
+                goal_text=r.goal_text,
+                reflection=r.reflection,
+                actions=demo.action_chunk(r.t, self.chunk_size),
+                ask=0.0,
+                imitate=False,
+                objects=frame_objects(demo, r.t),
+            )
         past = None if r.past is None else self.frame(r.past)
         if r.paste is not None:
             image = R.apply_paste(image, r.paste)
@@ -331,8 +347,8 @@ def build_dataset(
     only_reflection: bool = False,
 ) -> StageDataset:
     """``stage_dataset``; ``only_reflection`` keeps only the Context Reflection corpus (the held-out set)."""
-    if stage not in (1, 2):
-        raise ValueError(f"stage: expected 1 or 2, got {stage!r}")
+    if stage not in (0, 1, 2):
+        raise ValueError(f"stage: expected 0, 1 or 2, got {stage!r}")
     if isinstance(roots, str | Path):
         roots = [roots]
     if not roots:
@@ -353,7 +369,14 @@ def build_dataset(
     if stage == 2 and not only_reflection:
         for path in data.llava_files:
             items += load_llava_jsonl(path, config.image_size)
-    if stage == 1:
+    if stage == 0:
+        recipes = stage0_recipes(ctx, rng)
+        if not recipes:
+            raise ValueError(
+                f"stage 0: no frame of {[str(r) for r in roots]} shows an object of its scene (stage 0 needs "
+                "Collab-Sim datasets, whose episodes record the objects' boxes)"
+            )
+    elif stage == 1:
         recipes = stage1_recipes(ctx, config, rng)
     else:
         frames = sum(d.length for d in demos)
@@ -374,7 +397,7 @@ def stage_dataset(
     data: DataConfig = DataConfig(),
     seed: int = 0,
 ) -> StageDataset:
-    """The samples of training ``stage`` (1 or 2) from the LeRobot datasets at ``roots``; see the module doc.
+    """The samples of training ``stage`` (0, 1 or 2) from the LeRobot datasets at ``roots``; see the module doc.
 
     ``split="train"`` excludes the held-out episodes (``heldout``); ``split="heldout"`` has only them. The same
     arguments give the same samples in the same order.

@@ -7,10 +7,12 @@ Pieces, top to bottom:
 * the DiT action expert with cross-attention and FiLM (``action_expert.py``).
 
 ``forward(batch)`` returns the losses of the model's current stage: ``lang`` + ``diff`` (stage 1, eq. 4-6) or
-``ref`` + ``ask`` (stage 2, eq. 7-8). ``predict_step`` runs one reflect-ask/act pass for one step's inputs;
-it is built from ``prefill`` / ``decode_reflection`` / ``act_latents`` / ``sample_actions``, which the runtime
-(``collabvla.policy``) calls directly to cache and time each phase. All per-call state (KV cache, gate values)
-lives in a ``DecodeState`` the caller owns, never on the module.
+``ref`` + ``ask`` (stage 2, eq. 7-8), or, in stage 0 (our visual pre-stage for random backbones,
+docs/training.md), ``lang`` on scene questions + ``loc`` of the dense ``LocalisationHead``. ``predict_step``
+runs one reflect-ask/act pass for one step's inputs; it is built from ``prefill`` / ``decode_reflection`` /
+``act_latents`` / ``sample_actions``, which the runtime (``collabvla.policy``) calls directly to cache and time
+each phase. All per-call state (KV cache, gate values) lives in a ``DecodeState`` the caller owns, never on the
+module.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from collabvla.errors import CheckpointError, InputError
 from collabvla.model.action_expert import ActionExpert
 from collabvla.model.backbone import TokenTable, build_backbone, patches_per_image, tokens_per_image
 from collabvla.model.experts import CONTROL, REFLECTION, SHARED, RoutingContext, inject_gated_lora, routing
-from collabvla.model.heads import ActQueries, AskHead, ProprioEncoder
+from collabvla.model.heads import LOCALISATION_CLASSES, ActQueries, AskHead, LocalisationHead, ProprioEncoder
 from collabvla.model.processor import IGNORE_INDEX, CollabProcessor, Sample
 from collabvla.model.tokenizer import add_special_tokens, build_offline_tokenizer, load_tokenizer
 
@@ -46,6 +48,7 @@ CONFIG_FILE, WEIGHTS_FILE, META_FILE, TOKENIZER_DIR = (
     "tokenizer",
 )
 FORMAT_VERSION = 1
+LOCALISATION_PREFIX = "localisation_head."
 
 
 @dataclass
@@ -115,6 +118,8 @@ class CollabVLA(nn.Module):
         self.proprio_encoder = ProprioEncoder(config.proprio_dim, d)
         self.act_queries = ActQueries(config.num_act_queries, d)
         self.ask_head = AskHead(d)
+        vision_size = self.backbone.config.vision_config.hidden_size
+        self.localisation_head = LocalisationHead(vision_size, LOCALISATION_CLASSES)  # stage 0 only
         self.processor = CollabProcessor(config, tokenizer, tokens_per_image(self.backbone, config.image_size))
         self.action_expert = ActionExpert(
             config.action_expert,
@@ -123,7 +128,7 @@ class CollabVLA(nn.Module):
             config.num_act_queries,
             cond_dim=d,
             num_observation_tokens=self.num_patches,
-            observation_dim=self.backbone.config.vision_config.hidden_size,
+            observation_dim=vision_size,
         )
         self.norm_stats: dict[str, Any] | None = None  # action/proprio normalisation, saved with the weights
         self.stage = 0
@@ -159,15 +164,21 @@ class CollabVLA(nn.Module):
         queries, the proprio MLP and the added token rows (and, for ``train_vision`` configs, the vision tower
         and projector; for ``train_embeddings`` configs, the LM's input embeddings). Stage 2 (reflection
         tuning): both experts are gated; the experts and the gate train with L_ref and the ask head with L_ask;
-        the backbone and the DiT are frozen.
+        the backbone and the DiT are frozen. Stage 0 (visual pre-training, ours): the whole backbone trains with
+        the added token rows and the ``LocalisationHead``; the LoRA experts (zero at init), the DiT and the heads
+        of the policy do not.
         """
-        if stage not in (1, 2):
-            raise ValueError(f"stage must be 1 or 2, got {stage!r}")
+        if stage not in (0, 1, 2):
+            raise ValueError(f"stage must be 0, 1 or 2, got {stage!r}")
         self.stage = stage
         for p in self.parameters():
             p.requires_grad_(False)
         trainable: list[nn.Parameter] = []
-        if self.config.lora.experts == "shared":
+        if stage == 0:
+            base = self.base_parameter_names()
+            trainable += [p for n, p in self.named_parameters() if n in base]
+            trainable += list(self.tokens.parameters()) + list(self.localisation_head.parameters())
+        elif self.config.lora.experts == "shared":
             trainable += self.expert_parameters(SHARED)
         elif stage == 1:
             trainable += self.expert_parameters(CONTROL)
@@ -178,7 +189,7 @@ class CollabVLA(nn.Module):
             trainable += list(self.action_expert.parameters()) + list(self.act_queries.parameters())
             trainable += list(self.proprio_encoder.parameters()) + list(self.tokens.parameters())
             trainable += [p for m in self.trained_backbone_parts() for p in m.parameters()]
-        else:
+        elif stage == 2:
             trainable += list(self.ask_head.parameters())
         for p in trainable:
             p.requires_grad_(True)
@@ -265,12 +276,17 @@ class CollabVLA(nn.Module):
         self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
     ) -> dict[str, torch.Tensor]:
         """Losses of the current stage: {"loss", "lang", "diff"} (stage 1) or {"loss", "ref", "ask", "keep"} (stage
-        2; "keep" is 0 unless ``config.loss.keep_act``)."""
+        2; "keep" is 0 unless ``config.loss.keep_act``) or {"loss", "lang", "loc"} (stage 0)."""
         dev = self.device
-        hidden, ids, labels, observation = self._teacher_forced_hidden(batch)
+        hidden, ids, labels, observation, now = self._teacher_forced_hidden(batch)
         targets = labels[:, 1:]
         supervised = targets != IGNORE_INDEX  # the LM head runs only where a next token is supervised
         token_loss = F.cross_entropy(self.logits(hidden[:, :-1][supervised]).float(), targets[supervised])
+        if self.stage == 0:
+            if "objects" not in batch:
+                raise InputError("batch: stage 0 needs 'objects' (the [NOW] frame's object boxes for L_loc)")
+            loc = self.localisation_head.loss(now, batch["objects"], batch["objects_mask"])
+            return {"loss": token_loss + loc, "lang": token_loss, "loc": loc}
         pooled = self.pool_reflection(hidden, ids, labels, batch["context_mask"].to(dev))
         w = self.config.loss
         if self.stage == 1:
@@ -323,8 +339,9 @@ class CollabVLA(nn.Module):
         )
 
     def _teacher_forced_hidden(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
-        """Final hidden states (B, L, d) of a collated batch, with its input ids and labels on the device, and the
-        [NOW] frames' patch features (B, num_patches, d_vision) for the DiT's observation memory (None when off)."""
+        """Final hidden states (B, L, d) of a collated batch, with its input ids and labels on the device, the
+        [NOW] frames' patch features (B, num_patches, d_vision) for the DiT's observation memory (None when off),
+        and those patch features again whatever the memory (stage 0's localisation head reads them)."""
         self._check_batch(batch)
         dev = self.device
         ids = batch["input_ids"].to(dev)
@@ -332,16 +349,26 @@ class CollabVLA(nn.Module):
         emb = self.embed(ids, feats, batch["proprio"].to(dev))
         ctx = RoutingContext(self.routing_mode, context_mask=batch["context_mask"].to(dev))
         hidden = self.run_language_model(emb, ctx, attention_mask=batch["attention_mask"].to(dev))
-        return hidden, ids, batch["labels"].to(dev), self.now_patches(patches, ids)
+        now = patches[self._now_image_index(ids)]
+        observation = now if self.action_expert.num_observation_tokens else None
+        return hidden, ids, batch["labels"].to(dev), observation, now
+
+    def _now_image_index(self, ids: torch.Tensor) -> torch.Tensor:
+        """Each row's [NOW] image among the batch's images (collated row by row: [PAST], [NOW], goals)."""
+        per_row = (ids == self.processor.image_token_id).sum(1) // self.processor.tokens_per_image
+        return per_row.cumsum(0) - per_row + 1
+
+    def _now_image_index(self, ids: torch.Tensor) -> torch.Tensor:
+        """Each row's [NOW] image among the batch's images (collated row by row: [PAST], [NOW], goals)."""
+        per_row = (ids == self.processor.image_token_id).sum(1) // self.processor.tokens_per_image
+        return per_row.cumsum(0) - per_row + 1
 
     def now_patches(self, patches: torch.Tensor, ids: torch.Tensor) -> torch.Tensor | None:
         """Each row's [NOW] frame patch features (B, num_patches, d_vision) for the observation memory (None when
         it is off), from the patches of all the batch's images (collated row by row: [PAST], [NOW], goals)."""
         if not self.action_expert.num_observation_tokens:
             return None
-        per_row = (ids == self.processor.image_token_id).sum(1) // self.processor.tokens_per_image
-        first = per_row.cumsum(0) - per_row  # index of each row's [PAST] image
-        return patches[first + 1]
+        return patches[self._now_image_index(ids)]
 
     @torch.no_grad()
     def teacher_forced_actions(
@@ -349,7 +376,7 @@ class CollabVLA(nn.Module):
     ) -> torch.Tensor:
         """Action chunks (B, k, action_dim), normalised, sampled after each sample's own reflection text
         (teacher forcing, no decoding): the open-loop check of the action path (``collabvla.eval.open_loop``)."""
-        hidden, ids, labels, observation = self._teacher_forced_hidden(batch)
+        hidden, ids, labels, observation, _ = self._teacher_forced_hidden(batch)
         pooled = self.pool_reflection(hidden, ids, labels, batch["context_mask"].to(self.device))
         latent = self.latent_actions(hidden, ids)
         return self.action_expert.sample(latent, self._film(pooled), generator=generator, observation=observation)
@@ -536,6 +563,8 @@ class CollabVLA(nn.Module):
     # ------------------------------------------------------------------ save / load
     def _saved_state(self) -> dict[str, torch.Tensor]:
         state = self.state_dict()
+        if self.stage != 0:  # the localisation head belongs to stage 0 alone
+            state = {k: v for k, v in state.items() if not k.startswith(LOCALISATION_PREFIX)}
         if self.config.backbone.pretrained_path:
             trained = {id(p) for m in self.trained_backbone_parts() for p in m.parameters()}
             base = self.base_parameter_names()
@@ -608,9 +637,39 @@ class CollabVLA(nn.Module):
                 f"(missing {missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected {unexpected[:5]})"
             )
         check_weight_shapes(state, expected, f"checkpoint {str(folder)!r}")
+        own = model.state_dict()
+        state.update({k: own[k] for k in own if k.startswith(LOCALISATION_PREFIX) and k not in state})
         model.load_state_dict(state, strict=not config.backbone.pretrained_path)
         model.norm_stats = meta.get("norm_stats")
         return model
+
+    def export_backbone(self, directory: str | os.PathLike) -> Path:
+        """Write the backbone as a standalone InternVL folder in transformers' native layout (its config, weights and
+        the base tokenizer, without our special tokens), swapped into place atomically: what stage 0 hands to
+        stages 1 and 2 through ``backbone.pretrained_path``, the same path a real InternVL2.5 checkpoint takes."""
+        target = Path(directory)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+        try:
+            self.backbone.save_pretrained(str(tmp))
+            path = self.config.backbone.pretrained_path
+            base = load_tokenizer(path) if path else build_offline_tokenizer(self.config.backbone.tokenizer_vocab_size)
+            if len(base) != self.base_vocab_size:
+                raise CheckpointError(
+                    f"export_backbone: the base tokenizer has {len(base)} tokens, the model {self.base_vocab_size}"
+                )
+            base.save_pretrained(str(tmp))
+            if target.exists():
+                old = target.with_name(f".{target.name}.old")
+                shutil.rmtree(old, ignore_errors=True)
+                target.rename(old)
+                tmp.rename(target)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                tmp.rename(target)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return target
 
     def num_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)

@@ -43,6 +43,9 @@ class Sample:
     actions: np.ndarray | None = None  # (chunk_size, action_dim), normalised to [-1, 1] (training)
     ask: float | None = None  # ask label y in {0, 1} (training)
     imitate: bool = True  # whether L_diff may train on ``actions`` (stage 2: only its manipulation rows)
+    # stage 0: the [NOW] frame's objects, (M, 5) rows [cx, cy, w, h, class] (centre and size as fractions of the
+    # image, class a LocalisationHead slot), read from simulator state
+    objects: np.ndarray | None = None
 
 
 def check_image(image: object, field: str, image_size: int | None = None) -> np.ndarray:
@@ -164,7 +167,7 @@ class CollabProcessor:
         Keys: ``input_ids``, ``attention_mask``, ``labels`` (reflection tokens and the first ``[ACT]``, which
         teaches the model where to stop), ``context_mask`` (the prompt tokens the expert gate pools over),
         ``pixel_values`` (all images in order of appearance), ``proprio``, and when every sample has them,
-        ``actions`` and ``ask_label``.
+        ``actions`` and ``ask_label``, and ``objects`` (B, M, 5) with ``objects_mask`` (B, M) (stage 0).
         """
         if not samples:
             raise InputError("batch: no samples")
@@ -204,4 +207,13 @@ class CollabProcessor:
             out["action_mask"] = torch.tensor([bool(s.imitate) for s in samples])
         if all(s.ask is not None for s in samples):
             out["ask_label"] = torch.tensor([float(s.ask) for s in samples])
+        if all(s.objects is not None for s in samples):
+            rows_m = [np.asarray(s.objects, np.float32).reshape(-1, 5) for s in samples]
+            m = max(1, max(len(r) for r in rows_m))
+            objects = torch.zeros(batch, m, 5)
+            mask = torch.zeros(batch, m, dtype=torch.bool)
+            for b, r in enumerate(rows_m):
+                objects[b, : len(r)] = torch.as_tensor(r)
+                mask[b, : len(r)] = True
+            out["objects"], out["objects_mask"] = objects, mask
         return out

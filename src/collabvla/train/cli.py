@@ -1,11 +1,16 @@
 """``collabvla train``: one stage of the paper's recipe (Sec. 3.4), from data folders to a checkpoint.
 
+    collabvla train --stage 0 --data demos/ --out runs/s0 --steps 600                       # random backbones only
+    collabvla train --stage 1 --data demos/ --backbone runs/s0/backbone --out runs/s1 --steps 2000
     collabvla train --stage 1 --data demos/ --out runs/s1 --steps 2000
     collabvla train --stage 2 --data demos/ --init runs/s1/model --out runs/s2 --steps 1000
     collabvla train --stage 1 --data demos/ --out runs/s1 --steps 2000 --resume      # after a crash / kill
     torchrun --nproc-per-node 2 -m collabvla.cli train --stage 1 ...                 # DDP (gloo on CPU)
 
-The final model is ``OUT/model`` (what ``collabvla eval`` and stage 2's ``--init`` load). Stage 1 from scratch
+The final model is ``OUT/model`` (what ``collabvla eval`` and stage 2's ``--init`` load). Stage 0 (visual
+pre-training of a random backbone, ours) also writes ``OUT/backbone``, an InternVL folder in transformers' native
+layout that stage 1 loads with ``--backbone`` (as ``backbone.pretrained_path``, frozen as ``W0``), and
+``OUT/localisation.json``, the held-out localisation error. Stage 1 from scratch
 takes ``proprio_dim``/``action_dim`` from the data (its state and action features); stage 2 takes the whole config
 from its ``--init`` checkpoint (``--preset``/``--config``/``--ablation``, when given, must match it).
 """
@@ -58,7 +63,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from collabvla.train.options import MIXED_PRECISION, REPORT_TO, SCHEDULERS
 
     parser.add_argument(
-        "--stage", type=int, choices=(1, 2), required=True, help="1: action grounding, 2: reflection tuning"
+        "--stage",
+        type=int,
+        choices=(0, 1, 2),
+        required=True,
+        help="0: visual pre-training (random backbones), 1: action grounding, 2: reflection tuning",
     )
     parser.add_argument("--data", nargs="+", required=True, metavar="DIR", help="LeRobot v3 dataset folder(s)")
     parser.add_argument("--out", required=True, metavar="DIR", help="run folder (checkpoints, logs, final model/)")
@@ -67,6 +76,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ablation", default=None, choices=ABLATIONS, help="a Sec. 4 ablation")
     parser.add_argument(
         "--init", default=None, metavar="CKPT", help="start from this model checkpoint (stage 2: required)"
+    )
+    parser.add_argument(
+        "--backbone",
+        default=None,
+        metavar="DIR",
+        help="stage 1: a local InternVL folder in transformers' layout (e.g. stage 0's OUT/backbone), kept frozen",
     )
     bound = parser.add_argument_group("run length (at least one)")
     bound.add_argument("--steps", type=_positive_int, default=None, help="optimizer steps")
@@ -144,6 +159,8 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.steps is None and args.minutes is None:
         raise ConfigError("--steps or --minutes: give at least one")
+    if args.backbone is not None and (args.stage != 1 or args.init is not None):
+        raise ConfigError("--backbone: starts a stage-1 run from scratch (not with --stage 0/2 or --init)")
     train_config = TrainConfig(
         stage=args.stage,
         steps=args.steps,
@@ -181,6 +198,8 @@ def _run(args: argparse.Namespace) -> int:
         config = _explicit_config(args) or CollabVLAConfig.preset("tiny")
         check_stage(config, args.stage)
         config = _with_dims(config, data_dims(args.data))
+        if args.backbone is not None:
+            config = with_backbone(config, args.backbone)
         dataset = _dataset(config, args)
         model = prepare_model(config, args.stage, norm_stats=dataset.norm_stats, seed=args.seed)
     counts = ", ".join(f"{k}={v}" for k, v in sorted(getattr(dataset, "source_counts", {}).items()))
@@ -196,7 +215,45 @@ def _run(args: argparse.Namespace) -> int:
             f"stage {args.stage} done: {result.state.step} steps, {result.samples_per_s:.1f} samples/s, {losses}; "
             f"model -> {result.model_dir}"
         )
+        if args.stage == 0:
+            _finish_stage0(model, config, args)
     return 0
+
+
+def with_backbone(config: CollabVLAConfig, folder: str) -> CollabVLAConfig:
+    """``config`` on the backbone in ``folder`` (absolute path), its ``W0`` frozen as the paper says."""
+    path = Path(folder)
+    if not (path / "config.json").is_file():
+        raise ConfigError(f"--backbone {folder!r}: no config.json there (expected an InternVL folder, e.g. stage 0's)")
+    backbone = dataclasses.replace(
+        config.backbone, pretrained_path=str(path.resolve()), train_vision=False, train_embeddings=False
+    )
+    return dataclasses.replace(config, backbone=backbone)
+
+
+def _finish_stage0(model, config: CollabVLAConfig, args: argparse.Namespace) -> None:
+    """Export the trained backbone and measure its held-out localisation error (stage 0's outputs)."""
+    import json
+
+    from collabvla.data.mixture import stage_dataset
+    from collabvla.eval.localisation import localisation_error
+
+    out = Path(args.out)
+    folder = model.export_backbone(out / "backbone")
+    try:
+        heldout = stage_dataset(config, [Path(d) for d in args.data], 0, split="heldout", seed=args.seed)
+    except ValueError as exc:
+        print(f"stage 0: no held-out localisation check ({exc})")
+        heldout = None
+    if heldout is not None:
+        report = localisation_error(model, heldout)
+        (out / "localisation.json").write_text(json.dumps(report, indent=2) + "\n")
+        print(
+            f"stage 0: held-out localisation on {report['objects']} objects: centre error "
+            f"{report['centre_error_px']:.2f} px (mean), recall {report['recall']:.2f}, colour accuracy "
+            f"{report['colour_accuracy']:.2f}; -> {out / 'localisation.json'}"
+        )
+    print(f"stage 0: backbone -> {folder} (stage 1: --backbone {folder})")
 
 
 def _matching_config(args: argparse.Namespace, checkpoint: Path) -> CollabVLAConfig:

@@ -5,6 +5,10 @@
   rows (plus the vision tower and projector for ``train_vision`` configs such as ``tiny``). ``W0`` is frozen.
 * **Stage 2, reflection tuning**: backbone and DiT frozen. ``L = λ_ref·L_ref + λ_ask·L_ask`` (eq. 7-8)
   trains both LoRA experts and the gate (``L_ref``) and the ask head (``L_ask``, on detached features).
+* **Stage 0, visual pre-training** (ours, for random backbones such as ``tiny``; not in the paper, which starts
+  from a pretrained InternVL): the whole backbone trains on scene questions (``L_lang``) and the dense
+  localisation loss (``L_loc``); its backbone is exported in transformers' native InternVL layout, which stages 1
+  and 2 load through ``backbone.pretrained_path`` and keep frozen as ``W0``.
 
 Which parameters require grad is decided by the model itself (``CollabVLA.set_stage``); this module builds or
 loads the model for a stage and enforces the recipe's order: stage 2 starts from a stage-1 checkpoint of the
@@ -25,11 +29,11 @@ from collabvla.config import CollabVLAConfig
 from collabvla.errors import CheckpointError, ConfigError
 from collabvla.model.collabvla import CONFIG_FILE, META_FILE, CollabVLA
 
-STAGES = (1, 2)
+STAGES = (0, 1, 2)
 # The loss terms ``CollabVLA.forward`` returns in each stage (besides the weighted total "loss").
 # Stage 2's "keep" is L_diff on its manipulation rows, weighted by ``LossWeights.keep_act`` (0: not computed).
-STAGE_LOSSES: dict[int, tuple[str, ...]] = {1: ("lang", "diff"), 2: ("ref", "ask", "keep")}
-STAGE_NAMES = {1: "action grounding", 2: "reflection tuning"}
+STAGE_LOSSES: dict[int, tuple[str, ...]] = {0: ("lang", "loc"), 1: ("lang", "diff"), 2: ("ref", "ask", "keep")}
+STAGE_NAMES = {0: "visual pre-training", 1: "action grounding", 2: "reflection tuning"}
 
 
 @dataclass(frozen=True)
@@ -51,7 +55,7 @@ class ParameterGroups:
 def check_stage(config: CollabVLAConfig, stage: int) -> None:
     """Refuse a stage the config's recipe does not have (No-Tuning trains stage 1 only)."""
     if stage not in STAGES:
-        raise ConfigError(f"stage must be 1 or 2, got {stage!r}")
+        raise ConfigError(f"stage must be 0, 1 or 2, got {stage!r}")
     if stage == 2 and not config.stage2:
         raise ConfigError(
             f"the {config.ablation!r} ablation has no stage 2 (config.stage2=False): its stage-1 checkpoint "
@@ -101,9 +105,10 @@ def prepare_model(
                 f"checkpoint {str(init)!r} is a stage-{saved_stage} checkpoint; stage 2 starts from a stage-1 one "
                 "(to continue an interrupted stage-2 run use --resume)"
             )
-        if stage == 1 and saved_stage != 1:
+        if stage in (0, 1) and saved_stage != stage:
             raise CheckpointError(
-                f"checkpoint {str(init)!r} is a stage-{saved_stage} checkpoint; stage 1 cannot continue from it"
+                f"checkpoint {str(init)!r} is a stage-{saved_stage} checkpoint; stage {stage} cannot continue from it"
+                + (" (start stage 1 from stage 0's exported backbone: --backbone DIR)" if stage == 1 else "")
             )
         model = CollabVLA.from_pretrained(init, expect_config=config)
         if (

@@ -1,4 +1,4 @@
-"""The training loop of both stages: an accelerate ``Accelerator`` over any map-style dataset of ``Sample``s.
+"""The training loop of every stage: an accelerate ``Accelerator`` over any map-style dataset of ``Sample``s.
 
 One code path for one CPU process, ``torchrun``/``accelerate launch`` DDP (gloo on CPU, NCCL on GPUs), gradient
 accumulation and mixed precision. What trains is decided before: ``stages.prepare_model`` calls
@@ -76,8 +76,8 @@ class TrainConfig:
     find_unused_parameters: bool = False  # DDP: needed only if some trainable parameter gets no gradient
 
     def __post_init__(self) -> None:
-        if self.stage not in (1, 2):
-            raise ConfigError(f"stage: expected 1 or 2, got {self.stage!r}")
+        if self.stage not in (0, 1, 2):
+            raise ConfigError(f"stage: expected 0, 1 or 2, got {self.stage!r}")
         if self.steps is None and self.minutes is None:
             raise ConfigError("steps/minutes: give at least one bound on the run")
         if self.steps is not None and (not isinstance(self.steps, int) or self.steps <= 0):

@@ -1,0 +1,79 @@
+"""``collabvla benchmark``: the work a budget buys, steps that resume, results merged per model."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from collabvla.benchmark import STEPS, Steps, _stable, merged_results, plan_sizes
+
+
+def test_the_budget_fixes_the_work():
+    sizes = plan_sizes(150.0)
+    assert sizes == plan_sizes(150.0)
+    assert sizes["steps"] == {stage: round(150.0 * rate) for stage, rate in STEPS.items()}
+    assert plan_sizes(300.0)["demos"] > sizes["demos"]
+    assert plan_sizes(150.0, demos=7, episodes=3)["demos"] == 7
+    small = plan_sizes(0.1)
+    assert small["demos"] >= 4 and min(small["steps"].values()) >= 10 and small["episodes"] >= 2
+
+
+def test_a_finished_step_is_skipped_and_a_changed_one_runs_again(tmp_path, capsys):
+    marker = tmp_path / "ran.txt"
+    cmd = [sys.executable, "-c", f"open({str(marker)!r}, 'a').write('x')"]
+    steps = Steps(tmp_path)
+    steps.run("one", cmd)
+    steps.run("one", cmd + ["--resume"])  # how to continue is not part of what the step is
+    assert marker.read_text() == "x"
+    assert "done already, skipped" in capsys.readouterr().out
+    steps.run("one", cmd[:2] + [f"open({str(marker)!r}, 'a').write('y')"])
+    assert marker.read_text() == "xy"
+    failing = [sys.executable, "-c", "raise SystemExit(3)"]
+    with pytest.raises(SystemExit, match="failed"):
+        steps.run("two", failing)
+    assert not steps.done("two", failing)  # a failed step is never recorded as done
+
+
+def test_stable_commands_ignore_resume_and_threads():
+    a = ["/x/python", "-m", "collabvla.cli", "train", "--threads", "2", "--steps", "5"]
+    b = ["/y/python", "-m", "collabvla.cli", "train", "--threads", "1", "--steps", "5", "--resume"]
+    assert _stable(a) == _stable(b)
+    assert _stable(a) != _stable(a[:-1] + ["6"])
+
+
+def test_merged_results_keep_table2_tasks_from_mix_and_every_variant(tmp_path):
+    def write(variant, sr):
+        d = tmp_path / variant
+        d.mkdir()
+        tasks = {"move_near": {"sr": sr, "len": sr / 100, "time_s": 1.0, "dream": None, "episodes": 2}}
+        (d / "results.json").write_text(json.dumps({"model": "m", "tasks": tasks, "variants": {}, "episode_logs": []}))
+        return d
+
+    runs = {"basic": write("basic", 100.0), "mix": write("mix", 50.0), "ambiguous": write("ambiguous", 0.0)}
+    merged = merged_results("collabvla", runs)
+    assert merged["model"] == "collabvla" and merged["tasks"]["move_near"]["sr"] == 50.0
+    assert {v: merged["by_variant"][v]["move_near"]["sr"] for v in runs} == {"basic": 100.0, "mix": 50.0,
+                                                                              "ambiguous": 0.0}
+    assert "episode_logs" not in merged
+
+
+@pytest.mark.slow
+def test_benchmark_smallest_budget_runs_end_to_end_and_resumes(tmp_path):
+    out = tmp_path / "bench"
+    cmd = [sys.executable, "-m", "collabvla.cli", "benchmark", "--minutes", "0.5", "--tasks", "open_close_drawer",
+           "put_carrot_on_plate", "--demos", "3", "--episodes", "1", "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for model in ("collabvla", "no_ask"):
+        results = json.loads((out / model / "results.json").read_text())
+        assert set(results["tasks"]) == {"open_close_drawer", "put_carrot_on_plate"}
+        assert "ambiguous" in results["by_variant"]
+    assert (out / "report" / "table2.md").is_file() and (out / "stage0" / "backbone" / "config.json").is_file()
+    assert "lift of asking" in proc.stdout
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    names = [p.stem for p in (out / "steps").glob("*.json")]
+    assert all(f"[{n}] done already, skipped" in again.stdout for n in names) and len(names) >= 9
