@@ -85,7 +85,7 @@ def test_cli_writes_markdown_latex_and_valid_pngs(runs, tmp_path, capsys):
             assert img.format == "PNG"
         with Image.open(out / name) as img:
             assert img.size[0] > 300 and img.size[1] > 300
-    assert not list(out.glob("*.tmp"))
+    assert not list(out.glob(".tmp-*"))  # no temp file of the atomic writes is left
 
 
 def test_cli_default_out_is_beside_the_runs(runs):

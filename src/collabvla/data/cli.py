@@ -69,7 +69,7 @@ def contact_sheet(dataset, indices: list[int], path: Path) -> Path:
     """Write the PNG contact sheet of ``indices`` (atomic: temp file, then rename)."""
     from PIL import Image, ImageDraw
 
-    from collabvla.data.lerobot_layout import atomic_write_bytes
+    from collabvla.io import atomic_write
 
     samples = [(dataset.recipes[i], dataset[i]) for i in indices]
     columns = 2 + max((len(s.goal_images) for _, s in samples), default=0)
@@ -89,8 +89,7 @@ def contact_sheet(dataset, indices: list[int], path: Path) -> Path:
         wrapped = [w for line in lines for w in textwrap.wrap(line, 68)][:8]
         draw.multiline_text((columns * SHEET_CELL + 6, y + 4), "\n".join(wrapped), fill="black", spacing=2)
         draw.line([(0, y + SHEET_CELL - 1), (width, y + SHEET_CELL - 1)], fill=(200, 200, 200))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, lambda tmp: sheet.save(tmp, format="PNG"))
+    atomic_write(path, lambda tmp: sheet.save(tmp, format="PNG"), fsync=True)
     return path
 
 

@@ -1,4 +1,4 @@
-"""The LeRobot v3.0 on-disk layout: file paths, the ``features`` schema, and atomic file writes.
+"""The LeRobot v3.0 on-disk layout: file paths and the ``features`` schema (files are written with ``collabvla.io``).
 
 Read off lerobot 0.6.1 (``lerobot/datasets/utils.py``, ``feature_utils.py``); see docs/data.md::
 
@@ -13,11 +13,6 @@ Read off lerobot 0.6.1 (``lerobot/datasets/utils.py``, ``feature_utils.py``); se
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
-from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 CODEBASE_VERSION = "v3.0"
@@ -96,39 +91,3 @@ def camera_feature(dtype: str, height: int, width: int, video_info: dict[str, An
     if video_info is not None:
         feature["info"] = video_info
     return feature
-
-
-def atomic_write_bytes(path: Path, write: Callable[[Path], None]) -> None:
-    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it over ``path``.
-
-    A crash mid-write leaves at most a ``.tmp-*`` file (cleaned up by the writer), never a half file.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".tmp-{path.stem}-", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    def write(tmp: Path) -> None:
-        tmp.write_text(json.dumps(obj, indent=2) + "\n")
-
-    atomic_write_bytes(path, write)
-
-
-def remove_temp_files(root: Path) -> int:
-    """Delete leftovers of interrupted atomic writes under ``root``; returns how many."""
-    n = 0
-    for tmp in root.rglob(".tmp-*"):
-        if tmp.is_file():
-            tmp.unlink()
-            n += 1
-    return n

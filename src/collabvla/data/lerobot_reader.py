@@ -27,6 +27,7 @@ from collabvla.data import lerobot_layout as L
 from collabvla.data.errors import DatasetError
 from collabvla.data.norm_stats import NormStats
 from collabvla.data.video import decode_video
+from collabvla.io import atomic_write_json
 
 log = logging.getLogger(__name__)
 
@@ -397,7 +398,7 @@ class LeRobotEpisodes:
         stats = {k: NormStats.from_samples(np.concatenate(v)) for k, v in samples.items()}
         record = {"total_frames": self.num_frames, "features": {k: s.to_dict() for k, s in stats.items()}}
         try:
-            L.atomic_write_json(path, record)
+            atomic_write_json(path, record, indent=2, end="\n", fsync=True)
         except OSError as exc:  # a read-only user dataset: keep them in memory
             log.warning("cannot store normalisation stats at %s (%s); computed in memory only", path, exc)
         return stats

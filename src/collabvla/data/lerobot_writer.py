@@ -28,6 +28,7 @@ from PIL import Image
 from collabvla.data import lerobot_layout as L
 from collabvla.data.lerobot_stats import Stats, aggregate_stats, feature_stats, image_stats, stats_to_json
 from collabvla.data.video import encode_video
+from collabvla.io import atomic_write, atomic_write_json, remove_temp_files
 from collabvla.sim.episode import EpisodeRecord
 
 ImageFormat = Literal["mp4", "png"]
@@ -142,7 +143,7 @@ class LeRobotWriter:
         table = pa.table({name: columns[name] for name in self._data_columns()})
 
         data_path = self.root / L.DATA_PATH.format(**cf)
-        L.atomic_write_bytes(data_path, lambda tmp: pq.write_table(table, tmp))
+        atomic_write(data_path, lambda tmp: pq.write_table(table, tmp), fsync=True)
         placed.append(data_path)
 
         row: dict[str, Any] = {
@@ -156,7 +157,7 @@ class LeRobotWriter:
         }
         if self.config.image_format == "mp4":
             video_path = self.root / L.VIDEO_PATH.format(video_key=key, **cf)
-            L.atomic_write_bytes(video_path, lambda tmp: encode_video(tmp, frames, fps))
+            atomic_write(video_path, lambda tmp: encode_video(tmp, frames, fps), fsync=True)
             placed.append(video_path)
             row[f"videos/{key}/chunk_index"] = cf["chunk_index"]
             row[f"videos/{key}/file_index"] = cf["file_index"]
@@ -180,7 +181,7 @@ class LeRobotWriter:
             **record.meta(),
             "object_boxes": [{k: list(map(int, v)) for k, v in s.object_boxes.items()} for s in record.steps],
         }
-        L.atomic_write_json(script_path, sidecar)
+        atomic_write_json(script_path, sidecar, indent=2, end="\n", fsync=True)
         placed.append(script_path)
 
         stats: Stats = {
@@ -212,21 +213,23 @@ class LeRobotWriter:
                     full[f"stats/{key}/{name}"] = np.asarray(value).tolist()
             rows.append(full)
         episodes_table = pa.Table.from_pylist(rows)
-        L.atomic_write_bytes(
+        atomic_write(
             self.root / L.EPISODES_PATH.format(chunk_index=0, file_index=0),
             lambda tmp: pq.write_table(episodes_table, tmp),
+            fsync=True,
         )
         tasks = sorted(self._tasks, key=self._tasks.get)
         # LeRobot's shape: the task strings are the pandas index named "task", plus a task_index column
         tasks_df = pd.DataFrame({"task_index": [self._tasks[t] for t in tasks]}, index=pd.Index(tasks, name="task"))
-        L.atomic_write_bytes(self.root / L.TASKS_PATH, lambda tmp: tasks_df.to_parquet(tmp))
-        L.atomic_write_json(self.root / L.STATS_PATH, stats_to_json(aggregate_stats(self._stats)))
+        atomic_write(self.root / L.TASKS_PATH, lambda tmp: tasks_df.to_parquet(tmp), fsync=True)
+        stats_json = stats_to_json(aggregate_stats(self._stats))
+        atomic_write_json(self.root / L.STATS_PATH, stats_json, indent=2, end="\n", fsync=True)
         info = dict(self._info)
         info["total_episodes"] = self.num_episodes
         info["total_frames"] = self.num_frames
         info["total_tasks"] = len(self._tasks)
         info["splits"] = {"train": f"0:{self.num_episodes}"}
-        L.atomic_write_json(self.root / L.INFO_PATH, info)
+        atomic_write_json(self.root / L.INFO_PATH, info, indent=2, end="\n", fsync=True)
 
     def _new_info(self, record: EpisodeRecord, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
         height, width = arrays["frames"].shape[1:3]
@@ -300,7 +303,7 @@ class LeRobotWriter:
         if got != want:
             raise ValueError(f"{info_path}: field {key!r}: dataset stores frames as {got!r}, this writer as {want!r}")
         self._info = info
-        L.remove_temp_files(self.root)
+        remove_temp_files(self.root)
         if episodes_path.exists():
             table = pq.read_table(episodes_path)
             for full in table.to_pylist():

@@ -13,7 +13,6 @@ sample; we score
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,7 @@ from tqdm import tqdm
 
 from collabvla.eval.judge import LLMJudge
 from collabvla.eval.metrics import ask_metrics, reflection_text_metrics, scene_qa_accuracy
+from collabvla.io import atomic_write_json
 
 SCENE_QA_SOURCE = "scene_qa"
 
@@ -79,10 +79,4 @@ def evaluate_context_reflection(
 
 
 def write_context_reflection(results: dict[str, Any], out_dir: str | Path) -> Path:
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "context_reflection.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(path)
-    return path
+    return atomic_write_json(Path(out_dir) / "context_reflection.json", results, indent=2)

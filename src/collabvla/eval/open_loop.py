@@ -23,8 +23,6 @@ sample's and the chunks sampled again with the same noise; the mean |change| per
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -32,6 +30,8 @@ from typing import Any
 import numpy as np
 import torch
 from tqdm import tqdm
+
+from collabvla.io import atomic_write_json
 
 OPEN_LOOP_FILE = "open_loop.json"
 
@@ -141,10 +141,4 @@ def render_open_loop(results: dict[str, Any]) -> str:
 
 def write_open_loop(results: dict[str, Any], out_dir: str | Path) -> Path:
     """``out_dir/open_loop.json``, written atomically."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / OPEN_LOOP_FILE
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(results, indent=2) + "\n")
-    os.replace(tmp, path)
-    return path
+    return atomic_write_json(Path(out_dir) / OPEN_LOOP_FILE, results, indent=2, end="\n")

@@ -18,13 +18,13 @@ import csv
 import json
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from collabvla.eval.metrics import TierOutcome, normalize_time
+from collabvla.io import atomic_write, atomic_write_json, atomic_write_text
 from collabvla.sim.names import FETCH_TASKS, TASKS, WIDOWX_TASKS
 
 # Table 2's column heads, two lines each.
@@ -338,17 +338,8 @@ def _new_figure(width: float, height: float) -> Any:
     return fig
 
 
-def _save_png(fig: Any, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            fig.savefig(f, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+def _save_png(fig: Any, path: str | os.PathLike[str]) -> Path:
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
 
 
 def plot_sr_per_task(table: SimTable, path: str | os.PathLike[str]) -> Path:
@@ -371,7 +362,7 @@ def plot_sr_per_task(table: SimTable, path: str | os.PathLike[str]) -> Path:
     ax.set_ylim(0, 100)
     ax.set_title("Success rate per task")
     ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    return _save_png(fig, Path(path))
+    return _save_png(fig, path)
 
 
 def plot_sr_vs_dream(table: SimTable, path: str | os.PathLike[str]) -> Path:
@@ -397,7 +388,7 @@ def plot_sr_vs_dream(table: SimTable, path: str | os.PathLike[str]) -> Path:
     ax.set_ylim(0, 100)
     ax.set_xlim(left=-0.2)
     ax.set_title("SR vs Dream")
-    return _save_png(fig, Path(path))
+    return _save_png(fig, path)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -523,21 +514,6 @@ def render_real_latex(scores: dict[str, dict[str, dict[str, float | int]]]) -> s
 # --------------------------------------------------------------------------------------------------------
 
 
-def write_text(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` atomically (a temporary file in the same folder, then ``os.replace``)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
-
-
 def write_sim_report(table: SimTable, out_dir: str | os.PathLike[str]) -> dict[str, Path]:
     """Write ``table2.md``, ``table2.tex``, ``sr_per_task.png`` and ``sr_vs_dream.png`` into ``out_dir``."""
     out = Path(out_dir)
@@ -546,8 +522,8 @@ def write_sim_report(table: SimTable, out_dir: str | os.PathLike[str]) -> dict[s
     if variants:
         markdown += "\nSR by episode variant (pooled over tasks; episodes in parentheses):\n\n" + variants
     return {
-        "markdown": write_text(out / "table2.md", markdown),
-        "latex": write_text(out / "table2.tex", render_sim_latex(table)),
+        "markdown": atomic_write_text(out / "table2.md", markdown),
+        "latex": atomic_write_text(out / "table2.tex", render_sim_latex(table)),
         "sr_per_task": plot_sr_per_task(table, out / "sr_per_task.png"),
         "sr_vs_dream": plot_sr_vs_dream(table, out / "sr_vs_dream.png"),
     }
@@ -557,7 +533,7 @@ def write_real_report(scores: dict[str, Any], out_dir: str | os.PathLike[str]) -
     """Write ``real_world.md``, ``real_world.tex`` and the scores as ``real_world.json`` into ``out_dir``."""
     out = Path(out_dir)
     return {
-        "markdown": write_text(out / "real_world.md", render_real_markdown(scores)),
-        "latex": write_text(out / "real_world.tex", render_real_latex(scores)),
-        "json": write_text(out / "real_world.json", json.dumps(scores, indent=2) + "\n"),
+        "markdown": atomic_write_text(out / "real_world.md", render_real_markdown(scores)),
+        "latex": atomic_write_text(out / "real_world.tex", render_real_latex(scores)),
+        "json": atomic_write_json(out / "real_world.json", scores, indent=2, end="\n"),
     }

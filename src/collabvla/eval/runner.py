@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from collabvla.eval.metrics import EpisodeLog, results_from_episodes
+from collabvla.io import atomic_write_json
 
 # "misleading": the scripted human answering for another candidate (scripts.decoy_script): does the hint steer?
 HUMANS = ("scripted", "llm", "none", "misleading")
@@ -259,9 +260,7 @@ def evaluate(
     results = results_from_episodes(config.name or Path(checkpoint).name, logs, collaborative=use_ask)
     results["checkpoint"] = checkpoint
     results["eval_config"] = asdict(config)
-    tmp = out / "results.json.tmp"
-    tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(out / "results.json")
+    atomic_write_json(out / "results.json", results, indent=2)
     return results
 
 

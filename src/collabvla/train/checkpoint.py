@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import random
 import shutil
 from collections.abc import Callable
@@ -37,6 +36,7 @@ from safetensors.torch import load_file
 
 from collabvla.config import CollabVLAConfig, config_diff
 from collabvla.errors import CheckpointError
+from collabvla.io import TEMP_PREFIX, atomic_write_json, swap_folder_into_place
 from collabvla.model.collabvla import CONFIG_FILE, META_FILE, WEIGHTS_FILE, check_weight_shapes
 
 CHECKPOINTS_DIR = "checkpoints"
@@ -131,7 +131,7 @@ def _sha256(path: Path) -> str:
 def write_manifest(folder: Path) -> None:
     files = sorted(p for p in folder.rglob("*") if p.is_file() and p.name != MANIFEST)
     entries = {str(p.relative_to(folder)): {"bytes": p.stat().st_size, "sha256": _sha256(p)} for p in files}
-    write_json_atomic(folder / MANIFEST, {"files": entries})
+    atomic_write_json(folder / MANIFEST, {"files": entries}, indent=2)
 
 
 def verify_checkpoint(folder: str | Path) -> None:
@@ -165,12 +165,6 @@ def verify_checkpoint(folder: str | Path) -> None:
             raise CheckpointError(f"training checkpoint {str(folder)!r}: {name} is corrupt (SHA-256 mismatch)")
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-
-
 # ---------------------------------------------------------------------------------------------- save / load
 def save_checkpoint(
     run_dir: str | Path,
@@ -189,29 +183,22 @@ def save_checkpoint(
     The newest ``keep`` checkpoints are kept (``keep <= 0`` keeps all).
     """
     final = step_dir(run_dir, state.step)
-    tmp = final.with_name(f".tmp-{final.name}")
+    tmp = final.with_name(f"{TEMP_PREFIX}{final.name}")  # one name every process finds without talking
     if rank == 0:
         shutil.rmtree(tmp, ignore_errors=True)
         (tmp / RNG_DIR).mkdir(parents=True)
     barrier()
     tensors, plain = capture_rng()
     torch.save(tensors, tmp / RNG_DIR / f"rank-{rank}.pt")
-    write_json_atomic(tmp / RNG_DIR / f"rank-{rank}.json", plain)
+    atomic_write_json(tmp / RNG_DIR / f"rank-{rank}.json", plain, indent=2)
     barrier()
     if rank == 0:
         model.save_pretrained(tmp / MODEL_DIR)
         torch.save(optimizer.state_dict(), tmp / OPTIMIZER_FILE)
         torch.save(scheduler.state_dict(), tmp / SCHEDULER_FILE)
-        write_json_atomic(tmp / STATE_FILE, state.to_dict())
+        atomic_write_json(tmp / STATE_FILE, state.to_dict(), indent=2)
         write_manifest(tmp)
-        if final.exists():  # re-saving a step (a resumed run that stopped at the same step)
-            old = final.with_name(f".old-{final.name}")
-            shutil.rmtree(old, ignore_errors=True)
-            final.rename(old)
-            tmp.rename(final)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(final)
+        swap_folder_into_place(tmp, final)  # replaces a re-saved step (a resumed run that stopped at the same step)
         if keep > 0:
             for stale in list_checkpoints(run_dir)[:-keep]:
                 shutil.rmtree(stale, ignore_errors=True)

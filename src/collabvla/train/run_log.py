@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 from pathlib import Path
 from typing import Any
+
+from collabvla.io import atomic_write, atomic_write_text
 
 METRICS_JSONL = "metrics.jsonl"
 METRICS_CSV = "metrics.csv"
@@ -45,7 +46,7 @@ class MetricsLog:
         if not self.enabled:
             return
         kept = [r for r in self.rows() if int(r["step"]) <= step]
-        _write_atomic(self.path, "".join(json.dumps(r) + "\n" for r in kept))
+        atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in kept))
 
     def append(self, row: dict[str, Any]) -> None:
         if not self.enabled:
@@ -63,14 +64,14 @@ class MetricsLog:
         columns: list[str] = []
         for r in rows:
             columns += [k for k in r if k not in columns]
-        target = self.dir / METRICS_CSV
-        tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
-        with tmp.open("w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=columns)
-            writer.writeheader()
-            writer.writerows(rows)
-        os.replace(tmp, target)
-        return target
+
+        def write(tmp: Path) -> None:
+            with tmp.open("w", newline="") as fh:
+                writer = csv.DictWriter(fh, fieldnames=columns)
+                writer.writeheader()
+                writer.writerows(rows)
+
+        return atomic_write(self.dir / METRICS_CSV, write)
 
     def plot(self, loss_keys: tuple[str, ...], title: str) -> Path | None:
         """The loss curve (total and each term) against optimizer steps."""
@@ -96,18 +97,10 @@ class MetricsLog:
         ax.grid(True, alpha=0.3)
         ax.legend()
         fig.tight_layout()
-        target = self.dir / LOSS_PNG
-        tmp = target.with_name(f".tmp{os.getpid()}.{target.name}")
-        fig.savefig(tmp, dpi=100)
-        plt.close(fig)
-        os.replace(tmp, target)
-        return target
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+        try:
+            return atomic_write(self.dir / LOSS_PNG, lambda tmp: fig.savefig(tmp, dpi=100))
+        finally:
+            plt.close(fig)
 
 
 __all__ = ["LOSS_PNG", "METRICS_CSV", "METRICS_JSONL", "MetricsLog"]

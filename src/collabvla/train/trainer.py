@@ -19,7 +19,6 @@ The learning-rate scheduler is stepped here once per optimizer step, not by acce
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import resource
 import sys
@@ -32,6 +31,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from collabvla.errors import CheckpointError, ConfigError
+from collabvla.io import atomic_write_json
 from collabvla.train.checkpoint import (
     TrainState,
     latest_checkpoint,
@@ -271,8 +271,10 @@ def train(
 
         set_seed(config.seed + rank)
     if main:
-        (run_dir / TRAIN_CONFIG_FILE).write_text(
-            json.dumps({"train": config.to_dict(), "world_size": world, "model": unwrapped.config.to_dict()}, indent=2)
+        atomic_write_json(
+            run_dir / TRAIN_CONFIG_FILE,
+            {"train": config.to_dict(), "world_size": world, "model": unwrapped.config.to_dict()},
+            indent=2,
         )
     if accelerator.trackers:
         accelerator.init_trackers("collabvla", config={k: v for k, v in config.to_dict().items() if v is not None})
