@@ -27,7 +27,7 @@ from collabvla.data.lerobot_reader import Episode, LeRobotEpisodes
 from collabvla.data.norm_stats import NormStats
 
 if TYPE_CHECKING:  # pragma: no cover
-    from collabvla.data.mixture import DataConfig
+    from collabvla.data.data_config import DataConfig
 
 REACHING, HOLDING = 1, 2  # Demo.phase values
 GRIPPER_DIM = -1  # Collab-Sim actions are [dx, dy, dz, g] (g < 0: closed), both robots (docs/sim.md)

@@ -1,11 +1,7 @@
 """The held-out ContextReflection evaluation split: episodes (and seeds) never used in training.
 
-An episode's identity is its task family and seed (``collabvla/family``, ``collabvla/seed`` in meta/episodes:
-the seed fixes the scene and script), or, for a user's dataset, its folder and index. An identity is held out
-when a stable hash of it falls below ``DataConfig.heldout_fraction``, so the same seed of a family is held out
-in every dataset and every run, whatever else the datasets hold. When the hash holds out nothing, the
-``heldout_min_episodes`` identities with the smallest hashes are held out instead; one identity always stays
-in training.
+Which episodes are held out is decided in ``splits`` (a stable hash of each episode's family and seed, or
+folder and index; see there); its names are re-exported here.
 
 ``heldout_split(config, roots)`` is the evaluation set: Context Reflection samples of the held-out episodes
 only, each with its ground-truth ask label (``sample.ask``) and reference reflection (``sample.reflection``),
@@ -14,55 +10,23 @@ balanced in ask like the training corpus; ``dataset.recipes[i].source`` says whi
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from collabvla.data.demos import Demo
+from collabvla.data.data_config import DataConfig
+from collabvla.data.mixture import StageDataset, build_dataset
+from collabvla.data.splits import SPLITS, episode_identity, heldout_identities, heldout_score, split_indices
 
 if TYPE_CHECKING:  # pragma: no cover
     from collabvla.config import CollabVLAConfig
-    from collabvla.data.mixture import DataConfig, StageDataset
-
-SPLITS = ("train", "heldout")
-
-
-def episode_identity(demo: Demo) -> str:
-    """What must never be shared between training and the held-out split: family and seed (or the key)."""
-    if demo.family and demo.seed is not None:
-        return f"{demo.family}/seed-{demo.seed}"
-    return demo.key
-
-
-def heldout_score(identity: str) -> float:
-    """A stable number in [0, 1) for ``identity`` (the first 8 bytes of its SHA-256)."""
-    return int.from_bytes(hashlib.sha256(identity.encode()).digest()[:8], "big") / 2.0**64
-
-
-def heldout_identities(demos: Sequence[Demo], fraction: float, min_episodes: int) -> set[str]:
-    """The identities held out of ``demos`` (see the module docstring)."""
-    identities = sorted({episode_identity(d) for d in demos}, key=heldout_score)
-    if len(identities) < 2:
-        return set()
-    held = [i for i in identities if heldout_score(i) < fraction]
-    if len(held) < min_episodes:
-        held = identities[:min_episodes]
-    return set(held[: len(identities) - 1])
-
-
-def split_indices(demos: Sequence[Demo], split: str, fraction: float, min_episodes: int) -> list[int]:
-    """Indices of the demos in ``split`` ("train" or "heldout")."""
-    if split not in SPLITS:
-        raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
-    held = heldout_identities(demos, fraction, min_episodes)
-    return [i for i, d in enumerate(demos) if (episode_identity(d) in held) == (split == "heldout")]
 
 
 def heldout_split(
     config: CollabVLAConfig, roots: Sequence[str | Path], *, data: DataConfig | None = None, seed: int = 0
 ) -> StageDataset:
     """The held-out ContextReflection evaluation set (``data.heldout_samples`` samples); see the docstring."""
-    from collabvla.data.mixture import DataConfig, build_dataset
-
     return build_dataset(config, roots, 2, split="heldout", data=data or DataConfig(), seed=seed, only_reflection=True)
+
+
+__all__ = ["SPLITS", "episode_identity", "heldout_identities", "heldout_score", "heldout_split", "split_indices"]

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,92 +29,13 @@ import torch
 from collabvla.config import CollabVLAConfig
 from collabvla.data import goals as G
 from collabvla.data import reflection as R
+from collabvla.data.data_config import DataConfig
 from collabvla.data.demos import Context, Demo, Recipe, load_demos
-from collabvla.data.heldout import split_indices
 from collabvla.data.llava import LlavaItem, load_llava_jsonl
 from collabvla.data.rationales import frame_rationale, hides_answer
 from collabvla.data.scene_qa import caption_recipes, scene_qa_recipes
+from collabvla.data.splits import split_indices
 from collabvla.model.processor import Sample
-
-STAGE2_SOURCES = ("context_reflection", "manipulation", "general")
-GENERAL_SOURCES = ("scene_qa", "caption", "llava")
-DEFAULT_REFLECTION_WEIGHTS = (
-    ("real_ask", 1.0),
-    ("ambiguity", 1.0),
-    ("tip", 2.0),
-    ("ambiguity_tip", 2.0),
-    ("unambiguous", 0.5),
-    ("shuffled", 0.75),
-    ("irrelevant", 0.75),
-    ("perturbed_action", 0.75),
-    ("perturbed_goal", 0.75),
-    ("real_failure", 0.75),
-)
-
-
-@dataclass(frozen=True)
-class DataConfig:
-    """How the training samples are made and mixed (the paper gives no ratios; these are ours).
-
-    goal_ratios: stage-1 (and stage-2 manipulation) goal kinds, (kind, weight) pairs.
-    interleave_mention_prob: chance that each object mention of an interleaved goal becomes a crop.
-    goal_image_final_prob: chance that a goal image is the episode's final frame (else a later subgoal's end).
-    stage2_mix: (source, weight) of the stage-2 mixture; general_mix splits the "general" share.
-    reflection_weights: (kind, weight) within the Context Reflection corpus, per ask label group.
-    ask_fraction: the share of ask = 1 samples in the Context Reflection corpus (balanced: 0.5).
-    stage2_scale: stage-2 samples per training frame.
-    past_offset: how many steps back the [PAST] frame is (the policy's previous step: 1).
-    shuffle_min_gap: a shuffled [PAST] frame is at least this many steps *after* [NOW].
-    backwards_gap: the steps the robot "moved back" in a perturbed-action sample.
-    failure_tail: the last frames of a failed episode that get failure reflections.
-    heldout_fraction / heldout_min_episodes / heldout_samples: the held-out split (``heldout``).
-    llava_files: LLaVA-style JSONL files for the general mixture (images relative to each file).
-    camera: the camera feature to read (None: the dataset's first).
-    """
-
-    goal_ratios: tuple[tuple[str, float], ...] = (("text_goal", 0.4), ("goal_image", 0.3), ("interleaved", 0.3))
-    interleave_mention_prob: float = 0.75
-    goal_image_final_prob: float = 0.5
-    stage2_mix: tuple[tuple[str, float], ...] = (("context_reflection", 0.5), ("manipulation", 0.3), ("general", 0.2))
-    general_mix: tuple[tuple[str, float], ...] = (("scene_qa", 0.6), ("caption", 0.2), ("llava", 0.2))
-    reflection_weights: tuple[tuple[str, float], ...] = DEFAULT_REFLECTION_WEIGHTS
-    ask_fraction: float = 0.5
-    stage2_scale: float = 1.0
-    past_offset: int = 1
-    shuffle_min_gap: int = 8
-    backwards_gap: int = 3
-    failure_tail: int = 10
-    heldout_fraction: float = 0.1
-    heldout_min_episodes: int = 1
-    heldout_samples: int = 200
-    llava_files: tuple[str, ...] = ()
-    camera: str | None = None
-
-    def __post_init__(self) -> None:
-        for name in ("goal_ratios", "stage2_mix", "general_mix", "reflection_weights"):
-            pairs = getattr(self, name)
-            if not all(isinstance(p, tuple | list) and len(p) == 2 and float(p[1]) >= 0 for p in pairs):
-                raise ValueError(f"DataConfig.{name}: expected (name, non-negative weight) pairs, got {pairs!r}")
-        checks = {
-            "stage2_mix": STAGE2_SOURCES,
-            "general_mix": GENERAL_SOURCES,
-            "reflection_weights": tuple(R.KINDS),
-            "goal_ratios": G.GOAL_KINDS,
-        }
-        for name, valid in checks.items():
-            bad = [p[0] for p in getattr(self, name) if p[0] not in valid]
-            if bad:
-                raise ValueError(f"DataConfig.{name}: unknown names {bad}; valid: {valid}")
-        for name in ("interleave_mention_prob", "goal_image_final_prob", "ask_fraction", "heldout_fraction"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"DataConfig.{name}: expected a value in [0, 1], got {getattr(self, name)}")
-        for name in ("past_offset", "shuffle_min_gap", "backwards_gap", "failure_tail", "heldout_samples"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"DataConfig.{name}: expected a positive int, got {getattr(self, name)!r}")
-        if self.stage2_scale <= 0:
-            raise ValueError(f"DataConfig.stage2_scale: expected > 0, got {self.stage2_scale}")
-        if self.heldout_min_episodes < 0:
-            raise ValueError(f"DataConfig.heldout_min_episodes: expected >= 0, got {self.heldout_min_episodes}")
 
 
 class StageDataset(torch.utils.data.Dataset):
