@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from collabvla.data.demos import Demo
+from collabvla.data.phrasing import capitalise, clause, pick
 from collabvla.sim.scripts import HINT_SEP
 
 # {plan}: the current step; {next}: the step after it; {why}: the subgoal it serves; {i}/{n}: subgoal numbers
@@ -42,10 +43,6 @@ LAST = (
 )
 
 
-def _pick(rng: np.random.Generator, options: tuple[str, ...]) -> str:
-    return options[int(rng.integers(len(options)))]
-
-
 def rationale_for(
     plan: str,
     rng: np.random.Generator,
@@ -56,25 +53,21 @@ def rationale_for(
     last: bool = False,
 ) -> str:
     """A short rationale for doing ``plan`` now, in one of several phrasings."""
-    plan = plan.strip().rstrip(".")
+    plan = clause(plan)
     groups = [NOW_ONLY]
-    if next_plan and next_plan.strip().rstrip(".") != plan:
+    if next_plan and clause(next_plan) != plan:
         groups.append(WITH_NEXT)
-    if why and why.strip().rstrip(".") != plan:
+    if why and clause(why) != plan:
         groups.append(WITH_WHY)
     if index is not None and total and total > 1:
         groups.append(WITH_COUNT)
     if last:
         groups.append(LAST)
-    template = _pick(rng, groups[int(rng.integers(len(groups)))])
+    template = pick(rng, pick(rng, groups))
     text = template.format(
-        plan=plan,
-        next=(next_plan or "").strip().rstrip("."),
-        why=(why or "").strip().rstrip("."),
-        i=(index or 0) + 1,
-        n=total or 1,
+        plan=plan, next=clause(next_plan or ""), why=clause(why or ""), i=(index or 0) + 1, n=total or 1
     )
-    return text[0].upper() + text[1:]
+    return capitalise(text)
 
 
 def frame_rationale(demo: Demo, t: int, rng: np.random.Generator, plan: str | None = None, reveal: bool = True) -> str:

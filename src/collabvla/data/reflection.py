@@ -39,6 +39,7 @@ import numpy as np
 
 from collabvla.data.demos import HOLDING, REACHING, Context, Demo, ImageRef, Paste, Recipe
 from collabvla.data.goals import find_mentions, usable_box
+from collabvla.data.phrasing import clause, number_word, say
 from collabvla.data.rationales import with_place
 from collabvla.sim.catalogue import CATEGORIES, COLOURS
 
@@ -98,18 +99,6 @@ UNAMBIGUOUS = (
     "Only one {cat}: {plan}.",
     "There is one {cat}; {plan}.",
 )
-
-NUMBERS = {2: "two", 3: "three", 4: "four", 5: "five"}
-
-
-def _say(rng: np.random.Generator, choices: tuple[str, ...], **values: object) -> str:
-    text = choices[int(rng.integers(len(choices)))].format(**values)
-    return text[0].upper() + text[1:]
-
-
-def _plan(text: str) -> str:
-    return text.strip().rstrip(".")
-
 
 def _options(names: list[str]) -> str:
     return " or the ".join(names)
@@ -277,7 +266,7 @@ def _shuffled_candidates(ctx: Context) -> list[tuple[int, int]]:
 def _make_shuffled(ctx: Context, d: int, t: int, rng: np.random.Generator) -> Recipe:
     demo = ctx.demos[d]
     u = int(rng.integers(t + ctx.data.shuffle_min_gap, demo.length))
-    text = _say(rng, SHUFFLED, plan=_plan(demo.plans[t]))
+    text = say(rng, SHUFFLED, plan=clause(demo.plans[t]))
     return _recipe("shuffled", ctx, d, t, demo.instruction, text, 0, past=ImageRef(d, u), info={"past_t": u})
 
 
@@ -294,7 +283,7 @@ def _make_irrelevant(ctx: Context, d: int, t: int, rng: np.random.Generator) -> 
     different = [e for e in others if (ctx.demos[e].script or {}).get("scene") != scene or scene is None]
     e = (different or others)[int(rng.integers(len(different or others)))]
     u = int(rng.integers(ctx.demos[e].length))
-    text = _say(rng, IRRELEVANT, plan=_plan(demo.plans[t]))
+    text = say(rng, IRRELEVANT, plan=clause(demo.plans[t]))
     return _recipe("irrelevant", ctx, d, t, demo.instruction, text, 0, past=ImageRef(e, u), info={"past_demo": e})
 
 
@@ -370,8 +359,8 @@ def question_for(
 ) -> str:
     """A question that asks which of ``names`` (all of ``category``) is meant (``verb``: what to do with it)."""
     options = QUESTION_WHICH if decision == "which" else QUESTION_WHERE
-    n = NUMBERS.get(len(names), len(names))
-    return _say(rng, options, cat=category, options=_options(names), n=n, item=item, prep=prep, verb=verb)
+    n = number_word(len(names))
+    return say(rng, options, cat=category, options=_options(names), n=n, item=item, prep=prep, verb=verb)
 
 
 def _make_ambiguity(ctx: Context, d: int, t: int, rng: np.random.Generator) -> Recipe | None:
@@ -398,7 +387,7 @@ def _make_ambiguity(ctx: Context, d: int, t: int, rng: np.random.Generator) -> R
 def tip_for(rng: np.random.Generator, decision: str, name: str, colour: str, prep: str = "on") -> str:
     """What a human might answer to single out ``name``."""
     options = TIP_WHICH if decision == "which" else TIP_WHERE
-    return _say(rng, options, name=name, colour=colour, prep=prep).lower()
+    return say(rng, options, name=name, colour=colour, prep=prep).lower()
 
 
 def plan_naming(demo: Demo, t: int, name: str) -> str:
@@ -416,7 +405,7 @@ def _make_ambiguity_tip(ctx: Context, d: int, t: int, rng: np.random.Generator) 
         return None
     demo = ctx.demos[d]
     tip = tip_for(rng, case["decision"], case["name"], case["colour"], case["prep"])
-    text = _say(rng, USE_TIP, name=case["name"], plan=_plan(plan_naming(demo, t, case["name"])))
+    text = say(rng, USE_TIP, name=case["name"], plan=clause(plan_naming(demo, t, case["name"])))
     return _recipe(
         "ambiguity_tip",
         ctx,
@@ -448,7 +437,7 @@ def _make_unambiguous(ctx: Context, d: int, t: int, rng: np.random.Generator) ->
     goal = _goal_with(demo, t, ref[0], category or ref[0])
     if goal is None:
         return None
-    text = _say(rng, UNAMBIGUOUS, cat=category, plan=_plan(demo.plans[t]))
+    text = say(rng, UNAMBIGUOUS, cat=category, plan=clause(demo.plans[t]))
     return _recipe("unambiguous", ctx, d, t, goal, text, 0, human_tip=None)
 
 
@@ -474,7 +463,7 @@ def _make_perturbed_action(ctx: Context, d: int, t: int, rng: np.random.Generato
     k = ctx.data.backwards_gap
     sg = demo.subgoal(t) or {}
     ref = (sg.get("target") if demo.gripper_closed(t) else sg.get("object")) or "goal"
-    text = _say(rng, BACKWARDS, ref=ref, plan=_plan(demo.plans[t]))
+    text = say(rng, BACKWARDS, ref=ref, plan=clause(demo.plans[t]))
     return _recipe(
         "perturbed_action",
         ctx,
@@ -525,7 +514,7 @@ def _make_perturbed_goal(ctx: Context, d: int, t: int, rng: np.random.Generator)
         return None
     goal, what, have, want = wrong
     text = (
-        _say(rng, WRONG_HELD, held=have, want=want) if what == "held" else _say(rng, WRONG_TARGET, have=have, want=want)
+        say(rng, WRONG_HELD, held=have, want=want) if what == "held" else say(rng, WRONG_TARGET, have=have, want=want)
     )
     return _recipe("perturbed_goal", ctx, d, t, goal, text, 0, human_tip=None, info={"have": have, "want": want})
 
@@ -573,7 +562,7 @@ def _make_tip(ctx: Context, d: int, t: int, rng: np.random.Generator) -> Recipe:
     demo = ctx.demos[d]
     plan = demo.plans[t + 1] if demo.ask[t] and t + 1 < demo.length else demo.plans[t]
     name = (demo.ambiguity or {}).get("answer_object")
-    text = _say(rng, USE_TIP, name=name, plan=_plan(plan)) if name else _say(rng, ("{plan}.",), plan=_plan(plan))
+    text = say(rng, USE_TIP, name=name, plan=clause(plan)) if name else say(rng, ("{plan}.",), plan=clause(plan))
     text = with_place(demo, text)
     return _recipe("tip", ctx, d, t, demo.instruction, text, 0, human_tip=tips_before(demo, t, include=True))
 
@@ -593,11 +582,11 @@ def _make_failure(ctx: Context, d: int, t: int, rng: np.random.Generator) -> Rec
     demo = ctx.demos[d]
     subs = demo.subgoals
     sg = subs[min(int(demo.subgoal_fraction * len(subs)), len(subs) - 1)] if subs else {}
-    plan = _plan(sg.get("text", demo.instruction))
+    plan = clause(sg.get("text", demo.instruction))
     if sg.get("target") and sg.get("relation") in ("on", "in", "near"):
-        text = _say(rng, FAILED, object=sg["object"], relation=sg["relation"], target=sg["target"], plan=plan)
+        text = say(rng, FAILED, object=sg["object"], relation=sg["relation"], target=sg["target"], plan=plan)
     else:
-        text = _say(rng, FAILED[1:], plan=plan)
+        text = say(rng, FAILED[1:], plan=plan)
     return _recipe("real_failure", ctx, d, t, demo.instruction, text, 0)
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from collabvla.data.demos import Context, Demo, Recipe
 from collabvla.data.goals import usable_box
-from collabvla.data.reflection import NUMBERS
+from collabvla.data.phrasing import join_and, number_word, pick
 
 QA_KINDS = ("colour", "count", "left_right", "gripper")
 MIN_SEPARATION = 4  # pixels between box centres for a left/right answer
@@ -27,10 +27,6 @@ COUNT_Q = ("How many {cat}s are there?", "How many {cat}s do you see?", "Count t
 SIDE_Q = ("Is the {a} left or right of the {b}?", "Is the {a} to the left or the right of the {b}?")
 GRIPPER_Q = ("What is in the gripper?", "What is the robot holding?", "Is the gripper holding anything?")
 CAPTION_Q = ("Describe the scene.", "What is on the table?", "Caption this image.", "What do you see?")
-
-
-def _pick(rng: np.random.Generator, options: tuple[str, ...]) -> str:
-    return options[int(rng.integers(len(options)))]
 
 
 def _visible(demo: Demo, t: int) -> dict[str, tuple[int, int, int, int]]:
@@ -65,12 +61,12 @@ def question_answer(demo: Demo, t: int, kind: str, rng: np.random.Generator) -> 
         single = [c for c, objs in cats.items() if len(objs) == 1 and objs[0].get("colour")]
         if not single:
             return None
-        c = single[int(rng.integers(len(single)))]
-        return _pick(rng, COLOUR_Q).format(cat=c), cats[c][0]["colour"]
+        c = pick(rng, single)
+        return pick(rng, COLOUR_Q).format(cat=c), cats[c][0]["colour"]
     if kind == "count":
-        c = list(cats)[int(rng.integers(len(cats)))]
+        c = pick(rng, list(cats))
         n = len(cats[c])
-        return _pick(rng, COUNT_Q).format(cat=c), NUMBERS.get(n, str(n)) if n > 1 else "one"
+        return pick(rng, COUNT_Q).format(cat=c), number_word(n)
     if kind == "left_right":
         vis = _visible(demo, t)
         names = [o["name"] for o in demo.objects if o["name"] in vis]
@@ -82,12 +78,12 @@ def question_answer(demo: Demo, t: int, kind: str, rng: np.random.Generator) -> 
         ]
         if not pairs:
             return None
-        a, b = pairs[int(rng.integers(len(pairs)))]
+        a, b = pick(rng, pairs)
         side = "left" if vis[a][0] + vis[a][2] < vis[b][0] + vis[b][2] else "right"
-        return _pick(rng, SIDE_Q).format(a=a, b=b), side
+        return pick(rng, SIDE_Q).format(a=a, b=b), side
     if kind == "gripper":
         held = held_object(demo, t)
-        q = _pick(rng, GRIPPER_Q)
+        q = pick(rng, GRIPPER_Q)
         if q.startswith("Is"):
             return q, f"yes, the {held}" if held else "no"
         return q, f"the {held}" if held else "nothing"
@@ -101,9 +97,9 @@ def caption(demo: Demo, t: int) -> str | None:
         return None
     shown = [f"a {n}" for n in names[:MAX_CAPTION_OBJECTS]]
     rest = len(names) - len(shown)
-    tail = [f"{NUMBERS.get(rest, rest)} more objects" if rest > 1 else "one more object"] if rest else []
+    tail = [f"{number_word(rest)} more objects" if rest > 1 else "one more object"] if rest else []
     parts = shown + tail
-    listed = parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + f" and {parts[-1]}"
+    listed = join_and(parts)
     held = held_object(demo, t)
     return f"{listed}; the {held} is in the gripper" if held else f"{listed} on the table"
 
@@ -120,8 +116,8 @@ def scene_qa_recipes(ctx: Context, n: int, rng: np.random.Generator) -> list[Rec
         return out
     for _ in range(n):
         for _ in range(20):
-            d, t = frames[int(rng.integers(len(frames)))]
-            kind = QA_KINDS[int(rng.integers(len(QA_KINDS)))]
+            d, t = pick(rng, frames)
+            kind = pick(rng, QA_KINDS)
             qa = question_answer(ctx.demos[d], t, kind, rng)
             if qa is not None:
                 out.append(Recipe("scene_qa", d, t, qa[0], qa[1], 0, past=ctx.past(d, t), info={"kind": kind}))
@@ -133,8 +129,8 @@ def caption_recipes(ctx: Context, n: int, rng: np.random.Generator) -> list[Reci
     frames = _candidates(ctx)
     out: list[Recipe] = []
     for _ in range(n if frames else 0):
-        d, t = frames[int(rng.integers(len(frames)))]
+        d, t = pick(rng, frames)
         text = caption(ctx.demos[d], t)
         if text is not None:
-            out.append(Recipe("caption", d, t, _pick(rng, CAPTION_Q), text, 0, past=ctx.past(d, t)))
+            out.append(Recipe("caption", d, t, pick(rng, CAPTION_Q), text, 0, past=ctx.past(d, t)))
     return out

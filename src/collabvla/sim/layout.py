@@ -61,8 +61,8 @@ def distinct_colours(rng: np.random.Generator, category: str, k: int, exclude: t
     return [options[i] for i in rng.choice(len(options), size=k, replace=False)]
 
 
-def join_names(names: list[str]) -> str:
-    """'a', 'a or b', 'a, b or c' (for questions)."""
+def join_names(names: list[str], conj: str = "or") -> str:
+    """'a', 'a or b', 'a, b or c' (for questions; ``conj="and"``: 'a, b and c')."""
     if len(names) <= 1:
         return "".join(names)
-    return ", ".join(names[:-1]) + " or " + names[-1]
+    return ", ".join(names[:-1]) + f" {conj} " + names[-1]
