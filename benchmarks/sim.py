@@ -64,7 +64,6 @@ def bench_demos(task: str, demos: int, workers: int) -> tuple[float, int]:
 
 def main(argv: list[str] | None = None) -> int:
     from collabvla.sim.names import TASKS
-    from collabvla.sim.tasks import available_tasks
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", default="all")
@@ -80,15 +79,11 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    have = set(available_tasks())
     head = f"{'task':<24} {'make s':>7} {'reset s':>8} {'steps/s':>8}" + "".join(
         f" {f'demos/min w={w}':>16}" for w in workers)
     print(head)
     print("-" * len(head))
     for task in tasks:
-        if task not in have:
-            print(f"{task:<24} (family not built)")
-            continue
         e = bench_env(task, a.steps)
         row = f"{task:<24} {e['make_s']:>7.1f} {e['reset_s']:>8.2f} {e['steps_per_s']:>8.1f}"
         for w in workers:

@@ -28,7 +28,7 @@ from pathlib import Path
 
 LEROBOT_REQUIREMENT = "lerobot[dataset]==0.6.1"
 DEFAULT_VENV = Path(os.environ.get("COLLABVLA_LEROBOT_VENV", "/work/lerobot_venv"))
-PYTHON_CANDIDATES = ("python3.13", "python3.12", "/root/.pyenv/versions/3.12.1/bin/python3.12")
+PYTHON_CANDIDATES = ("python3.13", "python3.12")
 
 
 # -- outer: the project's venv ----------------------------------------------------------------------------
@@ -59,8 +59,15 @@ def write_samples(out: Path) -> list[Path]:
     return roots
 
 
+def pyenv_pythons() -> list[str]:
+    """The interpreters pyenv has installed, oldest first (its ``python3.12`` shim runs only a selected one)."""
+    root = Path(os.environ.get("PYENV_ROOT") or Path.home() / ".pyenv")
+    found = [(tuple(int(x) for x in p.name.split(".") if x.isdigit()), p) for p in root.glob("versions/3.*")]
+    return [str(p / "bin" / "python3") for _, p in sorted(found) if (p / "bin" / "python3").is_file()]
+
+
 def find_python() -> str:
-    for name in PYTHON_CANDIDATES:
+    for name in (*PYTHON_CANDIDATES, *pyenv_pythons()):
         path = shutil.which(name) or (name if os.path.isfile(name) else None)
         if path:
             version = subprocess.run(

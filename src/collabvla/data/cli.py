@@ -121,17 +121,14 @@ def _inspect(args: argparse.Namespace) -> int:
 def run(args: argparse.Namespace) -> int:
     from collabvla.cli import ArgumentParser
     from collabvla.config import ABLATIONS
-    from collabvla.errors import ConfigError
 
-    parser = ArgumentParser(prog="collabvla data")
-    if args.action != "inspect":
-        parser.error(f"unknown action {args.action!r}; choose inspect")
+    parser = ArgumentParser(prog="collabvla data")  # argparse allows only ACTION "inspect"
     if args.samples < 1:
         parser.error(f"--samples: expected a positive integer, got {args.samples}")
     if args.ablation not in ABLATIONS:
         parser.error(f"--ablation: unknown {args.ablation!r}; choose from {', '.join(ABLATIONS)}")
     try:
         return _inspect(args)
-    except (ValueError, ConfigError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError) as exc:  # ValueError: ConfigError and every collabvla error
         sys.stderr.write(f"collabvla data inspect: {exc}\n")
         return 2

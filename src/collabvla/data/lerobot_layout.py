@@ -6,6 +6,9 @@ Read off lerobot 0.6.1 (``lerobot/datasets/utils.py``, ``feature_utils.py``); se
     meta/stats.json                     min/max/mean/std/count per numeric feature (images per channel)
     meta/tasks.parquet                  task strings as the pandas index "task", column task_index
     meta/episodes/chunk-000/file-000.parquet   one row per episode: length, tasks, where its rows/frames are
+                                        (+ ours, which LeRobot keeps and ignores: collabvla/family,
+                                        collabvla/variant, collabvla/seed, collabvla/success,
+                                        collabvla/subgoal_fraction)
     data/chunk-XXX/file-YYY.parquet     one row per frame, columns exactly the non-video features
     videos/<camera key>/chunk-XXX/file-YYY.mp4   camera streams (``dtype: "video"``)
     meta/scripts/episode_NNNNNN.json    ours: the hidden script, episode meta and object boxes
@@ -49,14 +52,6 @@ SUBGOAL_KEY = "subgoal_index"
 ASK_KEY = "ask"  # the expert asks at this frame
 QUESTION_KEY = "question"  # "" where it does not ask
 ANSWER_KEY = "answer"  # the simulated human's answer, "" where nobody was asked
-# per-episode columns of ours in meta/episodes (LeRobot keeps and ignores extra columns)
-EPISODE_EXTRA_COLUMNS = (
-    "collabvla/family",
-    "collabvla/variant",
-    "collabvla/seed",
-    "collabvla/success",
-    "collabvla/subgoal_fraction",
-)
 
 NUMERIC_DTYPES = {
     "float16",

@@ -63,7 +63,3 @@ def aggregate_stats(per_episode: list[Stats]) -> Stats:
 
 def stats_to_json(stats: Stats) -> dict[str, dict[str, Any]]:
     return {k: {s: np.asarray(v).tolist() for s, v in d.items()} for k, d in stats.items()}
-
-
-def stats_from_json(d: dict[str, dict[str, Any]]) -> Stats:
-    return {k: {s: np.asarray(v, dtype=np.float64) for s, v in sd.items()} for k, sd in d.items()}

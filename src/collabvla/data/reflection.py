@@ -120,15 +120,6 @@ def same_category(demo: Demo, name: str) -> list[str]:
     return [o["name"] for o in demo.objects if o.get("category") == me["category"]]
 
 
-def phases(demo: Demo, i: int) -> tuple[list[int], list[int]]:
-    """Frames of subgoal ``i`` before its first gripper close (reaching) and while closed (holding)."""
-    in_sub = demo.subgoal_index == i
-    return (
-        [int(t) for t in np.flatnonzero(in_sub & (demo.phase == REACHING))],
-        [int(t) for t in np.flatnonzero(in_sub & (demo.phase == HOLDING))],
-    )
-
-
 def _referent(demo: Demo, t: int) -> tuple[str, str] | None:
     """(object name, "which"/"where") the frame's decision is about: the item while reaching, the target
     while holding it. None without a script."""

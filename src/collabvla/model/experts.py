@@ -187,10 +187,3 @@ def inject_gated_lora(
             layer.register_forward_pre_hook(_gate_hook, with_kwargs=True)
             gates.append(layer.expert_gate)
     return gates
-
-
-def lora_parameters(module: nn.Module, expert: str) -> Iterator[tuple[str, nn.Parameter]]:
-    """(name, parameter) of one expert's A and B in every wrapped projection."""
-    for name, param in module.named_parameters():
-        if f".experts.{expert}." in name:
-            yield name, param

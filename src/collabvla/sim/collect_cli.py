@@ -10,10 +10,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from collabvla.sim import MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
 from collabvla.sim.names import TASKS
 from collabvla.sim.variants import VARIANT_CHOICES
-
-MIN_IMAGE_SIZE, MAX_IMAGE_SIZE = 32, 512
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -41,7 +41,7 @@ from collabvla.model.collabvla import CONFIG_FILE, META_FILE, WEIGHTS_FILE, chec
 
 CHECKPOINTS_DIR = "checkpoints"
 PREFIX = "step-"
-MODEL_DIR = "model"
+MODEL_DIR = "model"  # the CollabVLA folder, in a checkpoint and in a finished run
 MANIFEST = "manifest.json"
 STATE_FILE = "trainer_state.json"
 OPTIMIZER_FILE = "optimizer.pt"

@@ -246,10 +246,6 @@ def dims_of(config: CollabVLAConfig) -> dict[str, int]:
 
 
 def _dataset(config: CollabVLAConfig, args: argparse.Namespace):
-    try:
-        from collabvla.data.mixture import stage_dataset
-    except ModuleNotFoundError as exc:
-        if exc.name == "collabvla.data.mixture":
-            raise ConfigError("--data: the training-data mixture (collabvla.data.mixture) is not built yet") from None
-        raise
+    from collabvla.data.mixture import stage_dataset
+
     return stage_dataset(config, [Path(d) for d in args.data], args.stage, split=args.split, seed=args.seed)

@@ -153,24 +153,12 @@ def same_norm_stats(a: dict[str, Any], b: dict[str, Any], tol: float = 1e-6) -> 
     return True
 
 
-def dims_from_norm_stats(norm_stats: dict[str, Any]) -> dict[str, int]:
-    """``{"proprio_dim": ..., "action_dim": ...}`` from a dataset's NormStats records."""
-    out = {}
-    for key, field in (("proprio", "proprio_dim"), ("action", "action_dim")):
-        record = norm_stats.get(key) if isinstance(norm_stats, dict) else None
-        if not isinstance(record, dict) or "min" not in record:
-            raise ConfigError(f"dataset norm_stats[{key!r}]: expected a NormStats record with 'min'")
-        out[field] = len(record["min"])
-    return out
-
-
 __all__ = [
     "STAGES",
     "STAGE_LOSSES",
     "STAGE_NAMES",
     "ParameterGroups",
     "check_stage",
-    "dims_from_norm_stats",
     "fresh_model",
     "prepare_model",
     "read_checkpoint_config",

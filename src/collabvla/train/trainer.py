@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader, Dataset
 from collabvla.errors import CheckpointError, ConfigError
 from collabvla.io import atomic_write_json
 from collabvla.train.checkpoint import (
+    MODEL_DIR,
     TrainState,
     latest_checkpoint,
     list_checkpoints,
@@ -45,7 +46,6 @@ from collabvla.train.options import MIXED_PRECISION, REPORT_TO, SCHEDULERS
 from collabvla.train.run_log import MetricsLog
 from collabvla.train.stages import STAGE_LOSSES, STAGE_NAMES
 
-MODEL_DIR = "model"
 TRAIN_CONFIG_FILE = "train_config.json"
 
 

@@ -12,7 +12,6 @@ Modules are imported lazily, only when a family is made, so importing this packa
 from __future__ import annotations
 
 import importlib
-import importlib.util
 from types import ModuleType
 
 from collabvla.sim.names import TASKS
@@ -28,23 +27,9 @@ def check_task(task: str) -> str:
 def family_module(task: str) -> ModuleType:
     """The module of family ``task``, checked to define ``ENV`` and ``EXPERT``."""
     check_task(task)
-    try:
-        module = importlib.import_module(f"collabvla.sim.tasks.{task}")
-    except ModuleNotFoundError as exc:
-        if exc.name == f"collabvla.sim.tasks.{task}":
-            raise NotImplementedError(f"task family {task!r} is not implemented yet "
-                                      f"(no module collabvla.sim.tasks.{task})") from exc
-        raise
+    module = importlib.import_module(f"collabvla.sim.tasks.{task}")
     for attr in ("ENV", "EXPERT"):
         if not hasattr(module, attr):
             raise TypeError(f"collabvla.sim.tasks.{task} must define {attr} (see docs/sim.md)")
     return module
 
-
-def available_tasks() -> list[str]:
-    """The task families whose module exists (all of TASKS once every family is built)."""
-    out = []
-    for task in TASKS:
-        if importlib.util.find_spec(f"collabvla.sim.tasks.{task}") is not None:
-            out.append(task)
-    return out
