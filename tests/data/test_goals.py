@@ -60,7 +60,7 @@ def test_interleaved_image_is_the_named_objects_crop(stage1):
         for name in names:  # the mention is gone from the text, a crop stands in its place
             assert name not in sample.goal_text
         demo = stage1.demos[r.demo]
-        for name, ref, crop in zip(names, r.goal_images, sample.goal_images):
+        for name, ref, crop in zip(names, r.goal_images, sample.goal_images, strict=True):
             assert ref.demo == r.demo and ref.crop == tuple(demo.boxes[ref.t][name])
             colour = next(o["colour"] for o in demo.objects if o["name"] == name)
             want = np.asarray(COLOURS[colour][:3]) * 255

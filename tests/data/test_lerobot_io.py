@@ -48,7 +48,7 @@ def test_round_trip(tmp_path, image_format):
     ds = LeRobotEpisodes(root)
     assert len(ds) == 3 and ds.num_frames == sum(len(r.steps) for r in records)
     assert ds.camera_keys == [CAM] and ds.tasks == ["task 0", "task 1"]
-    for r, ep in zip(records, ds):
+    for r, ep in zip(records, ds, strict=True):
         assert ep.task == r.instruction and ep.length == len(r.steps)
         # libx264rgb at crf 0 is lossless: frames come back bit for bit, as PNG does
         np.testing.assert_array_equal(ep.frames[CAM], np.stack([s.image for s in r.steps]))

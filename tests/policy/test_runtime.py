@@ -41,7 +41,7 @@ def live_model(tiny_model):
 
 
 def _same(a, b, atol=1e-5):
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         np.testing.assert_allclose(x.actions, y.actions, atol=atol)
         assert x.reflection == y.reflection
 

@@ -76,7 +76,7 @@ def test_resume_equals_uninterrupted(tmp_path, stage):
     rows = _rows(cut)
     keys = ("loss", *(("lang", "diff") if stage == 1 else ("ref", "ask", "keep")), "lr", "samples", "epoch")
     assert [r["step"] for r in rows] == list(range(1, 9))
-    for a, b in zip(rows, full_rows):
+    for a, b in zip(rows, full_rows, strict=True):
         for k in keys:
             assert a[k] == pytest.approx(b[k], rel=1e-6, abs=1e-7), (a["step"], k)
     for name, tensor in _weights(resumed).items():

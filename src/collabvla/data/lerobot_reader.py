@@ -180,7 +180,7 @@ class LeRobotEpisodes:
         names = table.column(name_col).to_pylist()
         indices = table.column("task_index").to_pylist()
         tasks = [""] * len(names)
-        for name, idx in zip(names, indices):
+        for name, idx in zip(names, indices, strict=True):
             if not 0 <= idx < len(names):
                 raise DatasetError(path, "task_index", f"index {idx} out of range for {len(names)} tasks")
             tasks[idx] = name

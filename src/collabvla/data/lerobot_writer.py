@@ -206,7 +206,7 @@ class LeRobotWriter:
     def _write_meta(self) -> None:
         assert self._info is not None
         rows = []
-        for row, stats in zip(self._episodes, self._stats):
+        for row, stats in zip(self._episodes, self._stats, strict=True):
             full = dict(row)
             for key, st in stats.items():
                 for name, value in st.items():
@@ -320,7 +320,7 @@ class LeRobotWriter:
         tasks_path = self.root / L.TASKS_PATH
         if tasks_path.exists():  # keep the recorded task indices
             t = pq.read_table(tasks_path).to_pydict()
-            self._tasks = {task: int(i) for task, i in zip(t["task"], t["task_index"])}
+            self._tasks = {task: int(i) for task, i in zip(t["task"], t["task_index"], strict=True)}
         self._remove_uncommitted_files()
         if self._episodes:
             self._write_meta()

@@ -189,7 +189,7 @@ def free_spots(boxes, size: int, w: int, h: int, step: int = 2) -> list[tuple[in
     ys, xs = np.arange(0, size - h + 1, step), np.arange(0, size - w + 1, step)
     y, x = np.meshgrid(ys, xs, indexing="ij")
     inside = area[y + h, x + w] - area[y, x + w] - area[y + h, x] + area[y, x]
-    return [(int(a), int(b)) for b, a in zip(y[inside == 0], x[inside == 0])]
+    return [(int(a), int(b)) for b, a in zip(y[inside == 0], x[inside == 0], strict=True)]
 
 
 def plan_paste(demo: Demo, t: int, name: str, rng: np.random.Generator) -> tuple[Paste, str] | None:
@@ -642,6 +642,6 @@ def reflection_corpus(
             continue
         p = np.array([groups[label][k] for k in kinds], dtype=np.float64)
         counts = rng.multinomial(m, p / p.sum())
-        for kind_name, c in zip(kinds, counts):
+        for kind_name, c in zip(kinds, counts, strict=True):
             out += draw(KINDS[kind_name], ctx, pools[kind_name], int(c), rng)
     return out

@@ -73,7 +73,7 @@ def evaluate_context_reflection(
     }
     out["examples"] = [
         {"reference": r, "prediction": p, "ask_label": y, "asked": a}
-        for r, p, y, a in list(zip(references, predictions, labels, asks))[:20]
+        for r, p, y, a in list(zip(references, predictions, labels, asks, strict=True))[:20]
     ]
     return out
 

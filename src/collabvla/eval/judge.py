@@ -82,4 +82,4 @@ class LLMJudge:
         if not reflections:
             raise ValueError("LLMJudge.mean_score: expected at least one pair, got none")
         ctx = contexts if contexts is not None else [""] * len(reflections)
-        return float(np.mean([self.score(r, ref, c) for r, ref, c in zip(reflections, references, ctx)]))
+        return float(np.mean([self.score(r, ref, c) for r, ref, c in zip(reflections, references, ctx, strict=True)]))

@@ -295,9 +295,9 @@ def ask_metrics(labels: Sequence[bool], predictions: Sequence[bool]) -> dict[str
         raise ValueError("ask_metrics: expected at least one example, got none")
     y = [_as_bool("labels", v) for v in labels]
     p = [_as_bool("predictions", v) for v in predictions]
-    tp = sum(a and b for a, b in zip(y, p))
-    fp = sum((not a) and b for a, b in zip(y, p))
-    fn = sum(a and (not b) for a, b in zip(y, p))
+    tp = sum(a and b for a, b in zip(y, p, strict=True))
+    fp = sum((not a) and b for a, b in zip(y, p, strict=True))
+    fn = sum(a and (not b) for a, b in zip(y, p, strict=True))
     tn = len(y) - tp - fp - fn
     precision = tp / (tp + fp) if tp + fp else 0.0
     recall = tp / (tp + fn) if tp + fn else 0.0
@@ -377,7 +377,7 @@ def reflection_text_metrics(predictions: Sequence[str], references: Sequence[str
         )
     if len(predictions) == 0:
         raise ValueError("reflection_text_metrics: expected at least one pair, got none")
-    pairs = list(zip(predictions, references))
+    pairs = list(zip(predictions, references, strict=True))
     return {
         "rouge_l_f": float(np.mean([rouge_l_f(p, r) for p, r in pairs])),
         "token_f1": float(np.mean([token_f1(p, r) for p, r in pairs])),
@@ -399,7 +399,7 @@ def scene_qa_accuracy(predictions: Sequence[str], answers: Sequence[str]) -> flo
         )
     if len(predictions) == 0:
         raise ValueError("scene_qa_accuracy: expected at least one question, got none")
-    return float(np.mean([tokenize(p) == tokenize(a) for p, a in zip(predictions, answers)]))
+    return float(np.mean([tokenize(p) == tokenize(a) for p, a in zip(predictions, answers, strict=True)]))
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -144,15 +144,17 @@ def build_sim_table(results_list: Sequence[dict[str, Any]], labels: Sequence[str
     a run without a task shows "–" there. Repeated model names get " (2)", " (3)" ... appended."""
     if not results_list:
         raise ValueError("build_sim_table: expected at least one results.json")
+    if labels is not None and len(labels) != len(results_list):
+        raise ValueError(f"build_sim_table: {len(labels)} labels for {len(results_list)} results (one each)")
     models = _unique_names(results_list, labels)
     present = {t for r in results_list for t in r["tasks"]}
     tasks = [t for t in TASKS if t in present] + sorted(present - set(TASKS))
-    sr = {m: {t: r["tasks"].get(t, {}).get("sr") for t in tasks} for m, r in zip(models, results_list)}
-    ln = {m: {t: r["tasks"].get(t, {}).get("len") for t in tasks} for m, r in zip(models, results_list)}
-    raw_time = {m: {t: r["tasks"][t]["time_s"] for t in r["tasks"]} for m, r in zip(models, results_list)}
+    sr = {m: {t: r["tasks"].get(t, {}).get("sr") for t in tasks} for m, r in zip(models, results_list, strict=True)}
+    ln = {m: {t: r["tasks"].get(t, {}).get("len") for t in tasks} for m, r in zip(models, results_list, strict=True)}
+    raw_time = {m: {t: r["tasks"][t]["time_s"] for t in r["tasks"]} for m, r in zip(models, results_list, strict=True)}
     norm = normalize_time(raw_time)
     dream: dict[str, float | None] = {}
-    for m, r in zip(models, results_list):
+    for m, r in zip(models, results_list, strict=True):
         values = [
             r["tasks"][t]["dream"] for t in tasks if t in r["tasks"] and r["tasks"][t]["dream"] is not None
         ]
@@ -165,7 +167,7 @@ def build_sim_table(results_list: Sequence[dict[str, Any]], labels: Sequence[str
         time={m: norm[m]["mean"] for m in models},
         time_per_task={m: {t: norm[m].get(t) for t in tasks} for m in models},
         dream=dream,
-        variants={m: dict(r.get("variants", {})) for m, r in zip(models, results_list)},
+        variants={m: dict(r.get("variants", {})) for m, r in zip(models, results_list, strict=True)},
     )
 
 

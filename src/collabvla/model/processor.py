@@ -186,7 +186,7 @@ class CollabProcessor:
         label_t = torch.full((batch, length), IGNORE_INDEX, dtype=torch.long)
         attention = torch.zeros(batch, length, dtype=torch.long)
         context = torch.zeros(batch, length, dtype=torch.bool)
-        for b, (ids, lab, n_ctx) in enumerate(zip(rows, labels, context_lens)):
+        for b, (ids, lab, n_ctx) in enumerate(zip(rows, labels, context_lens, strict=True)):
             input_ids[b, : len(ids)] = torch.tensor(ids)
             label_t[b, : len(lab)] = torch.tensor(lab)
             attention[b, : len(ids)] = 1

@@ -115,4 +115,4 @@ def _draw_cue(image: np.ndarray, cue: VisualCue) -> np.ndarray:
 
 
 def _same_images(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> bool:
-    return len(a) == len(b) and all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(a, b))
+    return len(a) == len(b) and all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(a, b, strict=True))

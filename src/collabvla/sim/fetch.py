@@ -195,4 +195,4 @@ def layout_objects(rng: np.random.Generator, entries: list[tuple[str, str, str]]
     """SceneObjects for (category, colour, role) entries at non-overlapping positions in the Fetch workspace."""
     poses = sample_poses(rng, [c for c, _, _ in entries], region=region, gap=gap)
     return [SceneObject(object_name(colour, cat), cat, colour, (x, y), yaw, role)
-            for (cat, colour, role), (x, y, yaw) in zip(entries, poses)]
+            for (cat, colour, role), (x, y, yaw) in zip(entries, poses, strict=True)]

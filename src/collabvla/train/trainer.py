@@ -325,7 +325,7 @@ def train(
             means = accelerator.reduce(sums / config.grad_accum, reduction="mean")
             if not torch.isfinite(means).all():
                 raise FloatingPointError(f"step {state.step}: the loss is not finite ({means.tolist()})")
-            last = {k: float(v) for k, v in zip(loss_keys, means)}
+            last = {k: float(v) for k, v in zip(loss_keys, means, strict=True)}
             now = time.perf_counter()
             rate = (state.samples - window[1]) / max(now - window[0], 1e-9)
             window = (now, state.samples)

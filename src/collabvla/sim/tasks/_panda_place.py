@@ -71,7 +71,7 @@ def build_objects(rng, entries: list[tuple[str, str, str]]) -> list[SceneObject]
     """SceneObjects for (category, colour, role) entries, laid out without overlaps."""
     poses = sample_poses(rng, [c for c, _, _ in entries])
     return [SceneObject(object_name(colour, cat), cat, colour, (x, y), yaw, role)
-            for (cat, colour, role), (x, y, yaw) in zip(entries, poses)]
+            for (cat, colour, role), (x, y, yaw) in zip(entries, poses, strict=True)]
 
 
 def sample_place_script(fam: PlaceFamily, variant: str, seed: int, robot: str = "panda") -> HiddenScript:
@@ -108,7 +108,7 @@ def sample_place_script(fam: PlaceFamily, variant: str, seed: int, robot: str = 
     if variant == "long_horizon":
         pitch = slot_pitch(fam)
         subgoals = [Subgoal(fam.relation, it, target, f"put the {it} {prep} the {target}", slot=s)
-                    for it, s in zip(items, slots(n_items, pitch))]
+                    for it, s in zip(items, slots(n_items, pitch), strict=True)]
         seq = ", then the ".join(items)
         instruction = f"put the {seq} {prep} the {target}"
         facts["order"] = "first the " + ", then the ".join(items)

@@ -97,7 +97,7 @@ def sample_drawer_script(variant: str, seed: int) -> HiddenScript:
             if int(rng.choice([2, 3])) == 3:
                 order.append(order[0])
             drawers = [_drawer(c, y, _opening(rng) if state[n] else 0.0)
-                       for c, n, y in zip(colours, names, (-DRAWER_SIDE_Y, DRAWER_SIDE_Y))]
+                       for c, n, y in zip(colours, names, (-DRAWER_SIDE_Y, DRAWER_SIDE_Y), strict=True)]
             subgoals = []
             for k, n in enumerate(order):
                 verb = "close" if state[n] else "open"
@@ -111,7 +111,7 @@ def sample_drawer_script(variant: str, seed: int) -> HiddenScript:
         else:
             start_open = bool(rng.integers(2))
             drawers = [_drawer(c, y, _opening(rng) if start_open else 0.0)
-                       for c, y in zip(colours, (-DRAWER_SIDE_Y, DRAWER_SIDE_Y))]
+                       for c, y in zip(colours, (-DRAWER_SIDE_Y, DRAWER_SIDE_Y), strict=True)]
             true_name = names[int(rng.integers(2))]
             verb = "close" if start_open else "open"
             subgoals = [Subgoal("closed" if start_open else "open", true_name, None, f"{verb} the {true_name}")]
@@ -140,7 +140,7 @@ def _clutter(rng: np.random.Generator, drawer: SceneObject, k: int) -> list[Scen
              (cx - 0.03, cy + hy + 0.06)]
     chosen = rng.choice(len(spots), size=k, replace=False)
     out = []
-    for (cat, colour), i in zip(pairs, chosen):
+    for (cat, colour), i in zip(pairs, chosen, strict=True):
         x, y = spots[int(i)]
         on_top = abs(y - cy) < 1e-9
         out.append(SceneObject(object_name(colour, cat), cat, colour, (float(x), float(y)),
