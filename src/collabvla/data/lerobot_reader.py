@@ -27,6 +27,7 @@ from collabvla.data import lerobot_layout as L
 from collabvla.data.errors import DatasetError
 from collabvla.data.norm_stats import NormStats
 from collabvla.data.video import decode_video
+from collabvla.io import atomic_write_json
 
 log = logging.getLogger(__name__)
 
@@ -179,7 +180,7 @@ class LeRobotEpisodes:
         names = table.column(name_col).to_pylist()
         indices = table.column("task_index").to_pylist()
         tasks = [""] * len(names)
-        for name, idx in zip(names, indices):
+        for name, idx in zip(names, indices, strict=True):
             if not 0 <= idx < len(names):
                 raise DatasetError(path, "task_index", f"index {idx} out of range for {len(names)} tasks")
             tasks[idx] = name
@@ -397,7 +398,7 @@ class LeRobotEpisodes:
         stats = {k: NormStats.from_samples(np.concatenate(v)) for k, v in samples.items()}
         record = {"total_frames": self.num_frames, "features": {k: s.to_dict() for k, s in stats.items()}}
         try:
-            L.atomic_write_json(path, record)
+            atomic_write_json(path, record, indent=2, end="\n", fsync=True)
         except OSError as exc:  # a read-only user dataset: keep them in memory
             log.warning("cannot store normalisation stats at %s (%s); computed in memory only", path, exc)
         return stats

@@ -19,7 +19,6 @@ The learning-rate scheduler is stepped here once per optimizer step, not by acce
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import resource
 import sys
@@ -32,7 +31,9 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from collabvla.errors import CheckpointError, ConfigError
+from collabvla.io import atomic_write_json
 from collabvla.train.checkpoint import (
+    MODEL_DIR,
     TrainState,
     latest_checkpoint,
     list_checkpoints,
@@ -45,7 +46,6 @@ from collabvla.train.options import MIXED_PRECISION, REPORT_TO, SCHEDULERS
 from collabvla.train.run_log import MetricsLog
 from collabvla.train.stages import STAGE_LOSSES, STAGE_NAMES
 
-MODEL_DIR = "model"
 TRAIN_CONFIG_FILE = "train_config.json"
 
 
@@ -271,8 +271,10 @@ def train(
 
         set_seed(config.seed + rank)
     if main:
-        (run_dir / TRAIN_CONFIG_FILE).write_text(
-            json.dumps({"train": config.to_dict(), "world_size": world, "model": unwrapped.config.to_dict()}, indent=2)
+        atomic_write_json(
+            run_dir / TRAIN_CONFIG_FILE,
+            {"train": config.to_dict(), "world_size": world, "model": unwrapped.config.to_dict()},
+            indent=2,
         )
     if accelerator.trackers:
         accelerator.init_trackers("collabvla", config={k: v for k, v in config.to_dict().items() if v is not None})
@@ -323,7 +325,7 @@ def train(
             means = accelerator.reduce(sums / config.grad_accum, reduction="mean")
             if not torch.isfinite(means).all():
                 raise FloatingPointError(f"step {state.step}: the loss is not finite ({means.tolist()})")
-            last = {k: float(v) for k, v in zip(loss_keys, means)}
+            last = {k: float(v) for k, v in zip(loss_keys, means, strict=True)}
             now = time.perf_counter()
             rate = (state.samples - window[1]) / max(now - window[0], 1e-9)
             window = (now, state.samples)
