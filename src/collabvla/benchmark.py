@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from collabvla.io import atomic_write_json, atomic_write_text
 from collabvla.sim.names import TASKS
 
 DEFAULT_MINUTES = 150.0
@@ -98,9 +99,7 @@ class Steps:
         if proc.returncode != 0:
             raise SystemExit(f"benchmark: step {name!r} failed (exit {proc.returncode}): {shlex.join(cmd)}")
         record = {"cmd": _stable(cmd), "seconds": round(time.monotonic() - start, 1)}
-        tmp = self.records / f".{name}.json.tmp"
-        tmp.write_text(json.dumps(record, indent=2) + "\n")
-        tmp.replace(self.records / f"{name}.json")
+        atomic_write_json(self.records / f"{name}.json", record, indent=2, end="\n")
 
 
 def _stable(cmd: list[str]) -> list[str]:
@@ -211,12 +210,12 @@ def run(args: argparse.Namespace) -> int:
             )
         if not args.dry_run:
             merged = merged_results(model, runs)
-            (out / model / "results.json").write_text(json.dumps(merged, indent=2) + "\n")
+            atomic_write_json(out / model / "results.json", merged, indent=2, end="\n")
     steps.run("report", exe + ["report", *(str(out / m) for m in MODELS), "--out", str(out / "report")])
     if args.dry_run:
         return 0
     summary = summary_table(out, tasks)
-    (out / "summary.md").write_text(summary + "\n")
+    atomic_write_text(out / "summary.md", summary + "\n")
     print(summary)
     print(f"\nTotal time: {(time.monotonic() - start) / 60:.1f} min; results: {out}/<model>/results.json")
     return 0

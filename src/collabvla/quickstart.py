@@ -31,6 +31,7 @@ import sys
 import time
 from pathlib import Path
 
+from collabvla.io import atomic_write_text
 from collabvla.sim.names import TASKS
 
 # The drawer family: its ambiguity (which of two drawers) is a choice between two fixed places, and `tiny` learns its
@@ -147,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     )
 
     data = [out / "data" / v for v in ("ambiguous", "basic")]
-    for root, variant in zip(data, ("ambiguous", "basic")):
+    for root, variant in zip(data, ("ambiguous", "basic"), strict=True):
         _run(
             exe
             + [
@@ -285,5 +286,5 @@ def run(args: argparse.Namespace) -> int:
     ]
     summary = "\n".join(line for line in lines if line is not None)
     print(summary)
-    (out / "summary.md").write_text(summary + "\n")
+    atomic_write_text(out / "summary.md", summary + "\n")
     return 0

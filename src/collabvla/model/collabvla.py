@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +32,7 @@ from transformers import DynamicCache
 
 from collabvla.config import CollabVLAConfig, config_diff
 from collabvla.errors import CheckpointError, InputError
+from collabvla.io import atomic_folder
 from collabvla.model.action_expert import ActionExpert
 from collabvla.model.backbone import TokenTable, build_backbone, patches_per_image, tokens_per_image
 from collabvla.model.experts import CONTROL, REFLECTION, SHARED, RoutingContext, inject_gated_lora, routing
@@ -575,9 +574,7 @@ class CollabVLA(nn.Module):
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
         """Write config, weights (safetensors), tokenizer and metadata atomically (temp folder + rename)."""
         target = Path(directory)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-        try:
+        with atomic_folder(target) as tmp:
             (tmp / CONFIG_FILE).write_text(self.config.to_json())
             save_file(self._saved_state(), str(tmp / WEIGHTS_FILE), metadata={"format": "pt"})
             self.tokenizer.save_pretrained(str(tmp / TOKENIZER_DIR))
@@ -588,16 +585,6 @@ class CollabVLA(nn.Module):
                 "norm_stats": self.norm_stats,
             }
             (tmp / META_FILE).write_text(json.dumps(meta, indent=2))
-            if target.exists():
-                old = target.with_name(f".{target.name}.old")
-                shutil.rmtree(old, ignore_errors=True)
-                target.rename(old)
-                tmp.rename(target)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                tmp.rename(target)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
         return target
 
     @classmethod
@@ -648,27 +635,15 @@ class CollabVLA(nn.Module):
         the base tokenizer, without our special tokens), swapped into place atomically: what stage 0 hands to
         stages 1 and 2 through ``backbone.pretrained_path``, the same path a real InternVL2.5 checkpoint takes."""
         target = Path(directory)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-        try:
+        path = self.config.backbone.pretrained_path
+        base = load_tokenizer(path) if path else build_offline_tokenizer(self.config.backbone.tokenizer_vocab_size)
+        if len(base) != self.base_vocab_size:
+            raise CheckpointError(
+                f"export_backbone: the base tokenizer has {len(base)} tokens, the model {self.base_vocab_size}"
+            )
+        with atomic_folder(target) as tmp:
             self.backbone.save_pretrained(str(tmp))
-            path = self.config.backbone.pretrained_path
-            base = load_tokenizer(path) if path else build_offline_tokenizer(self.config.backbone.tokenizer_vocab_size)
-            if len(base) != self.base_vocab_size:
-                raise CheckpointError(
-                    f"export_backbone: the base tokenizer has {len(base)} tokens, the model {self.base_vocab_size}"
-                )
             base.save_pretrained(str(tmp))
-            if target.exists():
-                old = target.with_name(f".{target.name}.old")
-                shutil.rmtree(old, ignore_errors=True)
-                target.rename(old)
-                tmp.rename(target)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                tmp.rename(target)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
         return target
 
     def num_parameters(self, trainable_only: bool = False) -> int:

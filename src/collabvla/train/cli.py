@@ -233,10 +233,9 @@ def with_backbone(config: CollabVLAConfig, folder: str) -> CollabVLAConfig:
 
 def _finish_stage0(model, config: CollabVLAConfig, args: argparse.Namespace) -> None:
     """Export the trained backbone and measure its held-out localisation error (stage 0's outputs)."""
-    import json
-
     from collabvla.data.mixture import stage_dataset
     from collabvla.eval.localisation import localisation_error
+    from collabvla.io import atomic_write_json
 
     out = Path(args.out)
     folder = model.export_backbone(out / "backbone")
@@ -247,7 +246,7 @@ def _finish_stage0(model, config: CollabVLAConfig, args: argparse.Namespace) -> 
         heldout = None
     if heldout is not None:
         report = localisation_error(model, heldout)
-        (out / "localisation.json").write_text(json.dumps(report, indent=2) + "\n")
+        atomic_write_json(out / "localisation.json", report, indent=2, end="\n")
         print(
             f"stage 0: held-out localisation on {report['objects']} objects: centre error "
             f"{report['centre_error_px']:.2f} px (mean), recall {report['recall']:.2f}, colour accuracy "

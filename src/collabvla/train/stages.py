@@ -153,7 +153,7 @@ def same_norm_stats(a: dict[str, Any], b: dict[str, Any], tol: float = 1e-6) -> 
             x, y = a[key].get(bound), b[key].get(bound)
             if x is None or y is None or len(x) != len(y):
                 return False
-            if any(abs(float(u) - float(v)) > tol * max(1.0, abs(float(u))) for u, v in zip(x, y)):
+            if any(abs(float(u) - float(v)) > tol * max(1.0, abs(float(u))) for u, v in zip(x, y, strict=True)):
                 return False
     return True
 
