@@ -37,7 +37,7 @@ EVAL_SEED = 100_000  # evaluation episodes play seeds from here; collection uses
 AMBIGUOUS_SEED = 50_000  # the ambiguous demos' seeds (the mix demos start at 0)
 # Work per nominal minute (rates measured on a quiet 2-core machine, see docs/benchmark.md).
 DEMOS_PER_MINUTE = 0.4  # demos per family and variant (60 at 150 minutes)
-STEPS = {0: 10.0, 1: 46.0, 2: 14.0}  # optimiser steps per nominal minute, per stage
+STEPS = {0: 8.0, 1: 32.0, 2: 10.0}  # optimiser steps per nominal minute, per stage
 EPISODES_PER_MINUTE = 0.067  # eval episodes per family and variant (10 at 150 minutes)
 LR, BATCH_SIZE = "1e-3", "16"
 SCHEDULER = "constant_with_warmup"
