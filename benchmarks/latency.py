@@ -1,4 +1,4 @@
-"""Latency of the reflect-ask/act runtime (issue 6; paper Sec. 3.3 "Inference"), as ratios measured in one run.
+"""Latency of the reflect-ask/act runtime (paper Sec. 3.3 "Inference"), as ratios measured in one run.
 
 Run: ``.venv/bin/python benchmarks/latency.py [--checkpoint DIR] [--steps 50] [--threads 1]``.
 Without ``--checkpoint`` an untrained ``tiny`` is used; its reflections run to ``max_reflection_tokens``
@@ -10,7 +10,7 @@ steps (non-asking: no human) after warm-up, with the per-phase split. Compared a
 * recomputing the [PAST] frame's features instead of reusing the previous [NOW];
 * no KV cache while decoding the reflection.
 
-Targets (issue 6): a non-asking step within 1.5x the floor when re-reflecting every 4 steps (the mean over
+Targets: a non-asking step within 1.5x the floor when re-reflecting every 4 steps (the mean over
 the steps, so the re-reflecting step counts); parallel [ACT]
 at least 0.6*K x faster than token-by-token; the ensemble under 1% of the step.
 """

@@ -1,4 +1,4 @@
-"""Model benchmark (issue 2): parameter counts, forward and action-sampling latency of ``tiny`` on this CPU.
+"""Model benchmark: parameter counts, forward and action-sampling latency of ``tiny`` on this CPU.
 
 Run: ``.venv/bin/python benchmarks/model.py [--runs 20] [--threads 1]``. Prints a Markdown table; medians over
 ``--runs`` timed runs after a warm-up. Peak memory is the process's max RSS (``resource``), read after each phase.

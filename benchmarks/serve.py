@@ -10,7 +10,7 @@ the server's own overhead beyond model time (``server_timing``: ``total_ms - inf
     python benchmarks/serve.py                                  # fast stand-in policy, 8 x 200, 128x128
     python benchmarks/serve.py --policy tiny --requests 20      # the real tiny CollabVLA (random weights)
 
-Targets (issue 7): overhead <= 5 ms p50 with a 128x128 image; 8 x 200 with zero errors and no mixed state.
+Targets: overhead <= 5 ms p50 with a 128x128 image; 8 x 200 with zero errors and no mixed state.
 """
 
 from __future__ import annotations

@@ -35,8 +35,8 @@ from collabvla.io import atomic_write_text
 from collabvla.sim.names import TASKS
 
 # The drawer family: its ambiguity (which of two drawers) is a choice between two fixed places, and `tiny` learns its
-# motions within the budget (basic SR 60-90%). The pick-and-place families also need a grasp precise to ~1.5 cm,
-# which neither `tiny` nor a CNN probe reached within this budget (docs/quickstart.md, session 4).
+# motions within the budget (basic SR 60-90%). The pick-and-place families also need a grasp precise to ~1.5 cm, which
+# neither `tiny` nor a CNN probe got within this budget (docs/quickstart.md, "Why the default family is the drawer").
 DEFAULT_TASK = "open_close_drawer"
 # Shares of the time budget: stage 1, stage 2 (collection and evaluation are sized by episode counts).
 STAGE1_SHARE, STAGE2_SHARE = 0.48, 0.10

@@ -1,4 +1,4 @@
-"""The reflect-ask/act runtime (issue 6): latency features give the same results, smoothing, humans, state."""
+"""The reflect-ask/act runtime: latency features give the same results, smoothing, humans, state."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""Injected faults: real failure episodes for the Context Reflection data (issue 4: "expert episodes with
-injected faults, e.g. a dropped object")."""
+"""Injected faults (e.g. a dropped object) in expert episodes: real failure episodes for the Context Reflection
+data."""
 
 from __future__ import annotations
 

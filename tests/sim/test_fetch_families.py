@@ -1,4 +1,4 @@
-"""Fast tests of the four Fetch families of Collab-Sim (issue 3): pick_item, move_near, open_close_drawer,
+"""Fast tests of the four Fetch families of Collab-Sim: pick_item, move_near, open_close_drawer,
 stack_item.
 
 Scripts are checked without the simulator; one env per family is shared through a module-scoped fixture

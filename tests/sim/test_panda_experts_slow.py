@@ -1,4 +1,4 @@
-"""Slow: the Panda families' experts succeed on >= 90% of 10 seeds per variant (issue 3's acceptance bar).
+"""Slow: the Panda families' experts succeed on >= 90% of 10 seeds per variant (the experts' acceptance bar).
 
 Run with ``.venv/bin/pytest tests/sim/test_panda_experts_slow.py -m slow`` (about 2-4 min per family here).
 """

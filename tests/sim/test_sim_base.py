@@ -1,4 +1,4 @@
-"""Fast tests of the Collab-Sim base and the four Panda families (issue 3).
+"""Fast tests of the Collab-Sim base and the four Panda families.
 
 One env per family, shared through a module-scoped fixture (creating one takes seconds). Pure-Python parts
 (scripts, variants, layout, the simulated human) are tested without the simulator.

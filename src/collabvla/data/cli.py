@@ -1,4 +1,4 @@
-"""``collabvla data inspect DIR [DIR ...]``: what the training stages would see (issue 4, item 7).
+"""``collabvla data inspect DIR [DIR ...]``: what the training stages would see.
 
 Prints the number of samples per source of stage 1 and stage 2 (and of the held-out ContextReflection split)
 and writes a PNG contact sheet: per sample its [PAST] and [NOW] frames, goal images and its text (source,

@@ -1,4 +1,4 @@
-"""LeRobot v3.0 dataset I/O: write Collab-Sim episodes, read ours or a user's (issue 3 item 7, issue 4 item 1).
+"""LeRobot v3.0 dataset I/O: write Collab-Sim episodes, read ours or a user's.
 
 The pieces, one module each:
 

@@ -162,7 +162,7 @@ def _mean_or_none(values: Iterable[float | None]) -> float | None:
 
 
 def results_from_episodes(model: str, logs: Sequence[EpisodeLog], collaborative: bool) -> dict[str, Any]:
-    """A model's ``results.json`` dictionary (schema in DESIGN.md) from its episode logs.
+    """A model's ``results.json`` dictionary (schema in docs/metrics.md) from its episode logs.
 
     ``tasks[task]`` holds ``sr`` (%), ``len`` (fraction), ``time_s`` (raw mean wall time of successful
     episodes, ``None`` without successes), ``dream`` and ``episodes``; extras ``successes`` and ``errors``.

@@ -1,6 +1,6 @@
 """Reports in the paper's layouts: Table 2 (simulation) and the real-world table, as Markdown, LaTeX, PNG.
 
-- :func:`load_results` reads and checks one run's ``results.json`` (schema in DESIGN.md).
+- :func:`load_results` reads and checks one run's ``results.json`` (schema in docs/metrics.md).
 - :func:`build_sim_table` lines several runs up in Table 2's shape: per task ``sr``/``len`` (Fetch tasks,
   then WidowX tasks, as ``collabvla.sim.names``), then ``Time/Dream`` with Time normalised across the runs
   by :func:`collabvla.eval.metrics.normalize_time` and averaged over tasks, Dream averaged over tasks.
@@ -60,7 +60,7 @@ def _number(value: Any, where: str, *, allow_none: bool = False) -> float | None
 
 
 def validate_results(results: Any, source: str = "results.json") -> dict[str, Any]:
-    """Check the DESIGN.md schema; raise ``ValueError`` naming the file and field that is wrong."""
+    """Check the results.json schema (docs/metrics.md); raise ``ValueError`` naming the file and field that is wrong."""
     if not isinstance(results, dict):
         raise ValueError(f"{source}: expected a JSON object, got {type(results).__name__}")
     if not isinstance(results.get("model"), str) or not results["model"]:

@@ -235,7 +235,7 @@ def jobs(config: EvalConfig) -> list[_Job]:
 def evaluate(
     checkpoint: str | os.PathLike, config: EvalConfig, out_dir: str | os.PathLike, progress: bool = True
 ) -> dict[str, Any]:
-    """Evaluate a checkpoint; writes ``results.json`` (DESIGN.md schema) and ``episodes.jsonl``."""
+    """Evaluate a checkpoint; writes ``results.json`` (schema in docs/metrics.md) and ``episodes.jsonl``."""
     from tqdm import tqdm
 
     out = Path(out_dir)

@@ -1,4 +1,4 @@
-"""What crosses the policy boundary: an ``Observation`` in, a ``StepResult`` out (DESIGN.md contracts)."""
+"""What crosses the policy boundary: an ``Observation`` in, a ``StepResult`` out (contracts: docs/architecture.md)."""
 
 from __future__ import annotations
 

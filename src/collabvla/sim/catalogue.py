@@ -1,4 +1,4 @@
-"""Collab-Sim's object catalogue: every object has a name, a colour and a category (issue 3, item 2).
+"""Collab-Sim's object catalogue: every object has a name, a colour and a category.
 
 Objects are built from primitives (``collabvla.sim.primitives``) so that nothing needs a download: a
 "spoon" is a thin long box, a "carrot" an orange capsule, an "eggplant" a purple capsule, a "cloth" a thin

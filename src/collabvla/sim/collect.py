@@ -1,4 +1,4 @@
-"""The collection loop behind ``collabvla collect``: scripted experts -> LeRobot v3 datasets (issue 3 item 7).
+"""The collection loop behind ``collabvla collect``: scripted experts -> LeRobot v3 datasets.
 
 For each task it plays expert episodes with seeds ``seed, seed + 1, ...`` until ``episodes`` successful demos
 are written; a failed expert episode (``success=False``) is counted and dropped, never written, and the

@@ -1,4 +1,4 @@
-"""``collabvla collect``: run the scripted experts and write a LeRobot v3 dataset (issue 3 item 7).
+"""``collabvla collect``: run the scripted experts and write a LeRobot v3 dataset.
 
 collabvla collect --task stack_block put_carrot_on_plate --variant mix --episodes 50 \
         --workers 2 --out runs/demos

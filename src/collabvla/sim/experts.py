@@ -1,4 +1,4 @@
-"""Scripted experts: the demonstrators of Collab-Sim (issue 3, item 6) and the ``run_expert`` API.
+"""Scripted experts: the demonstrators of Collab-Sim and the ``run_expert`` API.
 
 An expert reads privileged simulator state (object poses) and the hidden script, and emits, per control
 step, an action plus what the training data needs: the current subgoal as a short plan string and, in
@@ -15,9 +15,9 @@ and ``noise_mask``.
 ``run_expert(task, variant, seed, ...)`` plays one episode and returns an
 :class:`~collabvla.sim.episode.EpisodeRecord`. It records the clean expert action while executing a slightly
 noisy one (Gaussian, ``action_noise`` in action units, on the motion dimensions only), so the demos show
-recoveries from small errors (DESIGN.md's learnability probe needed this). Steps that grasp, release or ask
-(``Hold`` / ``Ask``) and the final approach of a grasp or placement (``Move(noisy=False)``) are executed without
-noise: a jolt there drops the item beside its place.
+recoveries from small errors (a learnability probe needed this: without recoveries a cloned policy drifts).
+Steps that grasp, release or ask (``Hold`` / ``Ask``) and the final approach of a grasp or placement
+(``Move(noisy=False)``) are executed without noise: a jolt there drops the item beside its place.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The simulated human of Collab-Sim: answers questions from the episode's hidden script (paper Sec. 4).
 
-It follows the policy-side ``Human`` protocol (``answer(question, image) -> str | None``; DESIGN.md contracts).
+It follows the policy-side ``Human`` protocol (``answer(question, image) -> str | None``, docs/architecture.md).
 Answers come only from the script's facts, matched to the question's wording:
 
 * "which ..." / "what ..." -> ``facts["which_object"]``

@@ -1,4 +1,4 @@
-"""Primitive object builders for Collab-Sim (issue 3, item 2): nothing here needs a downloaded asset.
+"""Primitive object builders for Collab-Sim: nothing here needs a downloaded asset.
 
 Every builder takes a ManiSkill scene (``env.scene``) and returns a ManiSkill ``Actor`` (or ``Articulation``
 for the drawer). Shapes: box, capsule (along x; box-shaped collision so it does not roll), sphere, disc (a

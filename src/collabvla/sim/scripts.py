@@ -3,7 +3,7 @@
 Paper Sec. 4 ("Simpler-Collab"): every episode carries a hidden script. The policy sees only the instruction
 (which, in ambiguous variants, leaves out what the script knows) and its observations; the script holds the
 scene, the objects, the true goal, the ordered subgoals and the facts the human can tell — which object,
-which order, where (issue 3, item 4). Saved as JSON with every episode.
+which order, where. Saved as JSON with every episode.
 
 Pure Python (no simulator import).
 """
