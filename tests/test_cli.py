@@ -11,7 +11,7 @@ from collabvla.cli import COMMANDS, main
 def test_top_level_help_lists_every_contract_command(capsys):
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
-    for name in ("collect", "train", "eval", "report", "serve", "run", "bench", "quickstart"):
+    for name in ("collect", "train", "eval", "report", "serve", "run", "quickstart", "benchmark"):
         assert name in COMMANDS and name in out
 
 

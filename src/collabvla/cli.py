@@ -21,7 +21,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("collabvla.eval.report_cli", "render Table 2-style reports from results.json files"),
     "serve": ("collabvla.serving.cli", "serve a checkpoint over the openpi websocket protocol"),
     "run": ("collabvla.policy.run_cli", "run one episode in Collab-Sim, printing reflections and questions"),
-    "bench": ("collabvla.bench_cli", "run a benchmark script from benchmarks/"),
     "quickstart": ("collabvla.quickstart", "demos -> stage 1 -> stage 2 -> evaluation -> results table"),
     "benchmark": ("collabvla.benchmark", "one multi-task model on all eight families: demos -> stages 0-2 -> eval"),
 }
