@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
 from transformers import InternVLForConditionalGeneration
 
 from collabvla import CollabVLA
@@ -111,6 +112,10 @@ def test_stage0_writes_a_native_backbone_that_stage1_loads_and_keeps_frozen(root
     assert proc.returncode == 0, proc.stderr[-2000:]
     folder = out0 / "backbone"
     native = InternVLForConditionalGeneration.from_pretrained(folder, local_files_only=True)
+    with safe_open(str(folder / "model.safetensors"), "pt") as f:  # W0 alone, in InternVL's own names
+        saved = set(f.keys())
+    assert not any(".experts." in k or ".expert_gate." in k for k in saved)
+    assert len(saved) == len(native.state_dict())
     report = json.loads((out0 / "localisation.json").read_text())
     assert report["objects"] > 0 and 0.0 <= report["recall"] <= 1.0
     out1 = tmp_path / "s1"

@@ -641,8 +641,9 @@ class CollabVLA(nn.Module):
             raise CheckpointError(
                 f"export_backbone: the base tokenizer has {len(base)} tokens, the model {self.base_vocab_size}"
             )
-        with atomic_folder(target) as tmp:
-            self.backbone.save_pretrained(str(tmp))
+        own = {k: v for k, v in self.backbone.state_dict().items() if ".experts." not in k and ".expert_gate." not in k}
+        with atomic_folder(target) as tmp:  # W0 alone: the LoRA experts and gates are ours, not InternVL's
+            self.backbone.save_pretrained(str(tmp), state_dict=own)
             base.save_pretrained(str(tmp))
         return target
 
