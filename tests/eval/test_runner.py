@@ -36,7 +36,20 @@ def test_bad_eval_configs():
         EvalConfig(tasks=("stack_block",), human="llm")
 
 
+# One Fetch and one Panda family in the default run; all eight (about 8 minutes of env building) under -m slow.
+TWO_FAMILIES = ("open_close_drawer", "put_carrot_on_plate")
+
+
+def test_eval_two_episodes_of_two_families_end_to_end(checkpoint, tmp_path):
+    _eval_end_to_end(checkpoint, tmp_path, TWO_FAMILIES)
+
+
+@pytest.mark.slow
 def test_eval_two_episodes_per_family_end_to_end(checkpoint, tmp_path):
+    _eval_end_to_end(checkpoint, tmp_path, TASKS)
+
+
+def _eval_end_to_end(checkpoint, tmp_path, tasks):
     out = tmp_path / "run"
     cmd = [
         sys.executable,
@@ -46,7 +59,7 @@ def test_eval_two_episodes_per_family_end_to_end(checkpoint, tmp_path):
         "--checkpoint",
         str(checkpoint),
         "--tasks",
-        *TASKS,
+        *tasks,
         "--episodes",
         "2",
         "--out",
@@ -59,10 +72,10 @@ def test_eval_two_episodes_per_family_end_to_end(checkpoint, tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     results = validate_results(json.loads((out / "results.json").read_text()))
-    assert set(results["tasks"]) == set(TASKS)
-    assert all(results["tasks"][t]["episodes"] == 2 for t in TASKS)
+    assert set(results["tasks"]) == set(tasks)
+    assert all(results["tasks"][t]["episodes"] == 2 for t in tasks)
     lines = (out / "episodes.jsonl").read_text().splitlines()
-    assert len(lines) == 2 * len(TASKS)
+    assert len(lines) == 2 * len(tasks)
     episodes = [json.loads(line) for line in lines]
     assert not [e["error"] for e in episodes if e["error"]]  # nothing crashed
     assert "sr" in proc.stdout

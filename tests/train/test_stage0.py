@@ -133,11 +133,12 @@ def test_stage0_writes_a_native_backbone_that_stage1_loads_and_keeps_frozen(root
     assert not any(p.requires_grad for n, p in model.named_parameters() if n in base)
 
 
-def test_backbone_flag_is_refused_where_it_does_not_apply(root, tmp_path):
-    cli = [sys.executable, "-m", "collabvla.cli", "train", "--data", str(root), "--out", str(tmp_path / "x"),
-           "--steps", "1", "--no-progress"]
-    proc = subprocess.run(cli + ["--stage", "0", "--backbone", str(tmp_path)], capture_output=True, text=True)
-    assert proc.returncode == 2 and "--backbone" in proc.stderr and proc.stderr.count("\n") == 1
-    proc = subprocess.run(cli + ["--stage", "1", "--backbone", str(tmp_path / "none")], capture_output=True,
-                          text=True)
-    assert proc.returncode == 2 and "no config.json" in proc.stderr
+def test_backbone_flag_is_refused_where_it_does_not_apply(root, tmp_path, capsys):
+    from collabvla.cli import main
+
+    cli = ["train", "--data", str(root), "--out", str(tmp_path / "x"), "--steps", "1", "--no-progress"]
+    assert main(cli + ["--stage", "0", "--backbone", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--backbone" in err and err.count("\n") == 1
+    assert main(cli + ["--stage", "1", "--backbone", str(tmp_path / "none")]) == 2
+    assert "no config.json" in capsys.readouterr().err
