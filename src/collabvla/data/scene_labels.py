@@ -19,8 +19,8 @@ from __future__ import annotations
 import numpy as np
 
 from collabvla.data.demos import Context, Demo, Recipe
-from collabvla.data.goals import usable_box
-from collabvla.data.scene_qa import CAPTION_Q, QA_KINDS, caption, question_answer
+from collabvla.data.phrasing import pick
+from collabvla.data.scene_qa import CAPTION_Q, QA_KINDS, caption, question_answer, visible_boxes
 from collabvla.model.heads import LOCALISATION_CLASSES
 from collabvla.sim.catalogue import COLOURS
 
@@ -31,14 +31,6 @@ GROUNDING_SCALE = 1000  # InternVL's grounding boxes are integers in [0, 1000)
 KIND_WEIGHTS = (("where", 0.35), ("what_at", 0.15), ("scene_qa", 0.35), ("caption", 0.15))
 WHERE_Q = ("Where is the {name}?", "Find the {name}.", "Locate the {name}.")
 WHAT_AT_Q = ("What is at {box}?", "Which object is at {box}?")
-
-
-def visible_boxes(demo: Demo, t: int) -> dict[str, tuple[int, int, int, int]]:
-    """The usable (in-frame, large enough) object boxes of frame ``t``, by object name."""
-    if demo.boxes is None:
-        return {}
-    size = demo.frames.shape[1]
-    return {k: b for k, b in demo.boxes[t].items() if usable_box(b, size)}
 
 
 def frame_objects(demo: Demo, t: int) -> np.ndarray:
@@ -62,10 +54,6 @@ def box_text(box: tuple[int, int, int, int], size: int) -> str:
     return f"[[{x0}, {y0}, {x1}, {y1}]]"
 
 
-def _pick(rng: np.random.Generator, options: tuple[str, ...]) -> str:
-    return options[int(rng.integers(len(options)))]
-
-
 def _grounding(demo: Demo, t: int, kind: str, rng: np.random.Generator) -> tuple[str, str] | None:
     boxes = visible_boxes(demo, t)
     names = [o["name"] for o in demo.objects if o["name"] in boxes]
@@ -74,8 +62,8 @@ def _grounding(demo: Demo, t: int, kind: str, rng: np.random.Generator) -> tuple
     name = names[int(rng.integers(len(names)))]
     text = box_text(boxes[name], demo.frames.shape[1])
     if kind == "where":
-        return _pick(rng, WHERE_Q).format(name=name), text
-    return _pick(rng, WHAT_AT_Q).format(box=text), f"the {name}"
+        return pick(rng, WHERE_Q).format(name=name), text
+    return pick(rng, WHAT_AT_Q).format(box=text), f"the {name}"
 
 
 def label(demo: Demo, t: int, kind: str, rng: np.random.Generator) -> tuple[str, str, str] | None:
@@ -88,7 +76,7 @@ def label(demo: Demo, t: int, kind: str, rng: np.random.Generator) -> tuple[str,
         return None if qa is None else ("scene_qa", *qa)
     if kind == "caption":
         text = caption(demo, t)
-        return None if text is None else ("caption", _pick(rng, CAPTION_Q), text)
+        return None if text is None else ("caption", pick(rng, CAPTION_Q), text)
     raise ValueError(f"stage-0 kind {kind!r} unknown; valid: {[k for k, _ in KIND_WEIGHTS]}")
 
 

@@ -29,7 +29,8 @@ GRIPPER_Q = ("What is in the gripper?", "What is the robot holding?", "Is the gr
 CAPTION_Q = ("Describe the scene.", "What is on the table?", "Caption this image.", "What do you see?")
 
 
-def _visible(demo: Demo, t: int) -> dict[str, tuple[int, int, int, int]]:
+def visible_boxes(demo: Demo, t: int) -> dict[str, tuple[int, int, int, int]]:
+    """The usable (in-frame, large enough) object boxes of frame ``t``, by object name."""
     if demo.boxes is None:
         return {}
     size = demo.frames.shape[1]
@@ -68,7 +69,7 @@ def question_answer(demo: Demo, t: int, kind: str, rng: np.random.Generator) -> 
         n = len(cats[c])
         return pick(rng, COUNT_Q).format(cat=c), number_word(n)
     if kind == "left_right":
-        vis = _visible(demo, t)
+        vis = visible_boxes(demo, t)
         names = [o["name"] for o in demo.objects if o["name"] in vis]
         pairs = [
             (a, b)
