@@ -45,6 +45,7 @@ class DataConfig:
     heldout_fraction / heldout_min_episodes / heldout_samples: the held-out split (``splits``, ``heldout``).
     llava_files: LLaVA-style JSONL files for the general mixture (images relative to each file).
     camera: the camera feature to read (None: the dataset's first).
+    image_shift: random shift of the imitation rows' training frames, in pixels (``augment``; 0: off).
     """
 
     goal_ratios: tuple[tuple[str, float], ...] = (("text_goal", 0.4), ("goal_image", 0.3), ("interleaved", 0.3))
@@ -64,6 +65,7 @@ class DataConfig:
     heldout_samples: int = 200
     llava_files: tuple[str, ...] = ()
     camera: str | None = None
+    image_shift: int = 0
 
     def __post_init__(self) -> None:
         for name in ("goal_ratios", "stage2_mix", "general_mix", "reflection_weights"):
@@ -88,5 +90,7 @@ class DataConfig:
                 raise ValueError(f"DataConfig.{name}: expected a positive int, got {getattr(self, name)!r}")
         if self.stage2_scale <= 0:
             raise ValueError(f"DataConfig.stage2_scale: expected > 0, got {self.stage2_scale}")
+        if not isinstance(self.image_shift, int) or self.image_shift < 0:
+            raise ValueError(f"DataConfig.image_shift: expected an int >= 0, got {self.image_shift!r}")
         if self.heldout_min_episodes < 0:
             raise ValueError(f"DataConfig.heldout_min_episodes: expected >= 0, got {self.heldout_min_episodes}")

@@ -33,6 +33,7 @@ import torch
 from collabvla.config import CollabVLAConfig
 from collabvla.data import goals as G
 from collabvla.data import reflection as R
+from collabvla.data.augment import random_shift
 from collabvla.data.data_config import DataConfig
 from collabvla.data.demos import Context, Demo, Recipe, load_demos
 from collabvla.data.llava import LlavaItem, load_llava_jsonl
@@ -61,8 +62,10 @@ class StageDataset(torch.utils.data.Dataset):
         llava_items: list[LlavaItem],
         norm_stats: dict,
         config: CollabVLAConfig,
+        image_shift: int = 0,
     ) -> None:
         self.stage, self.split = stage, split
+        self.image_shift = image_shift if split == "train" else 0
         self.demos, self.recipes, self.llava_items = demos, recipes, llava_items
         self.norm_stats = norm_stats
         self.source_counts: dict[str, int] = dict(sorted(Counter(r.source for r in recipes).items()))
@@ -115,6 +118,11 @@ class StageDataset(torch.utils.data.Dataset):
             G.object_crop(self.frame(g), g.crop, self.image_size) if g.crop is not None else self.frame(g)
             for g in r.goal_images
         )
+        # stage 2 imitates only its manipulation rows; reflection rows' inputs are edited (pasted copies,
+        # shuffled or foreign [PAST] frames, perturbed goals) and their chunks may be perturbed
+        imitate = self.stage == 1 or r.source == "manipulation"
+        if imitate and self.image_shift:
+            image, past = random_shift([image, past], self.image_shift)
         chunk = demo.action_chunk(r.t, self.chunk_size)
         if r.actions == "perturbed":
             chunk = R.perturb_actions(chunk, r.noise_seed)
@@ -128,9 +136,7 @@ class StageDataset(torch.utils.data.Dataset):
             reflection=r.reflection,
             actions=chunk,
             ask=float(r.ask),
-            # stage 2 imitates only its manipulation rows; reflection rows' inputs are edited (pasted copies,
-            # shuffled or foreign [PAST] frames, perturbed goals) and their chunks may be perturbed
-            imitate=self.stage == 1 or r.source == "manipulation",
+            imitate=imitate,
         )
 
 
@@ -304,7 +310,14 @@ def build_dataset(
         recipes = stage2_recipes(ctx, config, items, rng, n, only_reflection)
     norm = {"action": stats["action"].to_dict(), "proprio": stats["proprio"].to_dict()}
     return StageDataset(
-        stage=stage, split=split, demos=demos, recipes=recipes, llava_items=items, norm_stats=norm, config=config
+        stage=stage,
+        split=split,
+        demos=demos,
+        recipes=recipes,
+        llava_items=items,
+        norm_stats=norm,
+        config=config,
+        image_shift=data.image_shift,
     )
 
 

@@ -1,0 +1,57 @@
+"""Random-shift augmentation: same shift for [PAST] and [NOW], training split and imitation rows only."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from collabvla.data.augment import random_shift
+from collabvla.data.mixture import DataConfig, stage_dataset
+from tests.data.scenes import scene_config, shared_scene_dataset
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return shared_scene_dataset(tmp_path_factory)
+
+
+def test_shift_moves_content_and_keeps_shape():
+    image = np.zeros((16, 16, 3), np.uint8)
+    image[8, 8] = 255
+    torch.manual_seed(0)
+    seen = set()
+    for _ in range(50):
+        (out,) = random_shift([image], 2)
+        assert out.shape == image.shape and out.dtype == np.uint8
+        ys, xs = np.nonzero(out[..., 0])
+        assert len(ys) == 1 and abs(int(ys[0]) - 8) <= 2 and abs(int(xs[0]) - 8) <= 2
+        seen.add((int(ys[0]), int(xs[0])))
+    assert len(seen) > 10  # the offsets vary over the whole (2 * 2 + 1)^2 range
+    assert random_shift([image], 0)[0] is image
+
+
+def test_past_and_now_share_the_shift():
+    rng = np.random.default_rng(0)
+    now = rng.integers(0, 255, (16, 16, 3), dtype=np.uint8)
+    past = now.copy()
+    for _ in range(20):
+        a, b, c = random_shift([now, past, None], 3)
+        np.testing.assert_array_equal(a, b)
+        assert c is None
+
+
+def test_dataset_shifts_training_imitation_frames_only(root):
+    cfg = scene_config()
+    plain = stage_dataset(cfg, [root], 1, seed=0)
+    shifted = stage_dataset(cfg, [root], 1, seed=0, data=DataConfig(image_shift=3))
+    held = stage_dataset(cfg, [root], 1, seed=0, split="heldout", data=DataConfig(image_shift=3))
+    held_plain = stage_dataset(cfg, [root], 1, seed=0, split="heldout")
+    torch.manual_seed(0)
+    moved = sum(not np.array_equal(plain[i].image, shifted[i].image) for i in range(0, len(plain), 7))
+    assert moved > 0.5 * len(range(0, len(plain), 7))
+    for i in range(0, len(held), 5):  # the held-out split is never shifted
+        np.testing.assert_array_equal(held[i].image, held_plain[i].image)
+        np.testing.assert_array_equal(held[i].actions, held_plain[i].actions)
+    with pytest.raises(ValueError, match="image_shift"):
+        DataConfig(image_shift=-1)
