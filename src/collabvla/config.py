@@ -2,7 +2,8 @@
 
 ``CollabVLAConfig.preset("tiny")`` is the size this project trains on a 2-core CPU in minutes;
 ``CollabVLAConfig.preset("internvl2_5_4b")`` is the paper's size, loaded from a local InternVL2.5-4B folder.
-Ablations of Sec. 4 are flags on the same config (``config.with_ablation("no_film")``), never forks.
+Ablations of Sec. 4 are flags on the same config (``config.with_ablation("no_film")``), never forks; the
+``ablation`` label is checked against those switches, and a config carries one ablation at a time (Table 3).
 """
 
 from __future__ import annotations
@@ -143,6 +144,15 @@ class PromptConfig:
 
 
 ABLATIONS = ("none", "no_tuning", "no_ref", "no_film", "no_ask", "no_moe", "no_mg")
+# The switch each ablation turns off (Sec. 4), by its dotted path in the config.
+ABLATION_SWITCHES = {
+    "no_tuning": "stage2",
+    "no_ref": "reflection_data",
+    "no_film": "action_expert.use_film",
+    "no_ask": "use_ask",
+    "no_moe": "lora.experts",
+    "no_mg": "multimodal_goals",
+}
 
 
 @dataclass(frozen=True)
@@ -185,11 +195,37 @@ class CollabVLAConfig:
             raise ConfigError(f"config.ask_threshold must be in (0, 1), got {self.ask_threshold}")
         if self.ablation not in ABLATIONS:
             raise ConfigError(f"unknown ablation {self.ablation!r}; valid: {', '.join(ABLATIONS)}")
+        self._check_ablation_label()
         bad = set(self.lora.targets) - set(LORA_TARGETS)
         if bad:
             raise ConfigError(
                 f"config.lora.targets has unknown projections {sorted(bad)}; valid: {LORA_TARGETS}"
             )
+
+    def ablations_switched_on(self) -> tuple[str, ...]:
+        """The ablations whose switch is off in this config, read from the switches (not the label)."""
+        off = {
+            "no_tuning": not self.stage2,
+            "no_ref": not self.reflection_data,
+            "no_film": not self.action_expert.use_film,
+            "no_ask": not self.use_ask,
+            "no_moe": self.lora.experts == "shared",
+            "no_mg": not self.multimodal_goals,
+        }
+        return tuple(name for name in ABLATION_SWITCHES if off[name])
+
+    def _check_ablation_label(self) -> None:
+        """``ablation`` must name exactly the one ablation whose switch is off ("none": every switch on)."""
+        found = self.ablations_switched_on()
+        expected = () if self.ablation == "none" else (self.ablation,)
+        if found == expected:
+            return
+        switches = ", ".join(f"{ABLATION_SWITCHES[a]} ({a})" for a in found) or "every switch on"
+        raise ConfigError(
+            f"config.ablation={self.ablation!r} does not match the ablation switches ({switches}); an ablation "
+            "is one switch and its label together, one at a time (Table 3): build it with "
+            "config.with_ablation(name) (--ablation NAME) instead of setting the label or a switch alone"
+        )
 
     # ------------------------------------------------------------------ presets
     @classmethod
@@ -205,23 +241,31 @@ class CollabVLAConfig:
         return tuple(sorted(PRESETS))
 
     def with_ablation(self, ablation: str) -> CollabVLAConfig:
-        """The same config with one of the paper's ablations (Sec. 4) switched on."""
+        """The same config with one of the paper's ablations (Sec. 4) switched on.
+
+        One ablation at a time (Table 3): on a config that carries another one this raises ``ConfigError``;
+        re-applying its own ablation returns it unchanged, and ``"none"`` turns every ablation switch back on.
+        """
         if ablation not in ABLATIONS:
             raise ConfigError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
-        changes: dict[str, Any] = {"ablation": ablation}
-        if ablation == "no_tuning":
-            changes["stage2"] = False
-        elif ablation == "no_ref":
-            changes["reflection_data"] = False
-        elif ablation == "no_film":
-            changes["action_expert"] = dataclasses.replace(self.action_expert, use_film=False)
-        elif ablation == "no_ask":
-            changes["use_ask"] = False
-        elif ablation == "no_moe":
-            changes["lora"] = dataclasses.replace(self.lora, experts="shared")
-        elif ablation == "no_mg":
-            changes["multimodal_goals"] = False
-        return dataclasses.replace(self, **changes)
+        if ablation not in ("none", self.ablation) and self.ablation != "none":
+            raise ConfigError(
+                f"with_ablation({ablation!r}): this config already carries the {self.ablation!r} ablation; "
+                "ablations are compared one at a time (Table 3): apply it to the base config "
+                "(or call with_ablation('none') first)"
+            )
+        return dataclasses.replace(self, ablation=ablation, **self._switches(ablation))
+
+    def _switches(self, ablation: str) -> dict[str, Any]:
+        """The switch fields of ``ablation``'s config: its own switch off, every other one on."""
+        return {
+            "stage2": ablation != "no_tuning",
+            "reflection_data": ablation != "no_ref",
+            "action_expert": dataclasses.replace(self.action_expert, use_film=ablation != "no_film"),
+            "use_ask": ablation != "no_ask",
+            "lora": dataclasses.replace(self.lora, experts="shared" if ablation == "no_moe" else "dual"),
+            "multimodal_goals": ablation != "no_mg",
+        }
 
     # ------------------------------------------------------------------ (de)serialisation
     def to_dict(self) -> dict[str, Any]:
@@ -232,7 +276,7 @@ class CollabVLAConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> CollabVLAConfig:
-        return _from_dict(cls, data, "config")
+        return dataclass_from_dict(cls, data, "config")
 
     @classmethod
     def from_json(cls, text: str) -> CollabVLAConfig:
@@ -253,8 +297,11 @@ def config_diff(expected: dict, found: dict, prefix: str = "") -> str:
     return "; ".join(out)
 
 
-def _from_dict(kind: type, data: Any, where: str) -> Any:
-    """Rebuild a (nested) frozen dataclass, rejecting unknown keys with the path that holds them."""
+def dataclass_from_dict(kind: type, data: Any, where: str) -> Any:
+    """Rebuild a (nested) frozen dataclass from its ``asdict``, rejecting unknown keys with the path that holds them.
+
+    JSON lists come back as tuples, nested ones too (``DataConfig``'s ``(name, weight)`` pairs).
+    """
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected an object, got {type(data).__name__}")
     known = {f.name: f for f in fields(kind)}
@@ -268,12 +315,16 @@ def _from_dict(kind: type, data: Any, where: str) -> Any:
         )
         sub = type(default()) if default is not None else None
         if sub is not None and dataclasses.is_dataclass(sub):
-            kwargs[name] = _from_dict(sub, value, f"{where}.{name}")
+            kwargs[name] = dataclass_from_dict(sub, value, f"{where}.{name}")
         elif isinstance(value, list):
-            kwargs[name] = tuple(value)
+            kwargs[name] = _tupled(value)
         else:
             kwargs[name] = value
     return kind(**kwargs)
+
+
+def _tupled(value: Any) -> Any:
+    return tuple(_tupled(v) for v in value) if isinstance(value, list | tuple) else value
 
 
 def _tiny() -> CollabVLAConfig:
