@@ -6,6 +6,7 @@ One checkpoint is a folder ``<out>/checkpoints/step-000100/``::
     optimizer.pt         AdamW state          scheduler.pt    LR scheduler state
     rng/rank-<r>.pt      torch (+CUDA) RNG state of process r     rng/rank-<r>.json  Python and NumPy RNG states
     trainer_state.json   step, data position (micro-batches consumed), samples seen, elapsed time, run shape
+    run_config.json      the run's whole ``RunConfig`` (``run_config.py``): ``--from-run`` re-creates the run from it
     manifest.json        size and SHA-256 of every file above; written last
 
 It is written into a hidden temp folder and renamed into place (atomic on one filesystem), so a crash leaves
@@ -47,6 +48,7 @@ STATE_FILE = "trainer_state.json"
 OPTIMIZER_FILE = "optimizer.pt"
 SCHEDULER_FILE = "scheduler.pt"
 RNG_DIR = "rng"
+RUN_CONFIG_FILE = "run_config.json"  # also in the run folder itself (``trainer.train``)
 
 
 @dataclass
@@ -176,11 +178,13 @@ def save_checkpoint(
     rank: int,
     barrier: Callable[[], None],
     keep: int = 2,
+    run_config: dict[str, Any] | None = None,
 ) -> Path:
     """Write a checkpoint of ``state.step`` atomically; every process calls this (it saves its RNG state).
 
     ``model`` is the unwrapped ``CollabVLA``; ``barrier`` synchronises the processes (a no-op with one).
-    The newest ``keep`` checkpoints are kept (``keep <= 0`` keeps all).
+    The newest ``keep`` checkpoints are kept (``keep <= 0`` keeps all). ``run_config`` (``RunConfig.to_dict()``)
+    is saved as ``run_config.json``.
     """
     final = step_dir(run_dir, state.step)
     tmp = final.with_name(f"{TEMP_PREFIX}{final.name}")  # one name every process finds without talking
@@ -197,6 +201,8 @@ def save_checkpoint(
         torch.save(optimizer.state_dict(), tmp / OPTIMIZER_FILE)
         torch.save(scheduler.state_dict(), tmp / SCHEDULER_FILE)
         atomic_write_json(tmp / STATE_FILE, state.to_dict(), indent=2)
+        if run_config is not None:
+            atomic_write_json(tmp / RUN_CONFIG_FILE, run_config, indent=2, sort_keys=True, end="\n")
         write_manifest(tmp)
         swap_folder_into_place(tmp, final)  # replaces a re-saved step (a resumed run that stopped at the same step)
         if keep > 0:
@@ -282,6 +288,7 @@ def load_checkpoint(
 
 
 __all__ = [
+    "RUN_CONFIG_FILE",
     "TrainState",
     "latest_checkpoint",
     "list_checkpoints",

@@ -6,6 +6,8 @@
     collabvla train --stage 2 --data demos/ --init runs/s1/model --out runs/s2 --steps 1000
     collabvla train --stage 1 --data demos/ --out runs/s1 --steps 2000 --resume      # after a crash / kill
     torchrun --nproc-per-node 2 -m collabvla.cli train --stage 1 ...                 # DDP (gloo on CPU)
+    collabvla train --stage 1 --data demos/ --out runs/s1 --steps 2000 --set train.lr=1e-3 --set data.ask_fraction=0.4
+    collabvla train --from-run runs/s1 --out runs/s1b                       # the same run again, from its folder
 
 The final model is ``OUT/model`` (what ``collabvla eval`` and stage 2's ``--init`` load). Stage 0 (visual
 pre-training of a random backbone, ours) also writes ``OUT/backbone``, an InternVL folder in transformers' native
@@ -22,9 +24,14 @@ import dataclasses
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from collabvla.config import ABLATIONS, CollabVLAConfig
 from collabvla.errors import CheckpointError, ConfigError
+
+if TYPE_CHECKING:
+    from collabvla.train.run_config import Override, RunConfig
+    from collabvla.train.trainer import TrainConfig
 
 # The module's own imports are deferred to ``run`` so that ``collabvla train --help`` stays fast.
 
@@ -62,15 +69,40 @@ def _positive_float(text: str) -> float:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from collabvla.train.options import MIXED_PRECISION, REPORT_TO, SCHEDULERS
 
+    # The flags of the run's RunConfig default to None: left out, a field keeps --from-run's value or
+    # TrainConfig's default (the defaults in the help texts and docs/training.md).
     parser.add_argument(
         "--stage",
         type=int,
         choices=(0, 1, 2),
-        required=True,
-        help="0: visual pre-training (random backbones), 1: action grounding, 2: reflection tuning",
+        default=None,
+        help="0: visual pre-training (random backbones), 1: action grounding, 2: reflection tuning "
+        "(required unless --from-run)",
     )
-    parser.add_argument("--data", nargs="+", required=True, metavar="DIR", help="LeRobot v3 dataset folder(s)")
+    parser.add_argument(
+        "--data",
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="LeRobot v3 dataset folder(s) (required unless --from-run)",
+    )
     parser.add_argument("--out", required=True, metavar="DIR", help="run folder (checkpoints, logs, final model/)")
+    parser.add_argument(
+        "--from-run",
+        default=None,
+        metavar="DIR",
+        help="re-create a run from its run_config.json (a run folder, one of its checkpoints/step-*, or the file); "
+        "the flags and --set given change it",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="overrides",
+        metavar="PATH=VALUE",
+        help="set one field of the run config by its dotted path, after the flags (repeatable): "
+        "model.<field>, data.<field>, train.<field>, data_dirs, split, init; e.g. --set train.lr=1e-3",
+    )
     parser.add_argument("--preset", default=None, help="model preset (stage 1 default: tiny)")
     parser.add_argument("--config", default=None, metavar="FILE", help="model config JSON (instead of --preset)")
     parser.add_argument("--ablation", default=None, choices=ABLATIONS, help="a Sec. 4 ablation")
@@ -86,20 +118,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     bound = parser.add_argument_group("run length (at least one)")
     bound.add_argument("--steps", type=_positive_int, default=None, help="optimizer steps")
     bound.add_argument("--minutes", type=_positive_float, default=None, help="wall-clock budget")
-    parser.add_argument("--batch-size", type=_positive_int, default=8, help="samples per process per micro-batch")
-    parser.add_argument("--grad-accum", type=_positive_int, default=1, help="micro-batches per optimizer step")
-    parser.add_argument("--lr", type=_positive_float, default=3e-4, help="peak AdamW learning rate")
-    parser.add_argument("--weight-decay", type=float, default=0.01)
-    parser.add_argument("--warmup-steps", type=_non_negative_int, default=10)
+    parser.add_argument(
+        "--batch-size", type=_positive_int, default=None, help="samples per process per micro-batch (8)"
+    )
+    parser.add_argument("--grad-accum", type=_positive_int, default=None, help="micro-batches per optimizer step (1)")
+    parser.add_argument("--lr", type=_positive_float, default=None, help="peak AdamW learning rate (3e-4)")
+    parser.add_argument("--weight-decay", type=float, default=None, help="AdamW weight decay (0.01)")
+    parser.add_argument("--warmup-steps", type=_non_negative_int, default=None, help="(10)")
     parser.add_argument(
         "--scheduler",
         choices=SCHEDULERS,
         default=None,
         help="default: cosine (constant_with_warmup with only --minutes)",
     )
-    parser.add_argument("--max-grad-norm", type=_positive_float, default=1.0)
+    parser.add_argument("--max-grad-norm", type=_positive_float, default=None, help="gradient clipping (1.0)")
     parser.add_argument(
-        "--mixed-precision", choices=MIXED_PRECISION, default="auto", help="auto: bf16 on GPU, fp32 on CPU"
+        "--mixed-precision", choices=MIXED_PRECISION, default=None, help="auto (default): bf16 on GPU, fp32 on CPU"
     )
     parser.add_argument(
         "--resume",
@@ -109,42 +143,49 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="CKPT",
         help="continue the newest checkpoint in --out (or CKPT)",
     )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=_non_negative_int, default=0, help="DataLoader worker processes")
-    parser.add_argument("--threads", type=_positive_int, default=1, help="torch threads per process on CPU")
-    parser.add_argument("--save-every", type=_positive_int, default=200, help="steps between training checkpoints")
-    parser.add_argument("--keep", type=_non_negative_int, default=2, help="training checkpoints kept (0: all)")
-    parser.add_argument("--log-every", type=_positive_int, default=1)
-    parser.add_argument("--report-to", choices=REPORT_TO, default="auto", help="auto: TensorBoard when installed")
-    parser.add_argument("--split", default="train", help="dataset split")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--find-unused-parameters", action="store_true", help="DDP option (rarely needed)")
+    parser.add_argument("--seed", type=int, default=None, help="(0)")
+    parser.add_argument("--workers", type=_non_negative_int, default=None, help="DataLoader worker processes (0)")
+    parser.add_argument("--threads", type=_positive_int, default=None, help="torch threads per process on CPU (1)")
+    parser.add_argument(
+        "--save-every", type=_positive_int, default=None, help="steps between training checkpoints (200)"
+    )
+    parser.add_argument("--keep", type=_non_negative_int, default=None, help="training checkpoints kept (2; 0: all)")
+    parser.add_argument("--log-every", type=_positive_int, default=None, help="(1)")
+    parser.add_argument(
+        "--report-to", choices=REPORT_TO, default=None, help="auto (default): TensorBoard when installed"
+    )
+    parser.add_argument("--split", default=None, help="dataset split (train)")
+    parser.add_argument("--no-progress", action="store_true", default=None, help="no progress bar")
+    parser.add_argument(
+        "--find-unused-parameters", action="store_true", default=None, help="DDP option (rarely needed)"
+    )
 
 
-def _explicit_config(args: argparse.Namespace) -> CollabVLAConfig | None:
-    """The config the flags ask for, or None when no config flag was given."""
-    if args.config is None and args.preset is None and args.ablation is None:
-        return None
-    if args.config is not None and args.preset is not None:
-        raise ConfigError("--config and --preset: give one of them")
-    if args.config is not None:
-        try:
-            config = CollabVLAConfig.from_json(Path(args.config).read_text())
-        except OSError as exc:
-            raise ConfigError(f"--config: cannot read {args.config!r} ({exc.strerror})") from None
-    else:
-        config = CollabVLAConfig.preset(args.preset or "tiny")
-    return config.with_ablation(args.ablation) if args.ablation else config
-
-
-def _with_dims(config: CollabVLAConfig, dims: dict[str, int]) -> CollabVLAConfig:
-    return dataclasses.replace(config, **dims)
+# argparse dest -> TrainConfig field, for the flags that fill the run's TrainConfig.
+TRAIN_FLAGS = {
+    "stage": "stage",
+    "steps": "steps",
+    "minutes": "minutes",
+    "batch_size": "batch_size",
+    "grad_accum": "grad_accum",
+    "lr": "lr",
+    "weight_decay": "weight_decay",
+    "warmup_steps": "warmup_steps",
+    "scheduler": "scheduler",
+    "max_grad_norm": "max_grad_norm",
+    "mixed_precision": "mixed_precision",
+    "seed": "seed",
+    "workers": "workers",
+    "threads": "threads",
+    "save_every": "save_every",
+    "keep": "keep_checkpoints",
+    "log_every": "log_every",
+    "report_to": "report_to",
+    "find_unused_parameters": "find_unused_parameters",
+}
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    torch.set_num_threads(args.threads)
     try:
         return _run(args)
     except ValueError as exc:  # CollabVLAError (config, checkpoint, input, dataset) and the data's ValueErrors
@@ -153,71 +194,175 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from collabvla.train.checkpoint import MODEL_DIR
-    from collabvla.train.stages import check_stage, fresh_model, prepare_model
-    from collabvla.train.trainer import TrainConfig, resume_point, train
+    import torch
 
-    if args.steps is None and args.minutes is None:
-        raise ConfigError("--steps or --minutes: give at least one")
-    if args.backbone is not None and (args.stage != 1 or args.init is not None):
-        raise ConfigError("--backbone: starts a stage-1 run from scratch (not with --stage 0/2 or --init)")
-    train_config = TrainConfig(
-        stage=args.stage,
-        steps=args.steps,
-        minutes=args.minutes,
-        batch_size=args.batch_size,
-        grad_accum=args.grad_accum,
-        lr=args.lr,
-        weight_decay=args.weight_decay,
-        warmup_steps=args.warmup_steps,
-        scheduler=args.scheduler or ("cosine" if args.steps is not None else "constant_with_warmup"),
-        max_grad_norm=args.max_grad_norm,
-        mixed_precision=args.mixed_precision,
-        seed=args.seed,
-        workers=args.workers,
-        threads=args.threads,
-        save_every=args.save_every,
-        keep_checkpoints=args.keep,
-        log_every=args.log_every,
-        report_to=args.report_to,
-        progress=not args.no_progress,
-        find_unused_parameters=args.find_unused_parameters,
-    )
+    from collabvla.train.stages import prepare_model
+    from collabvla.train.trainer import resume_point, train
+
+    base = _saved_run(args)
+    run_config = _run_fields(args, base)
+    if run_config.train.threads is not None:
+        torch.set_num_threads(run_config.train.threads)
+    stage = run_config.train.stage
     ckpt = resume_point(Path(args.out), args.resume)
-    if ckpt is not None:
-        # A resumed run takes every weight from its checkpoint; the flags, when given, must match it.
-        config = _matching_config(args, ckpt / MODEL_DIR)
-        dataset = _dataset(config, args)
-        model = fresh_model(config, args.stage, norm_stats=dataset.norm_stats, seed=args.seed)
-    elif args.init is not None:
-        config = _matching_config(args, Path(args.init))
-        check_stage(config, args.stage)
-        dataset = _dataset(config, args)
-        model = prepare_model(config, args.stage, init=args.init, norm_stats=dataset.norm_stats, seed=args.seed)
+    run_config = dataclasses.replace(run_config, model=_model_config(args, base, run_config, ckpt))
+    dataset = _dataset(run_config)
+    if ckpt is not None:  # a resumed run takes every weight from its checkpoint
+        from collabvla.train.stages import fresh_model
+
+        model = fresh_model(run_config.model, stage, norm_stats=dataset.norm_stats, seed=run_config.train.seed)
     else:
-        config = _explicit_config(args) or CollabVLAConfig.preset("tiny")
-        check_stage(config, args.stage)
-        config = _with_dims(config, data_dims(args.data))
-        if args.backbone is not None:
-            config = with_backbone(config, args.backbone)
-        dataset = _dataset(config, args)
-        model = prepare_model(config, args.stage, norm_stats=dataset.norm_stats, seed=args.seed)
+        model = prepare_model(
+            run_config.model,
+            stage,
+            init=run_config.init,
+            norm_stats=dataset.norm_stats,
+            seed=run_config.train.seed,
+        )
+    config = run_config.model
     counts = ", ".join(f"{k}={v}" for k, v in sorted(getattr(dataset, "source_counts", {}).items()))
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, one line, not one per process
-        print(
-            f"stage {args.stage}: {len(dataset)} samples ({counts}); "
-            f"config {config.name!r}, ablation {config.ablation!r}"
-        )
-    result = train(model, dataset, train_config, args.out, resume=ckpt if ckpt is not None else False)
+        print(f"stage {stage}: {len(dataset)} samples ({counts}); config {config.name!r}, ablation {config.ablation!r}")
+    result = train(
+        model,
+        dataset,
+        run_config.train,
+        args.out,
+        resume=ckpt if ckpt is not None else False,
+        run_config=run_config,
+    )
     if result.model_dir is not None:
         losses = ", ".join(f"{k}={v:.4f}" for k, v in result.last_loss.items())
         print(
-            f"stage {args.stage} done: {result.state.step} steps, {result.samples_per_s:.1f} samples/s, {losses}; "
+            f"stage {stage} done: {result.state.step} steps, {result.samples_per_s:.1f} samples/s, {losses}; "
             f"model -> {result.model_dir}"
         )
-        if args.stage == 0:
-            _finish_stage0(model, config, args)
+        if stage == 0:
+            _finish_stage0(model, run_config, args.out)
     return 0
+
+
+# ---------------------------------------------------------------------------------------------- the RunConfig
+def _saved_run(args: argparse.Namespace) -> RunConfig | None:
+    """``--from-run``'s RunConfig, or None."""
+    from collabvla.train.run_config import read_run_config
+
+    return None if args.from_run is None else read_run_config(args.from_run)
+
+
+def _run_fields(args: argparse.Namespace, base: RunConfig | None) -> RunConfig:
+    """The run's RunConfig but for its model (``base``'s, or the tiny preset): flags over ``base``, then ``--set``.
+
+    The ``model.*`` overrides are applied later, by ``_model_config``, once the model config is resolved.
+    """
+    from collabvla.data.data_config import DataConfig
+    from collabvla.train.run_config import RunConfig, apply_overrides, parse_overrides
+
+    overrides = [o for o in parse_overrides(args.overrides) if not o.under("model")]
+    train_config = _train_config(args, None if base is None else base.train)
+    data_dirs = tuple(args.data) if args.data is not None else (() if base is None else base.data_dirs)
+    run_config = RunConfig(
+        model=CollabVLAConfig.preset("tiny") if base is None else base.model,
+        train=train_config,
+        data=DataConfig() if base is None else base.data,
+        data_dirs=data_dirs,
+        split=args.split or ("train" if base is None else base.split),
+        init=args.init if args.init is not None else (None if base is None else base.init),
+    )
+    run_config = _absolute_paths(apply_overrides(run_config, overrides))
+    if not run_config.data_dirs:
+        raise ConfigError("--data: give the dataset folder(s) (or --from-run a run that names them)")
+    if args.backbone is not None and (run_config.train.stage != 1 or run_config.init is not None):
+        raise ConfigError("--backbone: starts a stage-1 run from scratch (not with --stage 0/2 or --init)")
+    return run_config
+
+
+def _train_config(args: argparse.Namespace, saved: TrainConfig | None) -> TrainConfig:
+    """The TrainConfig of the flags given, over ``saved`` (--from-run's) or TrainConfig's defaults."""
+    from collabvla.train.trainer import TrainConfig
+
+    given = {field: getattr(args, dest) for dest, field in TRAIN_FLAGS.items() if getattr(args, dest) is not None}
+    if args.no_progress:
+        given["progress"] = False
+    if saved is not None:
+        return dataclasses.replace(saved, **given)
+    if args.stage is None:
+        raise ConfigError("--stage: give 0, 1 or 2 (or --from-run DIR)")
+    if args.steps is None and args.minutes is None:
+        raise ConfigError("--steps or --minutes: give at least one")
+    given.setdefault("scheduler", "cosine" if args.steps is not None else "constant_with_warmup")
+    return TrainConfig(**given)
+
+
+def _absolute_paths(run_config: RunConfig) -> RunConfig:
+    """The run's own paths (data folders, ``init``, LLaVA files) made absolute, so its folder re-creates it anywhere."""
+
+    def absolute(path: str) -> str:
+        return str(Path(path).resolve())
+
+    data = dataclasses.replace(run_config.data, llava_files=tuple(map(absolute, run_config.data.llava_files)))
+    return dataclasses.replace(
+        run_config,
+        data=data,
+        data_dirs=tuple(map(absolute, run_config.data_dirs)),
+        init=None if run_config.init is None else absolute(run_config.init),
+    )
+
+
+def _model_config(
+    args: argparse.Namespace, base: RunConfig | None, run_config: RunConfig, ckpt: Path | None
+) -> CollabVLAConfig:
+    """The model config of the run: a checkpoint's (resume, ``init``), checked against the flags, or a fresh one.
+
+    A fresh one is ``--config``/``--preset`` (else ``--from-run``'s, else tiny) with ``--ablation``, the data's
+    dims and ``--backbone``; the ``model.*`` overrides apply last.
+    """
+    from collabvla.train.checkpoint import MODEL_DIR
+    from collabvla.train.run_config import apply_overrides, parse_overrides
+    from collabvla.train.stages import check_stage
+
+    overrides = [o for o in parse_overrides(args.overrides) if o.under("model")]
+    stage = run_config.train.stage
+    if ckpt is not None:
+        config = _matching_config(args, base, ckpt / MODEL_DIR, overrides)
+    elif run_config.init is not None:
+        config = _matching_config(args, base, Path(run_config.init), overrides)
+    else:
+        config = _requested_config(args, base, CollabVLAConfig.preset("tiny")) or CollabVLAConfig.preset("tiny")
+        check_stage(config, stage)
+        config = _with_dims(config, data_dims(list(run_config.data_dirs)))
+        if args.backbone is not None:
+            config = with_backbone(config, args.backbone)
+        config = apply_overrides(config, overrides, prefix="model")
+    check_stage(config, stage)
+    return config
+
+
+def _requested_config(
+    args: argparse.Namespace, base: RunConfig | None, default: CollabVLAConfig
+) -> CollabVLAConfig | None:
+    """The model config the flags ask for, or None when they ask for none.
+
+    ``--config``/``--preset`` name a whole config, else ``--from-run``'s is taken; ``--ablation`` is applied to it
+    (or, alone, to ``default``).
+    """
+    if args.config is not None and args.preset is not None:
+        raise ConfigError("--config and --preset: give one of them")
+    config = None if base is None else base.model
+    if args.config is not None:
+        try:
+            config = CollabVLAConfig.from_json(Path(args.config).read_text())
+        except OSError as exc:
+            raise ConfigError(f"--config: cannot read {args.config!r} ({exc.strerror})") from None
+    elif args.preset is not None:
+        config = CollabVLAConfig.preset(args.preset)
+    if args.ablation is not None:
+        config = (config or default).with_ablation(args.ablation)
+    return config
+
+
+def _with_dims(config: CollabVLAConfig, dims: dict[str, int]) -> CollabVLAConfig:
+    return dataclasses.replace(config, **dims)
 
 
 def with_backbone(config: CollabVLAConfig, folder: str) -> CollabVLAConfig:
@@ -231,16 +376,23 @@ def with_backbone(config: CollabVLAConfig, folder: str) -> CollabVLAConfig:
     return dataclasses.replace(config, backbone=backbone)
 
 
-def _finish_stage0(model, config: CollabVLAConfig, args: argparse.Namespace) -> None:
+def _finish_stage0(model, run_config: RunConfig, out_dir: str) -> None:
     """Export the trained backbone and measure its held-out localisation error (stage 0's outputs)."""
     from collabvla.data.mixture import stage_dataset
     from collabvla.eval.localisation import localisation_error
     from collabvla.io import atomic_write_json
 
-    out = Path(args.out)
+    out = Path(out_dir)
     folder = model.export_backbone(out / "backbone")
     try:
-        heldout = stage_dataset(config, [Path(d) for d in args.data], 0, split="heldout", seed=args.seed)
+        heldout = stage_dataset(
+            run_config.model,
+            [Path(d) for d in run_config.data_dirs],
+            0,
+            split="heldout",
+            data=run_config.data,
+            seed=run_config.train.seed,
+        )
     except ValueError as exc:
         print(f"stage 0: no held-out localisation check ({exc})")
         heldout = None
@@ -255,22 +407,23 @@ def _finish_stage0(model, config: CollabVLAConfig, args: argparse.Namespace) -> 
     print(f"stage 0: backbone -> {folder} (stage 1: --backbone {folder})")
 
 
-def _matching_config(args: argparse.Namespace, checkpoint: Path) -> CollabVLAConfig:
-    """The checkpoint's config; what the config flags ask for, if any, must equal it.
+def _matching_config(
+    args: argparse.Namespace, base: RunConfig | None, checkpoint: Path, overrides: list[Override]
+) -> CollabVLAConfig:
+    """The checkpoint's config; what the config flags (``--from-run``'s, ``model.*`` overrides) ask for must equal it.
 
     ``--preset``/``--config`` name a whole config (its dims are taken from the checkpoint); ``--ablation`` alone
     is applied to the checkpoint's own config.
     """
     from collabvla.config import config_diff
+    from collabvla.train.run_config import apply_overrides
     from collabvla.train.stages import read_checkpoint_config
 
     saved, _ = read_checkpoint_config(checkpoint)
-    if args.config is None and args.preset is None and args.ablation is None:
+    wanted = _requested_config(args, base, saved)
+    if wanted is None and not overrides:
         return saved
-    if args.config is None and args.preset is None:
-        wanted = saved.with_ablation(args.ablation)
-    else:
-        wanted = _with_dims(_explicit_config(args), dims_of(saved))
+    wanted = apply_overrides(_with_dims(wanted or saved, dims_of(saved)), overrides, prefix="model")
     if wanted != saved:
         raise CheckpointError(
             f"checkpoint {str(checkpoint)!r} has another config than the flags ask for: "
@@ -301,7 +454,14 @@ def dims_of(config: CollabVLAConfig) -> dict[str, int]:
     return {"proprio_dim": config.proprio_dim, "action_dim": config.action_dim}
 
 
-def _dataset(config: CollabVLAConfig, args: argparse.Namespace):
+def _dataset(run_config: RunConfig):
     from collabvla.data.mixture import stage_dataset
 
-    return stage_dataset(config, [Path(d) for d in args.data], args.stage, split=args.split, seed=args.seed)
+    return stage_dataset(
+        run_config.model,
+        [Path(d) for d in run_config.data_dirs],
+        run_config.train.stage,
+        split=run_config.split,
+        data=run_config.data,
+        seed=run_config.train.seed,
+    )

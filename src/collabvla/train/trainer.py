@@ -25,15 +25,17 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from collabvla.config import CollabVLAConfig, config_diff
 from collabvla.errors import CheckpointError, ConfigError
 from collabvla.io import atomic_write_json
 from collabvla.train.checkpoint import (
     MODEL_DIR,
+    RUN_CONFIG_FILE,
     TrainState,
     latest_checkpoint,
     list_checkpoints,
@@ -46,7 +48,8 @@ from collabvla.train.options import MIXED_PRECISION, REPORT_TO, SCHEDULERS
 from collabvla.train.run_log import MetricsLog
 from collabvla.train.stages import STAGE_LOSSES, STAGE_NAMES
 
-TRAIN_CONFIG_FILE = "train_config.json"
+if TYPE_CHECKING:
+    from collabvla.train.run_config import RunConfig
 
 
 @dataclass(frozen=True)
@@ -227,18 +230,23 @@ def train(
     *,
     resume: bool | str | Path = False,
     save_model: bool = True,
+    run_config: RunConfig | None = None,
 ) -> TrainResult:
     """Train ``model`` (a ``CollabVLA`` after ``set_stage(config.stage)``) on ``dataset`` into ``out_dir``.
 
     ``out_dir`` receives ``checkpoints/step-*`` (see ``checkpoint.py``), ``metrics.jsonl``/``.csv``,
-    ``loss_curve.png``, ``train_config.json`` and, at the end, the final model in ``model/``.
+    ``loss_curve.png``, ``run_config.json`` and, at the end, the final model in ``model/``.
     ``resume``: True continues from the newest checkpoint in ``out_dir``; a path, from that checkpoint.
     A run folder that already holds checkpoints is refused without ``resume``.
+    ``run_config``: the whole run's config (``collabvla train`` passes it), saved in ``out_dir`` and in every
+    checkpoint; its ``train`` and ``model`` must be ``config`` and the model's. Without it the saved one has
+    ``config``, the model's config, the default ``DataConfig`` and no data folders.
     """
     if getattr(model, "stage", None) != config.stage:
         raise ConfigError(
             f"stage: the model is set to stage {getattr(model, 'stage', None)}, the run trains stage {config.stage}"
         )
+    run = _checked_run_config(run_config, config, model.config)
     run_dir = Path(out_dir)
     accelerator = make_accelerator(config, run_dir)
     main = accelerator.is_main_process
@@ -271,11 +279,7 @@ def train(
 
         set_seed(config.seed + rank)
     if main:
-        atomic_write_json(
-            run_dir / TRAIN_CONFIG_FILE,
-            {"train": config.to_dict(), "world_size": world, "model": unwrapped.config.to_dict()},
-            indent=2,
-        )
+        atomic_write_json(run_dir / RUN_CONFIG_FILE, run.to_dict(), indent=2, sort_keys=True, end="\n")
     if accelerator.trackers:
         accelerator.init_trackers("collabvla", config={k: v for k, v in config.to_dict().items() if v is not None})
 
@@ -345,11 +349,11 @@ def train(
             bar.update(1)
             bar.set_postfix(loss=f"{last['loss']:.4f}", samples_s=f"{rate:.1f}")
             if state.step % config.save_every == 0:
-                last_ckpt = _save(run_dir, state, unwrapped, optimizer, scheduler, accelerator, config)
+                last_ckpt = _save(run_dir, state, unwrapped, optimizer, scheduler, accelerator, run)
     finally:
         bar.close()
     if last_ckpt is None or read_state(last_ckpt).step != state.step:
-        last_ckpt = _save(run_dir, state, unwrapped, optimizer, scheduler, accelerator, config)
+        last_ckpt = _save(run_dir, state, unwrapped, optimizer, scheduler, accelerator, run)
     model_dir = None
     if main:
         if save_model:
@@ -398,7 +402,24 @@ def _finished(config: TrainConfig, state: TrainState, accelerator, elapsed: floa
     return float(accelerator.reduce(flag, reduction="max")) >= config.minutes * 60
 
 
-def _save(run_dir, state, unwrapped, optimizer, scheduler, accelerator, config) -> Path:
+def _checked_run_config(run: RunConfig | None, config: TrainConfig, model_config: CollabVLAConfig) -> RunConfig:
+    """The run config to save: ``run``, whose train and model parts must be what this run trains, or one made here."""
+    from collabvla.train.run_config import RunConfig  # deferred: run_config imports TrainConfig from this module
+
+    if run is None:
+        return RunConfig(model=model_config, train=config)
+    if run.train != config:
+        raise ConfigError(
+            f"run_config.train is not the TrainConfig trained: {config_diff(config.to_dict(), run.train.to_dict())}"
+        )
+    if run.model != model_config:
+        raise ConfigError(
+            f"run_config.model is not the model's config: {config_diff(model_config.to_dict(), run.model.to_dict())}"
+        )
+    return run
+
+
+def _save(run_dir, state, unwrapped, optimizer, scheduler, accelerator, run: RunConfig) -> Path:
     return save_checkpoint(
         run_dir,
         state,
@@ -407,7 +428,8 @@ def _save(run_dir, state, unwrapped, optimizer, scheduler, accelerator, config) 
         scheduler=scheduler,
         rank=accelerator.process_index,
         barrier=accelerator.wait_for_everyone,
-        keep=config.keep_checkpoints,
+        keep=run.train.keep_checkpoints,
+        run_config=run.to_dict(),
     )
 
 
