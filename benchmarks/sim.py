@@ -1,7 +1,7 @@
 """Collab-Sim throughput per family: env creation, reset time, env steps/s with one 128x128 camera, and expert
 demos per minute with 1 and 2 worker processes. Prints a table.
 
-    .venv/bin/python benchmarks/sim.py [--tasks all|T,T] [--steps 50] [--demos 6] [--workers 1,2]
+    .venv/bin/python benchmarks/sim.py [--task all|T [T ...]] [--steps 50] [--demos 6] [--workers 1,2]
 
 Families whose module does not exist yet are listed as missing. Each worker runs with one torch thread.
 """
@@ -63,18 +63,16 @@ def bench_demos(task: str, demos: int, workers: int) -> tuple[float, int]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from collabvla.cli_args import add_task
     from collabvla.sim.names import TASKS
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", default="all")
+    add_task(p, default=TASKS)
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--demos", type=int, default=6)
     p.add_argument("--workers", default="1,2")
     a = p.parse_args(argv)
-    tasks = list(TASKS) if a.tasks == "all" else a.tasks.split(",")
-    bad = [t for t in tasks if t not in TASKS]
-    if bad:
-        p.error(f"unknown tasks {bad}; valid: {', '.join(TASKS)}")
+    tasks = list(a.task)
     workers = [int(w) for w in a.workers.split(",")]
     import torch
 

@@ -37,11 +37,21 @@ def test_a_finished_step_is_skipped_and_a_changed_one_runs_again(tmp_path, capsy
     assert not steps.done("two", failing)  # a failed step is never recorded as done
 
 
-def test_stable_commands_ignore_resume_and_threads():
+def test_stable_commands_ignore_resume_threads_and_progress_bars():
     a = ["/x/python", "-m", "collabvla.cli", "train", "--threads", "2", "--steps", "5"]
     b = ["/y/python", "-m", "collabvla.cli", "train", "--threads", "1", "--steps", "5", "--resume"]
     assert _stable(a) == _stable(b)
+    assert _stable(a + ["--no-progress"]) == _stable(a + ["--quiet"]) == _stable(a)  # bars are not the work
+    assert _stable(["python", "eval", "--tasks", "x"]) == _stable(["/y/python", "eval", "--task", "x"])
     assert _stable(a) != _stable(a[:-1] + ["6"])
+
+
+def test_a_step_recorded_before_a_flag_rename_is_still_done(tmp_path):
+    steps = Steps(tmp_path)
+    old = ["python", "-m", "collabvla.cli", "eval", "--tasks", "stack_block", "--human", "scripted"]
+    (tmp_path / "steps" / "eval.json").write_text(json.dumps({"cmd": old + ["--no-progress"], "seconds": 1.0}))
+    assert steps.done("eval", ["/x/python", *old[1:4], "--task", *old[5:]])
+    assert not steps.done("eval", ["/x/python", *old[1:4], "--task", "pick_item", *old[6:]])
 
 
 def test_merged_results_keep_table2_tasks_from_mix_and_every_variant(tmp_path):
@@ -63,7 +73,7 @@ def test_merged_results_keep_table2_tasks_from_mix_and_every_variant(tmp_path):
 @pytest.mark.slow
 def test_benchmark_smallest_budget_runs_end_to_end_and_resumes(tmp_path):
     out = tmp_path / "bench"
-    cmd = [sys.executable, "-m", "collabvla.cli", "benchmark", "--minutes", "0.5", "--tasks", "open_close_drawer",
+    cmd = [sys.executable, "-m", "collabvla.cli", "benchmark", "--minutes", "0.5", "--task", "open_close_drawer",
            "put_carrot_on_plate", "--demos", "3", "--episodes", "1", "--out", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
     assert proc.returncode == 0, proc.stderr[-3000:]

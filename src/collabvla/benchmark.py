@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from collabvla.cli_args import add_task, positive_float, positive_int
 from collabvla.io import atomic_write_json, atomic_write_text
 from collabvla.sim.names import TASKS
 
@@ -42,20 +43,23 @@ EPISODES_PER_MINUTE = 0.067  # eval episodes per family and variant (10 at 150 m
 LR, BATCH_SIZE = "1e-3", "16"
 SCHEDULER = "constant_with_warmup"
 MODELS = ("collabvla", "no_ask")
+RENAMED = {"--tasks": "--task"}  # retired spellings (docs/architecture.md, the CLI convention) -> today's
 EVAL_VARIANTS = {"collabvla": ("basic", "mix", "ambiguous"), "no_ask": ("mix", "ambiguous")}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--minutes",
-        type=float,
+        type=positive_float,
         default=DEFAULT_MINUTES,
         help=f"nominal budget on a quiet 2-core machine (default {DEFAULT_MINUTES:g}); fixes the work, not wall time",
     )
-    parser.add_argument("--tasks", nargs="+", default=["all"], help="families, or 'all' (default)")
-    parser.add_argument("--demos", type=int, default=None, help="demos per family and variant (default: --minutes)")
-    parser.add_argument("--episodes", type=int, default=None, help="eval episodes per family and variant")
-    parser.add_argument("--workers", type=int, default=2, help="processes for collection and evaluation")
+    add_task(parser, default=TASKS, help=f"families, or all (default): {', '.join(TASKS)}")
+    parser.add_argument(
+        "--demos", type=positive_int, default=None, help="demos per family and variant (default: --minutes)"
+    )
+    parser.add_argument("--episodes", type=positive_int, default=None, help="eval episodes per family and variant")
+    parser.add_argument("--workers", type=positive_int, default=2, help="processes for collection and evaluation")
     parser.add_argument("--out", default="runs/benchmark", help="output folder (default runs/benchmark)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
@@ -83,7 +87,7 @@ class Steps:
         if not record.is_file():
             return False
         try:
-            return json.loads(record.read_text()).get("cmd") == _stable(cmd)
+            return _stable(json.loads(record.read_text()).get("cmd") or []) == _stable(cmd)
         except json.JSONDecodeError:
             return False
 
@@ -103,18 +107,20 @@ class Steps:
 
 
 def _stable(cmd: list[str]) -> list[str]:
-    """The command without the flags that only say how to continue (``--resume``) or how fast to run."""
+    """The command without the flags that only say how to continue (``--resume``), how fast to run
+    (``--threads``) or whether to draw progress bars (``--quiet``, train's ``--no-progress``), with retired flag
+    spellings renamed (``RENAMED``), so that a record written before a rename still matches."""
     out, skip = [], False
     for i, part in enumerate(cmd):
         if skip:
             skip = False
             continue
-        if part == "--resume":
+        if part in ("--resume", "--quiet", "--no-progress"):
             continue
         if part == "--threads":
             skip = True
             continue
-        out.append(part if i else "python")
+        out.append(RENAMED.get(part, part) if i else "python")
     return out
 
 
@@ -158,14 +164,7 @@ def merged_results(model: str, runs: dict[str, Path]) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     from collabvla.quickstart import choose_threads, idle_cpus, no_ask_copy
 
-    if args.minutes <= 0 or args.workers < 1 or (args.demos is not None and args.demos < 1):
-        sys.stderr.write("collabvla benchmark: error: --minutes, --workers and --demos must be positive\n")
-        return 2
-    tasks = list(TASKS) if args.tasks == ["all"] else args.tasks
-    unknown = sorted(set(tasks) - set(TASKS))
-    if unknown:
-        sys.stderr.write(f"collabvla benchmark: error: unknown tasks {unknown}; valid: all, {', '.join(TASKS)}\n")
-        return 2
+    tasks = list(args.task)  # the parser has checked every flag
     sizes = plan_sizes(args.minutes, args.demos, args.episodes)
     out = Path(args.out)
     steps = Steps(out, args.dry_run)
@@ -204,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
             runs[variant] = run_dir
             steps.run(
                 f"eval_{model}_{variant}",
-                exe + ["eval", "--checkpoint", str(checkpoints[model]), "--tasks", *tasks, "--variant", variant,
+                exe + ["eval", "--checkpoint", str(checkpoints[model]), "--task", *tasks, "--variant", variant,
                        "--episodes", str(sizes["episodes"]), "--human", "scripted", "--workers", str(args.workers),
                        "--seed", str(EVAL_SEED), "--out", str(run_dir), "--name", model],
             )

@@ -2,15 +2,18 @@
 
 Each sub-command lives in its own module with two functions, ``add_arguments(parser)`` and
 ``run(args) -> int``. Only the module of the command being run is imported, so ``collabvla --help`` and
-``collabvla <cmd> --help`` stay fast. Bad arguments print one clear line and exit with code 2.
+``collabvla <cmd> --help`` stay fast. Bad arguments print one clear line and exit with code 2. The arguments the
+commands share (``--task``, ``--variant``, ``--human``, ``--quiet``, ``--video``, the number validators) are
+defined once, in ``collabvla.cli_args``.
 """
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+
+from collabvla.cli_args import ArgumentParser
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -26,20 +29,20 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line on stderr and exit code 2."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
-        raise SystemExit(2)
-
-
 def _top_help() -> str:
     width = max(len(n) for n in COMMANDS)
     lines = ["usage: collabvla <command> [options]", "", "commands:"]
     lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
     lines += ["", "Run `collabvla <command> --help` for a command's options."]
     return "\n".join(lines)
+
+
+def build_parser(name: str) -> ArgumentParser:
+    """The parser of command ``name`` (imports that command's module only)."""
+    module_name, help_ = COMMANDS[name]
+    parser = ArgumentParser(prog=f"collabvla {name}", description=help_)
+    importlib.import_module(module_name).add_arguments(parser)
+    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -51,18 +54,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if name not in COMMANDS:
         sys.stderr.write(f"collabvla: error: unknown command {name!r}; choose from {', '.join(COMMANDS)}\n")
         return 2
-    module_name, help_ = COMMANDS[name]
+    module_name = COMMANDS[name][0]
     try:
-        module = importlib.import_module(module_name)
+        parser = build_parser(name)
     except ModuleNotFoundError as exc:
         if exc.name and module_name.startswith(exc.name):
             sys.stderr.write(f"collabvla {name}: not yet built in this version\n")
             return 1
         raise
-    parser = ArgumentParser(prog=f"collabvla {name}", description=help_)
-    module.add_arguments(parser)
     args = parser.parse_args(rest)
-    return int(module.run(args) or 0)
+    return int(importlib.import_module(module_name).run(args) or 0)
 
 
 if __name__ == "__main__":

@@ -31,8 +31,8 @@ import sys
 import time
 from pathlib import Path
 
+from collabvla.cli_args import add_task, positive_float, positive_int
 from collabvla.io import atomic_write_text
-from collabvla.sim.names import TASKS
 
 # The drawer family: its ambiguity (which of two drawers) is a choice between two fixed places, and `tiny` learns its
 # motions within the budget (basic SR 60-90%). The pick-and-place families also need a grasp precise to ~1.5 cm, which
@@ -52,14 +52,16 @@ STAGE1_LR, BATCH_SIZE = "1e-3", "16"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--minutes",
-        type=float,
+        type=positive_float,
         default=30.0,
         help="nominal budget on a quiet 2-core machine (default 30); fixes demos and steps, not wall time",
     )
-    parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per model (ambiguous)")
-    parser.add_argument("--demos", type=int, default=None, help="expert demos per variant (default from --minutes)")
-    parser.add_argument("--task", default=DEFAULT_TASK, choices=TASKS, help="the Collab-Sim family to use")
-    parser.add_argument("--workers", type=int, default=2, help="processes for collection and evaluation")
+    parser.add_argument("--episodes", type=positive_int, default=20, help="evaluation episodes per model (ambiguous)")
+    parser.add_argument(
+        "--demos", type=positive_int, default=None, help="expert demos per variant (default from --minutes)"
+    )
+    add_task(parser, many=False, default=DEFAULT_TASK, help=f"the Collab-Sim family to use (default {DEFAULT_TASK})")
+    parser.add_argument("--workers", type=positive_int, default=2, help="processes for collection and evaluation")
     parser.add_argument("--out", default="runs/quickstart", help="output folder")
     parser.add_argument("--seed", type=int, default=0)
 
@@ -130,10 +132,7 @@ def random_choice_sr(run_dir: Path) -> float | None:
     return 100.0 * sum(odds) / len(odds) if odds else None
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.minutes <= 0 or args.episodes < 1 or args.workers < 1:
-        sys.stderr.write("collabvla quickstart: error: --minutes, --episodes and --workers must be positive\n")
-        return 2
+def run(args: argparse.Namespace) -> int:  # the parser has checked every flag
     start = time.monotonic()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -246,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
                 "eval",
                 "--checkpoint",
                 str(ckpt),
-                "--tasks",
+                "--task",
                 args.task,
                 "--variant",
                 "ambiguous",

@@ -34,6 +34,10 @@ def test_bad_eval_configs():
         EvalConfig(tasks=("stack_block",), human="robot")
     with pytest.raises(ValueError, match="llm_url"):
         EvalConfig(tasks=("stack_block",), human="llm")
+    with pytest.raises(ValueError, match="workers must be 1"):
+        EvalConfig(tasks=("stack_block",), human="terminal", workers=2)
+    with pytest.raises(ValueError, match="human_timeout_s"):
+        EvalConfig(tasks=("stack_block",), human="terminal", human_timeout_s=0)
 
 
 # One Fetch and one Panda family in the default run; all eight (about 8 minutes of env building) under -m slow.
@@ -58,7 +62,7 @@ def _eval_end_to_end(checkpoint, tmp_path, tasks):
         "eval",
         "--checkpoint",
         str(checkpoint),
-        "--tasks",
+        "--task",
         *tasks,
         "--episodes",
         "2",
@@ -90,7 +94,7 @@ def test_eval_cli_refuses_a_missing_checkpoint(tmp_path):
             "eval",
             "--checkpoint",
             str(tmp_path / "none"),
-            "--tasks",
+            "--task",
             "stack_block",
             "--out",
             str(tmp_path / "o"),

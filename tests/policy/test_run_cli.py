@@ -19,7 +19,7 @@ def test_run_one_episode_with_the_scripted_human_and_a_video(tmp_path):
     ckpt = model.save_pretrained(tmp_path / "ckpt")
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "collabvla.cli", "run", "--checkpoint", str(ckpt), "--task", "put_carrot_on_plate",
-           "--variant", "ambiguous", "--human", "scripted", "--max-steps", "8", "--out", str(out)]
+           "--variant", "ambiguous", "--human", "scripted", "--max-steps", "8", "--video", "--out", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "reflection:" in proc.stdout and "asked:" in proc.stdout and "human:" in proc.stdout

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from collabvla.cli_args import add_ablation, positive_int
+
 SHEET_CELL = 96  # pixels per image on the contact sheet
 TEXT_WIDTH = 420
 
@@ -29,10 +31,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="LeRobot v3 dataset folders")
     p.add_argument("--stage", type=int, choices=(1, 2), default=None, help="only this stage (default: both)")
     p.add_argument("--split", choices=("train", "heldout"), default="train", help="episode split (default train)")
-    p.add_argument("--preset", default="tiny", help="model preset whose sizes to use (default tiny)")
-    p.add_argument("--ablation", default="none", help="a config ablation, e.g. no_mg or no_ref")
+    p.add_argument("--preset", default="tiny", choices=_presets(), help="model preset for the sizes (default tiny)")
+    add_ablation(p, "none")
     p.add_argument("--seed", type=int, default=0, help="mixture seed (default 0)")
-    p.add_argument("--samples", type=int, default=12, metavar="N", help="samples on the sheet (default 12)")
+    p.add_argument("--samples", type=positive_int, default=12, metavar="N", help="samples on the sheet (default 12)")
     p.add_argument(
         "--out",
         type=Path,
@@ -40,6 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PNG",
         help="contact sheet path (default ./collabvla_inspect.png)",
     )
+
+
+def _presets() -> tuple[str, ...]:
+    from collabvla.config import CollabVLAConfig
+
+    return CollabVLAConfig.presets()
 
 
 def _config(args: argparse.Namespace):
@@ -118,15 +126,7 @@ def _inspect(args: argparse.Namespace) -> int:
     return 0
 
 
-def run(args: argparse.Namespace) -> int:
-    from collabvla.cli import ArgumentParser
-    from collabvla.config import ABLATIONS
-
-    parser = ArgumentParser(prog="collabvla data")  # argparse allows only ACTION "inspect"
-    if args.samples < 1:
-        parser.error(f"--samples: expected a positive integer, got {args.samples}")
-    if args.ablation not in ABLATIONS:
-        parser.error(f"--ablation: unknown {args.ablation!r}; choose from {', '.join(ABLATIONS)}")
+def run(args: argparse.Namespace) -> int:  # argparse allows only ACTION "inspect" and checks its flags
     try:
         return _inspect(args)
     except (ValueError, FileNotFoundError) as exc:  # ValueError: ConfigError and every collabvla error

@@ -1,4 +1,10 @@
-"""``collabvla eval``: closed-loop evaluation of a checkpoint in Collab-Sim (writes ``results.json``)."""
+"""``collabvla eval``: closed-loop evaluation of a checkpoint in Collab-Sim (writes ``results.json``).
+
+Two other modes score a checkpoint on held-out data instead: ``--open-loop DATA...`` (the action error) and
+``--context-reflection DATA...`` (reflections, asks and scene questions). They play no episodes, so they refuse
+the closed-loop flags (``--task``, ``--human``, ``--video``, ...) rather than ignore them; those flags default to
+None in the parser so that a given one can be told from an absent one, and ``CLOSED_LOOP`` holds their defaults.
+"""
 
 from __future__ import annotations
 
@@ -6,86 +12,150 @@ import argparse
 import sys
 from pathlib import Path
 
-from collabvla.eval.runner import HUMANS
+from collabvla.cli_args import (
+    add_human,
+    add_human_timeout,
+    add_llm,
+    add_quiet,
+    add_task,
+    add_variant,
+    add_video,
+    positive_int,
+    usage_error,
+)
 from collabvla.sim.names import TASKS
+
+PROG = "collabvla eval"
+# The closed-loop settings (argparse dest -> default); the modes that play no episodes refuse each of them.
+CLOSED_LOOP: dict[str, object] = {
+    "task": TASKS,
+    "episodes": 10,
+    "variant": "mix",
+    "human": "scripted",
+    "timeout": 60.0,
+    "workers": 1,
+    "execute_steps": 4,
+    "reflect_every": 1,
+    "video": False,
+    "name": None,
+    "max_steps": None,
+}
+# Flags a mode uses besides --checkpoint, --out, --seed, --threads and --quiet (the rest of CLOSED_LOOP it refuses).
+MODE_USES = {"open_loop": set(), "context_reflection": {"llm_url", "llm_model"}}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="a folder written by `collabvla train`")
-    parser.add_argument("--tasks", nargs="+", default=["all"], help=f"task names or 'all' ({', '.join(TASKS)})")
-    parser.add_argument("--episodes", type=int, default=10, help="episodes per task (fixed seeds)")
-    parser.add_argument("--variant", default="mix", help="basic, long_horizon, ambiguous, clutter or mix")
-    parser.add_argument(
-        "--human",
-        default="scripted",
-        choices=HUMANS,
-        help="who answers questions: the script, an LLM, nobody, or a misleading script (names another candidate)",
-    )
     parser.add_argument("--out", required=True, help="output folder (results.json, episodes.jsonl, videos/)")
-    parser.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     parser.add_argument("--seed", type=int, default=100_000, help="base seed; episode i plays seed + i")
-    parser.add_argument("--execute-steps", type=int, default=4, help="actions executed open-loop per chunk")
-    parser.add_argument("--reflect-every", type=int, default=1, help="decode a new reflection every N steps")
-    parser.add_argument("--video", action="store_true", help="save an mp4 per episode with the reflection")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
-    parser.add_argument("--name", default=None, help="model name in the results (default: checkpoint folder)")
-    parser.add_argument("--max-steps", type=int, default=None, help="cap control steps per episode (smoke tests)")
     parser.add_argument(
+        "--threads",
+        type=positive_int,
+        default=None,
+        help="torch threads per worker (default 1; the held-out modes: torch's own default)",
+    )
+    add_quiet(parser)
+    add_llm(parser)
+    loop = parser.add_argument_group("closed loop (refused by --open-loop and --context-reflection)")
+    add_task(loop, help=f"task families, or all (default): {', '.join(TASKS)}")
+    loop.add_argument("--episodes", type=positive_int, help="episodes per task, fixed seeds (default 10)")
+    add_variant(loop, None, help="episode variant (default mix: drawn per episode by the paper's proportions)")
+    add_human(loop, None, shown=str(CLOSED_LOOP["human"]))
+    add_human_timeout(loop, None)
+    loop.add_argument("--workers", type=positive_int, help="parallel worker processes (default 1)")
+    loop.add_argument("--execute-steps", type=positive_int, help="actions executed open-loop per chunk (default 4)")
+    loop.add_argument("--reflect-every", type=positive_int, help="decode a new reflection every N steps (default 1)")
+    add_video(loop, default=None)
+    loop.add_argument("--name", default=None, help="model name in the results (default: checkpoint folder)")
+    loop.add_argument("--max-steps", type=positive_int, help="cap control steps per episode (smoke tests)")
+    modes = parser.add_argument_group("other modes (held-out data instead of episodes; give one)")
+    modes.add_argument(
         "--context-reflection",
         nargs="+",
         metavar="DATA",
         default=None,
-        help="instead of closed-loop runs: score reflections and asks on the held-out split of "
-        "these datasets (and scene-question retention); writes context_reflection.json",
+        help="score reflections and asks on the held-out split of these datasets (and scene-question "
+        "retention; --llm-url/--llm-model add the judge); writes context_reflection.json",
     )
-    parser.add_argument(
+    modes.add_argument(
         "--open-loop",
         nargs="+",
         metavar="DATA",
         default=None,
-        help="instead of closed-loop runs: the action error on the held-out split of the datasets the model "
-        "was trained on, per action dimension, beside no-vision baselines; writes open_loop.json",
+        help="the action error on the held-out split of the datasets the model was trained on, per action "
+        "dimension, beside no-vision baselines; writes open_loop.json",
     )
-    parser.add_argument("--llm-url", default=None, help="OpenAI-compatible endpoint for --human llm / the judge")
-    parser.add_argument("--llm-model", default=None, help="model name at --llm-url")
+
+
+def mode_error(args: argparse.Namespace) -> str | None:
+    """Why the flags cannot go together (a mode given a flag it would ignore, or two modes), or None."""
+    modes = [m for m in MODE_USES if getattr(args, m) is not None]
+    if len(modes) > 1:
+        return f"{_flag(modes[0])} and {_flag(modes[1])}: give one of them"
+    if not modes:
+        return None
+    refused = (set(CLOSED_LOOP) | {"llm_url", "llm_model"}) - MODE_USES[modes[0]]
+    given = [name for name in sorted(refused) if getattr(args, name) is not None]
+    if not given:
+        return None
+    flags = ", ".join(_flag(name) for name in given)
+    return f"{_flag(modes[0])} plays no episodes and would ignore {flags}; drop {'them' if given[1:] else 'it'}"
+
+
+def _flag(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
 
 
 def run(args: argparse.Namespace) -> int:
-    from collabvla.eval.runner import EvalConfig, evaluate
-
+    problem = mode_error(args)
+    if problem:
+        return usage_error(PROG, problem)
     if not (Path(args.checkpoint) / "config.json").is_file():
-        sys.stderr.write(f"collabvla eval: error: no checkpoint at {args.checkpoint!r} (missing config.json)\n")
+        sys.stderr.write(f"{PROG}: error: no checkpoint at {args.checkpoint!r} (missing config.json)\n")
         return 2
     for datasets in (args.context_reflection, args.open_loop):
         missing = [d for d in datasets or () if not (Path(d) / "meta" / "info.json").is_file()]
         if missing:
-            sys.stderr.write(f"collabvla eval: error: not a LeRobot dataset: {missing[0]!r} (no meta/info.json)\n")
+            sys.stderr.write(f"{PROG}: error: not a LeRobot dataset: {missing[0]!r} (no meta/info.json)\n")
             return 2
     if args.context_reflection:
         return _context_reflection(args)
     if args.open_loop:
         return _open_loop(args)
-    tasks = TASKS if args.tasks == ["all"] else tuple(args.tasks)
+    return _closed_loop(args)
+
+
+def closed_loop_settings(args: argparse.Namespace) -> dict[str, object]:
+    """The closed-loop flags with their defaults filled in."""
+    return {k: default if getattr(args, k) is None else getattr(args, k) for k, default in CLOSED_LOOP.items()}
+
+
+def _closed_loop(args: argparse.Namespace) -> int:
+    from collabvla.eval.runner import EvalConfig, evaluate
+
+    s = closed_loop_settings(args)
     try:
         config = EvalConfig(
-            tasks=tuple(tasks),
-            episodes=args.episodes,
-            variant=args.variant,
-            human=args.human,
+            tasks=tuple(s["task"]),
+            episodes=s["episodes"],
+            variant=s["variant"],
+            human=s["human"],
+            human_timeout_s=s["timeout"],
             base_seed=args.seed,
-            workers=args.workers,
-            execute_steps=args.execute_steps,
-            reflect_every=args.reflect_every,
-            video=args.video,
-            threads=args.threads,
+            workers=s["workers"],
+            execute_steps=s["execute_steps"],
+            reflect_every=s["reflect_every"],
+            video=s["video"],
+            threads=args.threads or 1,
             llm_url=args.llm_url,
             llm_model=args.llm_model,
-            name=args.name,
+            name=s["name"],
+            max_steps=s["max_steps"],
         )
     except ValueError as exc:
-        sys.stderr.write(f"collabvla eval: error: {exc}\n")
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
         return 2
-    results = evaluate(args.checkpoint, config, args.out)
+    results = evaluate(args.checkpoint, config, args.out, progress=not args.quiet)
     from collabvla.eval.report import build_sim_table, render_sim_markdown, render_variants_markdown
 
     table = build_sim_table([results])
@@ -95,16 +165,27 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_model(args: argparse.Namespace):
+    import torch
+
+    from collabvla.model.collabvla import CollabVLA
+
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    return CollabVLA.from_pretrained(args.checkpoint)
+
+
 def _context_reflection(args: argparse.Namespace) -> int:
     import json
 
     from collabvla.eval.context_reflection import evaluate_context_reflection, write_context_reflection
     from collabvla.eval.judge import JudgeConfig, LLMJudge
-    from collabvla.model.collabvla import CollabVLA
 
     judge = LLMJudge(JudgeConfig(args.llm_url, args.llm_model)) if args.llm_url and args.llm_model else None
-    model = CollabVLA.from_pretrained(args.checkpoint)
-    results = evaluate_context_reflection(model, args.context_reflection, judge=judge, seed=args.seed)
+    model = _load_model(args)
+    results = evaluate_context_reflection(
+        model, args.context_reflection, judge=judge, seed=args.seed, progress=not args.quiet
+    )
     path = write_context_reflection(results, args.out)
     print(json.dumps({k: v for k, v in results.items() if k != "examples"}, indent=2))
     print(f"results: {path}")
@@ -113,13 +194,12 @@ def _context_reflection(args: argparse.Namespace) -> int:
 
 def _open_loop(args: argparse.Namespace) -> int:
     from collabvla.eval.open_loop import evaluate_open_loop, render_open_loop, write_open_loop
-    from collabvla.model.collabvla import CollabVLA
 
-    model = CollabVLA.from_pretrained(args.checkpoint)
+    model = _load_model(args)
     try:
-        results = evaluate_open_loop(model, args.open_loop, seed=args.seed % 2**31)
+        results = evaluate_open_loop(model, args.open_loop, seed=args.seed % 2**31, progress=not args.quiet)
     except ValueError as exc:
-        sys.stderr.write(f"collabvla eval: error: {exc}\n")
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
         return 2
     path = write_open_loop(results, args.out)
     print(render_open_loop(results))

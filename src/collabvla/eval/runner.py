@@ -7,6 +7,10 @@ out. Success and the subgoal fraction come from simulator state, never from the 
 that crashes is recorded as a failure with its error, never dropped.
 
 Workers are separate processes (spawned), each loading the checkpoint once and keeping one env per task.
+
+The public API, also what ``collabvla run`` drives: ``EpisodeJob`` (task, index, seed), ``load_worker`` (a loaded
+checkpoint with its env cache, an ``EvalWorker``), ``run_episode(worker, job)`` and ``close_worker``; ``jobs``
+lists a config's jobs and ``evaluate`` runs them all.
 """
 
 from __future__ import annotations
@@ -25,9 +29,7 @@ import numpy as np
 
 from collabvla.eval.metrics import EpisodeLog, results_from_episodes
 from collabvla.io import atomic_write_json
-
-# "misleading": the scripted human answering for another candidate (scripts.decoy_script): does the hint steer?
-HUMANS = ("scripted", "llm", "none", "misleading")
+from collabvla.policy.human import HUMANS, make_human
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,7 @@ class EvalConfig:
     llm_model: str | None = None
     name: str | None = None
     max_steps: int | None = None  # cap on control steps per episode (smoke tests); None: the script's budget
+    human_timeout_s: float = 60.0  # seconds a terminal human has to reply
 
     def __post_init__(self) -> None:
         from collabvla.sim.names import TASKS
@@ -61,20 +64,28 @@ class EvalConfig:
             raise ValueError(f"human: expected one of {HUMANS}, got {self.human!r}")
         if self.human == "llm" and not (self.llm_url and self.llm_model):
             raise ValueError("human=llm needs llm_url and llm_model (an OpenAI-compatible chat endpoint)")
+        if self.human == "terminal" and self.workers != 1:
+            raise ValueError("human=terminal: one person answers one episode at a time (workers must be 1)")
         for name in ("episodes", "workers", "execute_steps", "reflect_every", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if not self.human_timeout_s > 0:
+            raise ValueError(f"human_timeout_s: expected > 0, got {self.human_timeout_s}")
 
 
-@dataclass
-class _Job:
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One episode to play: ``task``'s episode number ``index``, with its fixed ``seed``."""
+
     task: str
     index: int
     seed: int
 
 
 @dataclass
-class _Worker:
+class EvalWorker:
+    """A checkpoint loaded once, with one env per (task, variant) kept open; from ``load_worker``."""
+
     checkpoint: str
     config: EvalConfig
     out_dir: Path
@@ -82,10 +93,10 @@ class _Worker:
     envs: dict[str, Any] = field(default_factory=dict)
 
 
-_WORKER: _Worker | None = None
+_WORKER: EvalWorker | None = None
 
 
-def load_worker(checkpoint: str, config: EvalConfig, out_dir: str) -> _Worker:
+def load_worker(checkpoint: str | os.PathLike, config: EvalConfig, out_dir: str | os.PathLike) -> EvalWorker:
     """Load the checkpoint once for this process (the pool initializer; also used in-process)."""
     global _WORKER
     import torch
@@ -93,31 +104,35 @@ def load_worker(checkpoint: str, config: EvalConfig, out_dir: str) -> _Worker:
     torch.set_num_threads(config.threads)
     from collabvla.model.collabvla import CollabVLA
 
-    _WORKER = _Worker(checkpoint, config, Path(out_dir), CollabVLA.from_pretrained(checkpoint).eval())
+    model = CollabVLA.from_pretrained(str(checkpoint)).eval()
+    _WORKER = EvalWorker(str(checkpoint), config, Path(out_dir), model)
     return _WORKER
 
 
-def _make_human(config: EvalConfig, script: Any):
-    from collabvla.policy.human import LLMHuman, ScriptedHuman
-
-    if config.human == "scripted":
-        return ScriptedHuman(script)
-    if config.human == "misleading":
-        from collabvla.sim.scripts import decoy_script
-
-        return ScriptedHuman(decoy_script(script))
-    if config.human == "llm":
-        from collabvla.llm import ChatEndpoint
-
-        return LLMHuman(ChatEndpoint(config.llm_url, config.llm_model), script)
-    return None
+def close_worker(worker: EvalWorker) -> None:
+    """Close the worker's envs (the model stays loaded)."""
+    for env in worker.envs.values():
+        env.close()
+    worker.envs.clear()
 
 
-def run_episode(worker: _Worker, job: _Job, human: Any = None, on_step: Any = None) -> EpisodeLog:
+def _make_human(worker: EvalWorker, script: Any):
+    cfg = worker.config
+    return make_human(
+        cfg.human,
+        script,
+        llm_url=cfg.llm_url,
+        llm_model=cfg.llm_model,
+        timeout_s=cfg.human_timeout_s,
+        frame_dir=worker.out_dir / "questions",
+    )
+
+
+def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step: Any = None) -> EpisodeLog:
     """One closed-loop episode; never raises (a crash is a failed episode with its error).
 
-    ``human`` overrides the config's human (e.g. a ``TerminalHuman``); ``on_step(step_index, result)`` is
-    called after every policy step (``collabvla run`` prints with it).
+    ``human`` overrides the config's human (any object with ``answer(question, image)``); ``on_step(step_index,
+    result)`` is called after every policy step (``collabvla run`` prints with it).
     """
     from collabvla.policy.config import PolicyConfig
     from collabvla.policy.policy import CollabPolicy
@@ -148,7 +163,7 @@ def run_episode(worker: _Worker, job: _Job, human: Any = None, on_step: Any = No
         candidates = len(script.ambiguity.candidates) if script.ambiguity is not None else None
         policy = CollabPolicy(
             worker.model,
-            human=_make_human(cfg, script),
+            human=human if human is not None else _make_human(worker, script),
             seed=job.seed,
             config=PolicyConfig(execute_steps=cfg.execute_steps, reflect_every=cfg.reflect_every),
         )
@@ -197,7 +212,7 @@ def run_episode(worker: _Worker, job: _Job, human: Any = None, on_step: Any = No
     )
 
 
-def _run_job(job: _Job) -> EpisodeLog:
+def _run_job(job: EpisodeJob) -> EpisodeLog:
     assert _WORKER is not None, "worker not initialised"
     return run_episode(_WORKER, job)
 
@@ -227,9 +242,9 @@ def _write_video(path: Path, frames: list[np.ndarray]) -> Path:
     return path
 
 
-def jobs(config: EvalConfig) -> list[_Job]:
+def jobs(config: EvalConfig) -> list[EpisodeJob]:
     """The (task, episode) jobs with their fixed seeds."""
-    return [_Job(task, i, config.base_seed + i) for task in config.tasks for i in range(config.episodes)]
+    return [EpisodeJob(task, i, config.base_seed + i) for task in config.tasks for i in range(config.episodes)]
 
 
 def evaluate(
@@ -270,21 +285,15 @@ def _use_ask(checkpoint: str) -> bool:
     return CollabVLAConfig.from_json((Path(checkpoint) / "config.json").read_text()).use_ask
 
 
-def _iterate(checkpoint: str, config: EvalConfig, out: Path, todo: list[_Job]) -> Iterator[EpisodeLog]:
+def _iterate(checkpoint: str, config: EvalConfig, out: Path, todo: list[EpisodeJob]) -> Iterator[EpisodeLog]:
     if config.workers == 1:
         worker = load_worker(checkpoint, config, str(out))
         try:
             for job in todo:
                 yield run_episode(worker, job)
         finally:
-            _close(worker)
+            close_worker(worker)
         return
     ctx = mp.get_context("spawn")
     with ctx.Pool(config.workers, initializer=load_worker, initargs=(checkpoint, config, str(out))) as pool:
         yield from pool.imap_unordered(_run_job, todo)
-
-
-def _close(worker: _Worker) -> None:
-    for env in worker.envs.values():
-        env.close()
-    worker.envs.clear()

@@ -10,6 +10,9 @@ autonomously). Three come with the package:
 * ``LLMHuman`` — an LLM given the question and the hidden script, as the paper's evaluation does; any
   OpenAI-compatible chat endpoint, off unless configured.
 
+``HUMANS`` names who can answer in Collab-Sim (the ``--human`` choices of ``collabvla eval`` and ``collabvla run``)
+and ``make_human`` builds one for an episode.
+
 A reply may carry a visual cue (a clicked point or a box on the current image): ``HumanReply``.
 """
 
@@ -32,6 +35,15 @@ from collabvla.llm import ChatEndpoint, chat
 CUE_COLOUR = (255, 0, 255)  # magenta: rare in tabletop scenes
 DONT_KNOW = "I don't know"
 CUE_ONLY_TIP = "look at the marked spot"  # the tip a visual cue that comes without words becomes
+
+# Who answers a Collab-Sim episode's questions: ``--human`` of ``collabvla eval`` and ``collabvla run``.
+# "misleading": the scripted human answering for another candidate (``sim.scripts.decoy_script``): does the hint
+# steer the actions? "terminal": a person at this terminal (one episode at a time).
+HUMANS: tuple[str, ...] = ("scripted", "misleading", "llm", "terminal", "none")
+HUMAN_HELP = (
+    "who answers questions: scripted (the hidden script), misleading (the script's words for another candidate), "
+    "llm (an LLM given the script; --llm-url, --llm-model), terminal (you, at this terminal), none (nobody)"
+)
 
 
 @dataclass(frozen=True)
@@ -138,3 +150,30 @@ class LLMHuman:
             {"role": "user", "content": f"Hidden script:\n{json.dumps(self.script)}\n\nRobot: {question}"},
         ]
         return chat(self.endpoint, messages, who="LLM human").strip() or None
+
+
+def make_human(
+    kind: str,
+    script: Any,
+    *,
+    llm_url: str | None = None,
+    llm_model: str | None = None,
+    timeout_s: float = 60.0,
+    frame_dir: str | Path = "runs/questions",
+) -> Any:
+    """The human ``kind`` names (one of ``HUMANS``) for an episode with hidden ``script``; None for "none"."""
+    if kind not in HUMANS:
+        raise ValueError(f"human: expected one of {HUMANS}, got {kind!r}")
+    if kind == "scripted":
+        return ScriptedHuman(script)
+    if kind == "misleading":
+        from collabvla.sim.scripts import decoy_script
+
+        return ScriptedHuman(decoy_script(script))
+    if kind == "llm":
+        if not (llm_url and llm_model):
+            raise ValueError("human=llm needs llm_url and llm_model (an OpenAI-compatible chat endpoint)")
+        return LLMHuman(ChatEndpoint(llm_url, llm_model), script)
+    if kind == "terminal":
+        return TerminalHuman(timeout_s=timeout_s, frame_dir=frame_dir)
+    return None

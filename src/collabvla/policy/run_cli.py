@@ -1,4 +1,8 @@
-"""``collabvla run``: one Collab-Sim episode, printing each reflection, question and reply as it happens."""
+"""``collabvla run``: one Collab-Sim episode, printing each reflection, question and reply as it happens.
+
+The episode is played by ``collabvla.eval.runner``'s public API (``load_worker``, ``run_episode``), the same code
+``collabvla eval`` plays its episodes with; ``--human`` takes the same choices as ``eval``'s.
+"""
 
 from __future__ import annotations
 
@@ -6,57 +10,60 @@ import argparse
 import sys
 from pathlib import Path
 
-from collabvla.sim.names import TASKS
+from collabvla.cli_args import (
+    add_human,
+    add_human_timeout,
+    add_llm,
+    add_task,
+    add_variant,
+    add_video,
+    positive_int,
+    usage_error,
+)
+
+PROG = "collabvla run"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="a trained CollabVLA checkpoint folder")
-    parser.add_argument("--task", required=True, choices=TASKS)
-    parser.add_argument("--variant", default="ambiguous", help="basic, long_horizon, ambiguous, clutter or mix")
-    parser.add_argument("--seed", type=int, default=100_000)
-    parser.add_argument("--human", default="terminal", choices=("terminal", "scripted", "llm", "none"))
-    parser.add_argument("--timeout", type=float, default=60.0, help="seconds a terminal human has to reply")
-    parser.add_argument("--out", default="runs/run", help="folder for the mp4 and the episode log")
-    parser.add_argument("--no-video", action="store_true", help="do not save an mp4")
-    parser.add_argument("--execute-steps", type=int, default=4)
-    parser.add_argument("--max-steps", type=int, default=None, help="cap on control steps (default: the script's)")
-    parser.add_argument("--llm-url", default=None)
-    parser.add_argument("--llm-model", default=None)
+    add_task(parser, many=False, required=True)
+    add_variant(parser, "ambiguous", help="episode variant (default ambiguous)")
+    parser.add_argument("--seed", type=int, default=100_000, help="the episode's seed (default 100000)")
+    add_human(parser, "terminal")
+    add_human_timeout(parser, 60.0)
+    parser.add_argument("--out", default="runs/run", help="folder for the mp4 (videos/) and the question frames")
+    add_video(parser)
+    parser.add_argument("--execute-steps", type=positive_int, default=4, help="actions executed per chunk (4)")
+    parser.add_argument("--max-steps", type=positive_int, default=None, help="cap on control steps (default: none)")
+    add_llm(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     if not (Path(args.checkpoint) / "config.json").is_file():
-        sys.stderr.write(f"collabvla run: error: no checkpoint at {args.checkpoint!r} (missing config.json)\n")
+        sys.stderr.write(f"{PROG}: error: no checkpoint at {args.checkpoint!r} (missing config.json)\n")
         return 2
-    from collabvla.eval.runner import EvalConfig, _Job, load_worker, run_episode
-    from collabvla.policy.human import TerminalHuman
+    from collabvla.eval.runner import EpisodeJob, EvalConfig, close_worker, load_worker, run_episode
 
     try:
         config = EvalConfig(
             tasks=(args.task,),
             episodes=1,
             variant=args.variant,
-            human="none" if args.human in ("terminal", "none") else args.human,
+            human=args.human,
+            human_timeout_s=args.timeout,
             execute_steps=args.execute_steps,
-            video=not args.no_video,
+            video=args.video,
             max_steps=args.max_steps,
             llm_url=args.llm_url,
             llm_model=args.llm_model,
         )
     except ValueError as exc:
-        sys.stderr.write(f"collabvla run: error: {exc}\n")
-        return 2
-    out = Path(args.out)
-    worker = load_worker(args.checkpoint, config, str(out))
-    human = TerminalHuman(timeout_s=args.timeout, frame_dir=out / "questions") if args.human == "terminal" else None
-
-    def show(step: int, res) -> None:
-        line = f"[step {step:3d}] reflection: {res.reflection or '(empty)'}"
-        if res.asked:
-            line += f"\n           asked: {res.question}\n           human: {res.human_reply or '(no answer)'}"
-        print(line, flush=True)
-
-    log = run_episode(worker, _Job(args.task, 0, args.seed), human=human, on_step=show)
+        return usage_error(PROG, str(exc))
+    worker = load_worker(args.checkpoint, config, args.out)
+    try:
+        log = run_episode(worker, EpisodeJob(args.task, 0, args.seed), on_step=_show)
+    finally:
+        close_worker(worker)
     print(
         f"success: {log.success}  subgoals: {log.subgoal_fraction:.2f}  asks: {log.num_asks}  "
         f"time: {log.wall_time_s:.1f}s" + (f"\nvideo: {log.video}" if log.video else "")
@@ -65,3 +72,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {log.error}", file=sys.stderr)
         return 1
     return 0
+
+
+def _show(step: int, res) -> None:
+    line = f"[step {step:3d}] reflection: {res.reflection or '(empty)'}"
+    if res.asked:
+        line += f"\n           asked: {res.question}\n           human: {res.human_reply or '(no answer)'}"
+    print(line, flush=True)

@@ -9,13 +9,15 @@ import os
 import sys
 from pathlib import Path
 
+from collabvla.cli_args import non_negative_float, port, positive_float, positive_int
+
 API_KEY_ENV = "COLLABVLA_API_KEY"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="a folder written by CollabVLA.save_pretrained")
     parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default: loopback only)")
-    parser.add_argument("--port", type=_port, default=8000, help="TCP port; 0 picks a free one (default 8000)")
+    parser.add_argument("--port", type=port, default=8000, help="TCP port; 0 picks a free one (default 8000)")
     parser.add_argument(
         "--api-key",
         default=None,
@@ -23,20 +25,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--max-message-mb",
-        type=_positive,
+        type=positive_float,
         default=16.0,
         help="larger requests get a payload_too_large error reply (default 16)",
     )
     parser.add_argument(
         "--workers",
-        type=_at_least_one,
+        type=positive_int,
         default=1,
         help="inference threads sharing the model (default 1: requests queue in order)",
     )
-    parser.add_argument("--threads", type=_at_least_one, default=1, help="torch intra-op threads (default 1)")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch intra-op threads (default 1)")
     parser.add_argument(
         "--drain-timeout",
-        type=_non_negative,
+        type=non_negative_float,
         default=30.0,
         help="seconds to let requests in flight finish on SIGINT/SIGTERM (default 30)",
     )
@@ -80,42 +82,6 @@ def run(args: argparse.Namespace) -> int:
     server = PolicyServer.for_model(model, config)
     asyncio.run(server.serve())
     return 0
-
-
-def _port(text: str) -> int:
-    value = _number(text, int)
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"expected a port in 0..65535, got {value}")
-    return value
-
-
-def _at_least_one(text: str) -> int:
-    value = _number(text, int)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
-
-
-def _positive(text: str) -> float:
-    value = _number(text, float)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {value}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    value = _number(text, float)
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value}")
-    return value
-
-
-def _number(text: str, kind: type) -> int | float:
-    try:
-        return kind(text)
-    except ValueError:
-        expected = "an integer" if kind is int else "a number"
-        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
 
 
 def _fail(message: str) -> int:
