@@ -22,10 +22,8 @@ from collabvla.sim.names import TASKS
 from collabvla.sim.variants import VARIANT_CHOICES
 
 RETIRED = {"--tasks": "--task", "--no-progress": "--quiet", "--no-video": "--video"}
-# train/cli.py is being moved to the shared arguments separately; drop this entry when it has --quiet.
-NOT_YET = {"train": {"--no-progress"}}
 # Commands that draw progress bars: each has --quiet.
-WITH_PROGRESS = ("collect", "eval")
+WITH_PROGRESS = ("collect", "eval", "train")
 
 
 def _parsers(parser: argparse.ArgumentParser):
@@ -48,7 +46,7 @@ def options() -> dict[str, dict[str, argparse.Action]]:
 
 def test_no_command_uses_a_retired_spelling(options):
     for name, opts in options.items():
-        retired = set(opts) & set(RETIRED) - NOT_YET.get(name, set())
+        retired = set(opts) & set(RETIRED)
         assert not retired, f"collabvla {name}: {sorted(retired)} (use {[RETIRED[r] for r in sorted(retired)]})"
 
 

@@ -142,7 +142,7 @@ def _train_cmd(exe: list[str], stage: int, out: Path, steps: int, threads: str, 
     from collabvla.train.checkpoint import list_checkpoints
 
     cmd = exe + ["train", "--stage", str(stage), *extra, "--out", str(out), "--steps", str(steps),
-                 "--scheduler", SCHEDULER, "--threads", threads, "--seed", str(seed), "--no-progress"]
+                 "--scheduler", SCHEDULER, "--threads", threads, "--seed", str(seed), "--quiet"]
     return cmd + (["--resume"] if out.is_dir() and list_checkpoints(out) else [])
 
 

@@ -196,7 +196,7 @@ def run(args: argparse.Namespace) -> int:  # the parser has checked every flag
             threads,
             "--seed",
             str(args.seed),
-            "--no-progress",
+            "--quiet",
         ],
         log,
     )
@@ -220,7 +220,7 @@ def run(args: argparse.Namespace) -> int:  # the parser has checked every flag
             threads,
             "--seed",
             str(args.seed),
-            "--no-progress",
+            "--quiet",
         ],
         log,
     )

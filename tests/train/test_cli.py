@@ -65,7 +65,7 @@ def test_bad_input_is_one_line_and_exit_2(capsys, tmp_path, scene_data):
 
 
 def test_two_stages_end_to_end(capsys, tmp_path, scene_data, config_file):
-    common = ["--data", str(scene_data), "--batch-size", "4", "--no-progress", "--warmup-steps", "1"]
+    common = ["--data", str(scene_data), "--batch-size", "4", "--quiet", "--warmup-steps", "1"]
     s1 = tmp_path / "s1"
     assert main(["train", "--stage", "1", "--out", str(s1), "--config", str(config_file), "--steps", "2", *common]) == 0
     model = CollabVLA.from_pretrained(s1 / "model")
@@ -88,7 +88,7 @@ def test_two_stages_end_to_end(capsys, tmp_path, scene_data, config_file):
 def test_no_tuning_stops_after_stage1(capsys, tmp_path, scene_data, config_file):
     s1 = tmp_path / "s1"
     argv = ["train", "--stage", "1", "--out", str(s1), "--config", str(config_file), "--ablation", "no_tuning"]
-    assert main([*argv, "--data", str(scene_data), "--steps", "1", "--batch-size", "4", "--no-progress"]) == 0
+    assert main([*argv, "--data", str(scene_data), "--steps", "1", "--batch-size", "4", "--quiet"]) == 0
     assert CollabVLA.from_pretrained(s1 / "model").config.ablation == "no_tuning"
     argv2 = ["train", "--stage", "2", "--out", str(tmp_path / "s2"), "--init", str(s1 / "model")]
     assert main([*argv2, "--data", str(scene_data), "--steps", "1"]) == 2

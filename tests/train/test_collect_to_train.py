@@ -18,7 +18,7 @@ def test_collected_demos_train_through_both_stages(tmp_path):
         == 0
     )
     s1, s2 = tmp_path / "s1", tmp_path / "s2"
-    common = ["--data", str(data), "--batch-size", "4", "--warmup-steps", "3", "--no-progress"]
+    common = ["--data", str(data), "--batch-size", "4", "--warmup-steps", "3", "--quiet"]
     assert main(["train", "--stage", "1", "--out", str(s1), "--steps", "30", "--lr", "1e-3", *common]) == 0
     rows = [json.loads(line) for line in (s1 / "metrics.jsonl").read_text().splitlines()]
     # Measured here: loss 7.33 -> 5.52, lang 6.26 -> 5.13, diff 1.06 -> 0.40 (first vs last 5 of 30 steps).

@@ -117,7 +117,7 @@ def test_flags_fill_the_train_config_with_the_same_defaults():
     cli.add_arguments(parser)
     args = parser.parse_args(["--stage", "1", "--data", "d", "--out", "o", "--steps", "5"])
     assert cli._train_config(args, None) == TrainConfig(stage=1, steps=5)
-    args = parser.parse_args(["--stage", "1", "--data", "d", "--out", "o", "--minutes", "2", "--no-progress"])
+    args = parser.parse_args(["--stage", "1", "--data", "d", "--out", "o", "--minutes", "2", "--quiet"])
     assert cli._train_config(args, None) == TrainConfig(
         stage=1, minutes=2.0, scheduler="constant_with_warmup", progress=False
     )
@@ -164,7 +164,7 @@ def _losses(run_dir) -> list[dict[str, float]]:
 def test_a_run_recreated_from_its_folder_reproduces_its_losses(tmp_path, scene_data, config_file):
     first = tmp_path / "first"
     argv = ["train", "--stage", "1", "--data", str(scene_data), "--out", str(first), "--config", str(config_file)]
-    argv += ["--steps", "3", "--batch-size", "4", "--warmup-steps", "1", "--save-every", "2", "--no-progress"]
+    argv += ["--steps", "3", "--batch-size", "4", "--warmup-steps", "1", "--save-every", "2", "--quiet"]
     argv += ["--set", "train.lr=2e-3", "--set", "data.goal_ratios=text_goal:1,goal_image:1"]
     assert main(argv) == 0
     saved = read_run_config(first)

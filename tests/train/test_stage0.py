@@ -105,7 +105,7 @@ def test_stage0_loss_falls_on_a_fixed_batch(stage0):
 
 def test_stage0_writes_a_native_backbone_that_stage1_loads_and_keeps_frozen(root, tmp_path):
     cli = [sys.executable, "-m", "collabvla.cli", "train"]
-    small = ["--batch-size", "4", "--no-progress", "--preset", "tiny"]
+    small = ["--batch-size", "4", "--quiet", "--preset", "tiny"]
     out0 = tmp_path / "s0"
     proc = subprocess.run(cli + ["--stage", "0", "--data", str(root), "--out", str(out0), "--steps", "3", *small],
                           capture_output=True, text=True, timeout=600)
@@ -136,7 +136,7 @@ def test_stage0_writes_a_native_backbone_that_stage1_loads_and_keeps_frozen(root
 def test_backbone_flag_is_refused_where_it_does_not_apply(root, tmp_path, capsys):
     from collabvla.cli import main
 
-    cli = ["train", "--data", str(root), "--out", str(tmp_path / "x"), "--steps", "1", "--no-progress"]
+    cli = ["train", "--data", str(root), "--out", str(tmp_path / "x"), "--steps", "1", "--quiet"]
     assert main(cli + ["--stage", "0", "--backbone", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "--backbone" in err and err.count("\n") == 1

@@ -26,7 +26,11 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from collabvla.config import ABLATIONS, CollabVLAConfig
+from collabvla.cli_args import add_ablation, add_quiet
+from collabvla.cli_args import non_negative_int as _non_negative_int
+from collabvla.cli_args import positive_float as _positive_float
+from collabvla.cli_args import positive_int as _positive_int
+from collabvla.config import CollabVLAConfig
 from collabvla.errors import CheckpointError, ConfigError
 
 if TYPE_CHECKING:
@@ -34,36 +38,6 @@ if TYPE_CHECKING:
     from collabvla.train.trainer import TrainConfig
 
 # The module's own imports are deferred to ``run`` so that ``collabvla train --help`` stays fast.
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -105,7 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--preset", default=None, help="model preset (stage 1 default: tiny)")
     parser.add_argument("--config", default=None, metavar="FILE", help="model config JSON (instead of --preset)")
-    parser.add_argument("--ablation", default=None, choices=ABLATIONS, help="a Sec. 4 ablation")
+    add_ablation(parser, None)
     parser.add_argument(
         "--init", default=None, metavar="CKPT", help="start from this model checkpoint (stage 2: required)"
     )
@@ -155,7 +129,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--report-to", choices=REPORT_TO, default=None, help="auto (default): TensorBoard when installed"
     )
     parser.add_argument("--split", default=None, help="dataset split (train)")
-    parser.add_argument("--no-progress", action="store_true", default=None, help="no progress bar")
+    add_quiet(parser)
     parser.add_argument(
         "--find-unused-parameters", action="store_true", default=None, help="DDP option (rarely needed)"
     )
@@ -282,7 +256,7 @@ def _train_config(args: argparse.Namespace, saved: TrainConfig | None) -> TrainC
     from collabvla.train.trainer import TrainConfig
 
     given = {field: getattr(args, dest) for dest, field in TRAIN_FLAGS.items() if getattr(args, dest) is not None}
-    if args.no_progress:
+    if args.quiet:
         given["progress"] = False
     if saved is not None:
         return dataclasses.replace(saved, **given)
