@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from collabvla.eval.runner import EvalConfig, _make_human
+from collabvla.policy.human import make_human
 from collabvla.sim.catalogue import SceneObject
 from collabvla.sim.human import SimulatedHuman
 from collabvla.sim.names import TASKS
@@ -79,7 +79,7 @@ def test_unambiguous_scripts_are_left_alone():
 
 def test_eval_misleading_human_uses_the_decoy():
     script = with_place_hint(_ambiguous("open_close_drawer", 3))
-    human = _make_human(EvalConfig(tasks=("open_close_drawer",), human="misleading"), script)
+    human = make_human("misleading", script)
     assert human.answer(script.ambiguity.question) == decoy_script(script).ambiguity.answer
-    honest = _make_human(EvalConfig(tasks=("open_close_drawer",), human="scripted"), script)
+    honest = make_human("scripted", script)
     assert honest.answer(script.ambiguity.question) == script.ambiguity.answer
