@@ -8,23 +8,6 @@ import pytest
 
 from collabvla import CollabVLA
 from collabvla.cli import main
-from tests.data.scenes import write_scene_dataset
-from tests.train.helpers import small_config
-
-
-@pytest.fixture(scope="module")
-def scene_data(tmp_path_factory):
-    """Three drawn pick-and-place episodes (32 px, proprio 4, action 4), one of each variant."""
-    return write_scene_dataset(
-        tmp_path_factory.mktemp("train_cli") / "data", [(0, "basic"), (1, "which"), (2, "where")]
-    )
-
-
-@pytest.fixture(scope="module")
-def config_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp("train_cli_cfg") / "small.json"
-    path.write_text(small_config().to_json())
-    return path
 
 
 def _error_line(capsys) -> str:

@@ -14,23 +14,7 @@ from collabvla.data.data_config import DataConfig
 from collabvla.errors import ConfigError
 from collabvla.train.run_config import RUN_CONFIG_FILE, RunConfig, read_run_config
 from collabvla.train.trainer import TrainConfig
-from tests.data.scenes import write_scene_dataset
 from tests.train.helpers import small_config
-
-
-@pytest.fixture(scope="module")
-def scene_data(tmp_path_factory):
-    """Three drawn pick-and-place episodes (32 px, proprio 4, action 4)."""
-    return write_scene_dataset(
-        tmp_path_factory.mktemp("run_config") / "data", [(0, "basic"), (1, "which"), (2, "where")]
-    )
-
-
-@pytest.fixture(scope="module")
-def config_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp("run_config_cfg") / "small.json"
-    path.write_text(small_config().to_json())
-    return path
 
 
 def _run_config(**train) -> RunConfig:
