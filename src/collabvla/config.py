@@ -144,14 +144,15 @@ class PromptConfig:
 
 
 ABLATIONS = ("none", "no_tuning", "no_ref", "no_film", "no_ask", "no_moe", "no_mg")
-# The switch each ablation turns off (Sec. 4), by its dotted path in the config.
-ABLATION_SWITCHES = {
-    "no_tuning": "stage2",
-    "no_ref": "reflection_data",
-    "no_film": "action_expert.use_film",
-    "no_ask": "use_ask",
-    "no_moe": "lora.experts",
-    "no_mg": "multimodal_goals",
+# The switch of each ablation (Sec. 4): its dotted path in the config, its value when on (the paper's model)
+# and when ablated. ``with_ablation`` sets them, ``ablations_switched_on`` reads them.
+ABLATION_SWITCHES: dict[str, tuple[str, Any, Any]] = {
+    "no_tuning": ("stage2", True, False),
+    "no_ref": ("reflection_data", True, False),
+    "no_film": ("action_expert.use_film", True, False),
+    "no_ask": ("use_ask", True, False),
+    "no_moe": ("lora.experts", "dual", "shared"),
+    "no_mg": ("multimodal_goals", True, False),
 }
 
 
@@ -204,15 +205,7 @@ class CollabVLAConfig:
 
     def ablations_switched_on(self) -> tuple[str, ...]:
         """The ablations whose switch is off in this config, read from the switches (not the label)."""
-        off = {
-            "no_tuning": not self.stage2,
-            "no_ref": not self.reflection_data,
-            "no_film": not self.action_expert.use_film,
-            "no_ask": not self.use_ask,
-            "no_moe": self.lora.experts == "shared",
-            "no_mg": not self.multimodal_goals,
-        }
-        return tuple(name for name in ABLATION_SWITCHES if off[name])
+        return tuple(name for name, (path, _, off) in ABLATION_SWITCHES.items() if _get_path(self, path) == off)
 
     def _check_ablation_label(self) -> None:
         """``ablation`` must name exactly the one ablation whose switch is off ("none": every switch on)."""
@@ -220,7 +213,7 @@ class CollabVLAConfig:
         expected = () if self.ablation == "none" else (self.ablation,)
         if found == expected:
             return
-        switches = ", ".join(f"{ABLATION_SWITCHES[a]} ({a})" for a in found) or "every switch on"
+        switches = ", ".join(f"{ABLATION_SWITCHES[a][0]} ({a})" for a in found) or "every switch on"
         raise ConfigError(
             f"config.ablation={self.ablation!r} does not match the ablation switches ({switches}); an ablation "
             "is one switch and its label together, one at a time (Table 3): build it with "
@@ -254,18 +247,15 @@ class CollabVLAConfig:
                 "ablations are compared one at a time (Table 3): apply it to the base config "
                 "(or call with_ablation('none') first)"
             )
-        return dataclasses.replace(self, ablation=ablation, **self._switches(ablation))
-
-    def _switches(self, ablation: str) -> dict[str, Any]:
-        """The switch fields of ``ablation``'s config: its own switch off, every other one on."""
-        return {
-            "stage2": ablation != "no_tuning",
-            "reflection_data": ablation != "no_ref",
-            "action_expert": dataclasses.replace(self.action_expert, use_film=ablation != "no_film"),
-            "use_ask": ablation != "no_ask",
-            "lora": dataclasses.replace(self.lora, experts="shared" if ablation == "no_moe" else "dual"),
-            "multimodal_goals": ablation != "no_mg",
-        }
+        data = self.to_dict()  # every switch set at once: a config half-way through would not match its label
+        for name, (path, on, off) in ABLATION_SWITCHES.items():
+            *groups, leaf = path.split(".")
+            target = data
+            for group in groups:
+                target = target[group]
+            target[leaf] = off if name == ablation else on
+        data["ablation"] = ablation
+        return CollabVLAConfig.from_dict(data)
 
     # ------------------------------------------------------------------ (de)serialisation
     def to_dict(self) -> dict[str, Any]:
@@ -295,6 +285,12 @@ def config_diff(expected: dict, found: dict, prefix: str = "") -> str:
         elif a != b:
             out.append(f"{prefix}{key}: expected {a!r}, found {b!r}")
     return "; ".join(out)
+
+
+def _get_path(obj: Any, path: str) -> Any:
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return obj
 
 
 def dataclass_from_dict(kind: type, data: Any, where: str) -> Any:
