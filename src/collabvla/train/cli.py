@@ -135,27 +135,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-# argparse dest -> TrainConfig field, for the flags that fill the run's TrainConfig.
+# argparse dest -> TrainConfig field, for the flags that fill the run's TrainConfig (same names but --keep).
 TRAIN_FLAGS = {
-    "stage": "stage",
-    "steps": "steps",
-    "minutes": "minutes",
-    "batch_size": "batch_size",
-    "grad_accum": "grad_accum",
-    "lr": "lr",
-    "weight_decay": "weight_decay",
-    "warmup_steps": "warmup_steps",
-    "scheduler": "scheduler",
-    "max_grad_norm": "max_grad_norm",
-    "mixed_precision": "mixed_precision",
-    "seed": "seed",
-    "workers": "workers",
-    "threads": "threads",
-    "save_every": "save_every",
+    **{
+        name: name
+        for name in (
+            "stage", "steps", "minutes", "batch_size", "grad_accum", "lr", "weight_decay", "warmup_steps",
+            "scheduler", "max_grad_norm", "mixed_precision", "seed", "workers", "threads", "save_every",
+            "log_every", "report_to", "find_unused_parameters",
+        )
+    },
     "keep": "keep_checkpoints",
-    "log_every": "log_every",
-    "report_to": "report_to",
-    "find_unused_parameters": "find_unused_parameters",
 }
 
 
@@ -302,7 +292,8 @@ def _model_config(
     elif run_config.init is not None:
         config = _matching_config(args, base, Path(run_config.init), overrides)
     else:
-        config = _requested_config(args, base, CollabVLAConfig.preset("tiny")) or CollabVLAConfig.preset("tiny")
+        tiny = CollabVLAConfig.preset("tiny")
+        config = _requested_config(args, base, tiny) or tiny
         check_stage(config, stage)
         config = _with_dims(config, data_dims(list(run_config.data_dirs)))
         if args.backbone is not None:
@@ -352,21 +343,13 @@ def with_backbone(config: CollabVLAConfig, folder: str) -> CollabVLAConfig:
 
 def _finish_stage0(model, run_config: RunConfig, out_dir: str) -> None:
     """Export the trained backbone and measure its held-out localisation error (stage 0's outputs)."""
-    from collabvla.data.mixture import stage_dataset
     from collabvla.eval.localisation import localisation_error
     from collabvla.io import atomic_write_json
 
     out = Path(out_dir)
     folder = model.export_backbone(out / "backbone")
     try:
-        heldout = stage_dataset(
-            run_config.model,
-            [Path(d) for d in run_config.data_dirs],
-            0,
-            split="heldout",
-            data=run_config.data,
-            seed=run_config.train.seed,
-        )
+        heldout = _dataset(dataclasses.replace(run_config, split="heldout"))
     except ValueError as exc:
         print(f"stage 0: no held-out localisation check ({exc})")
         heldout = None
