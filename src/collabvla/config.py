@@ -249,11 +249,7 @@ class CollabVLAConfig:
             )
         data = self.to_dict()  # every switch set at once: a config half-way through would not match its label
         for name, (path, on, off) in ABLATION_SWITCHES.items():
-            *groups, leaf = path.split(".")
-            target = data
-            for group in groups:
-                target = target[group]
-            target[leaf] = off if name == ablation else on
+            assign_path(data, path.split("."), off if name == ablation else on)
         data["ablation"] = ablation
         return CollabVLAConfig.from_dict(data)
 
@@ -291,6 +287,13 @@ def _get_path(obj: Any, path: str) -> Any:
     for part in path.split("."):
         obj = getattr(obj, part)
     return obj
+
+
+def assign_path(data: dict[str, Any], parts: list[str], value: Any) -> None:
+    """Set the entry at ``parts`` (a dotted path, split) of a nested config dict (``to_dict``) to ``value``."""
+    for part in parts[:-1]:
+        data = data[part]
+    data[parts[-1]] = value
 
 
 def dataclass_from_dict(kind: type, data: Any, where: str) -> Any:

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, TypeVar, Union
 
-from collabvla.config import CollabVLAConfig, dataclass_from_dict
+from collabvla.config import CollabVLAConfig, assign_path, dataclass_from_dict
 from collabvla.data.data_config import DataConfig
 from collabvla.data.splits import SPLITS
 from collabvla.errors import ConfigError
@@ -191,7 +191,7 @@ def _parsed(obj: Any, overrides: Sequence[Override], prefix: str) -> dict[str, A
     for o in overrides:
         parts = _relative(o.path, prefix)
         hint = _field_type(type(obj), parts, o.path)
-        _assign(data, parts, _coerce(_json_or_text(o.text), hint, o.path, 0))
+        assign_path(data, parts, _coerce(_json_or_text(o.text), hint, o.path, 0))
     return data
 
 
@@ -236,12 +236,6 @@ def _field_type(kind: type, parts: list[str], path: str) -> Any:
 
 def _is_group(hint: Any) -> bool:
     return typing.get_origin(hint) is None and isinstance(hint, type) and dataclasses.is_dataclass(hint)
-
-
-def _assign(data: dict[str, Any], parts: list[str], value: Any) -> None:
-    for part in parts[:-1]:
-        data = data[part]
-    data[parts[-1]] = value
 
 
 def _json_or_text(text: str) -> Any:
