@@ -68,12 +68,15 @@ def floor_ms(model: CollabVLA, steps: int, instruction: str) -> float:
     for i, o in enumerate(_observations(model.config, steps + 3)):
         t = time.perf_counter()
         with torch.no_grad():
-            now, patches = model.encode_images(p.pixels([o.image]), with_patches=True)
+            pixels = p.pixels([o.image])
+            now, patches = model.encode_images(pixels, with_patches=True)
+            observation = model.observation_input(pixels, patches)
             state = model.prefill(p.context_ids(instruction, 0), torch.cat([now, now]), torch.as_tensor(o.proprio))
             model.sample_actions(
                 state.last_hidden[None].expand(model.config.num_act_queries, -1),
                 state.last_hidden,
-                observation=patches[0],
+                observation=None if observation is None else observation[0],
+                proprio=torch.as_tensor(o.proprio),
             )
         if i >= 3:
             times.append(time.perf_counter() - t)

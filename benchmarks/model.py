@@ -74,11 +74,14 @@ def main() -> None:
         rows.append((f"training forward+backward, batch {batch_size}", f"{_median_ms(train_step, args.runs):.1f} ms"))
         latent = torch.randn(batch_size, cfg.num_act_queries, model.hidden_size)
         refl = torch.randn(batch_size, model.hidden_size)
-        obs = model.encode_images(torch.zeros(batch_size, 3, cfg.image_size, cfg.image_size), with_patches=True)[1]
-        obs = obs if model.action_expert.num_observation_tokens else None
+        pixels = torch.zeros(batch_size, 3, cfg.image_size, cfg.image_size)
+        obs = model.observation_input(pixels, model.encode_images(pixels, with_patches=True)[1])
         g = torch.Generator().manual_seed(0)
+        state = torch.zeros(batch_size, cfg.proprio_dim)
         sample_ms = _median_ms(
-            lambda lt=latent, r=refl, o=obs, gen=g: model.action_expert.sample(lt, r, generator=gen, observation=o),
+            lambda lt=latent, r=refl, o=obs, gen=g, st=state: (
+                model.action_expert.sample(lt, r, generator=gen, observation=o, proprio=st)
+            ),
             args.runs,
         )
         rows.append(

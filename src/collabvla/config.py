@@ -17,6 +17,7 @@ from typing import Any, Literal
 from collabvla.errors import ConfigError
 
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
+OBSERVATION_ENCODERS = ("patches", "conv")
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 
 
@@ -105,11 +106,24 @@ class ActionExpertConfig:
     # Also cross-attend to the current frame's vision-tower patch features (our addition for models trained from
     # scratch, off in the paper's preset; action_expert.py): the actions then read the image directly.
     observation_memory: bool = False
+    # What that memory reads: "patches" (the tower's patch features) or "conv" (keypoints a small CNN reads from
+    # the [NOW] pixels; observation_encoder.py), with the CNN's width and keypoint count.
+    observation_encoder: Literal["patches", "conv"] = "patches"
+    conv_channels: int = 32
+    conv_keypoints: int = 64
     noise_samples: int = 1  # noisy copies of each chunk per step in L_diff (action_expert.py)
 
     def __post_init__(self) -> None:
         if self.noise_samples < 1:
             raise ConfigError(f"action_expert.noise_samples: must be >= 1, got {self.noise_samples}")
+        if self.observation_encoder not in OBSERVATION_ENCODERS:
+            raise ConfigError(
+                f"action_expert.observation_encoder: expected one of {OBSERVATION_ENCODERS}, "
+                f"got {self.observation_encoder!r}"
+            )
+        for name in ("conv_channels", "conv_keypoints"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"action_expert.{name}: must be >= 1, got {getattr(self, name)}")
         if self.prediction_type not in PREDICTION_TYPES:
             raise ConfigError(
                 f"action_expert.prediction_type: expected one of {PREDICTION_TYPES}, got {self.prediction_type!r}"

@@ -55,3 +55,26 @@ def test_dataset_shifts_training_imitation_frames_only(root):
         np.testing.assert_array_equal(held[i].actions, held_plain[i].actions)
     with pytest.raises(ValueError, match="image_shift"):
         DataConfig(image_shift=-1)
+
+
+def test_extra_action_frames_come_from_training_demos_of_stage_1_only(root):
+    """DataConfig.action_frames: every stage-1 training sample carries that many extra demo frames, each with the
+    proprio and chunk of the same demo frame (non-ask frames of successful demos); the held-out split and the
+    other stages have none."""
+    cfg = scene_config()
+    ds = stage_dataset(cfg, [root], 1, seed=0, data=DataConfig(action_frames=3))
+    images, proprio, chunks = ds[0].action_frames
+    assert images.shape == (3, cfg.image_size, cfg.image_size, 3) and images.dtype == np.uint8
+    assert proprio.shape == (3, cfg.proprio_dim) and chunks.shape == (3, cfg.chunk_size, cfg.action_dim)
+    frames = {(d, t): demo for d, demo in enumerate(ds.demos) for t in range(demo.length)}
+    for d, t in ds.frame_pool:
+        assert ds.demos[d].success and not ds.demos[d].ask[t] and (d, t) in frames
+    for image, state, chunk in zip(images, proprio, chunks, strict=True):  # image, proprio and chunk match
+        hits = [(d, t) for d, t in ds.frame_pool if np.array_equal(ds.demos[d].frames[t], image)]
+        assert hits and any(np.allclose(ds.demos[d].proprio[t], state) for d, t in hits)
+        assert any(np.allclose(ds.demos[d].action_chunk(t, cfg.chunk_size), chunk) for d, t in hits)
+    held = stage_dataset(cfg, [root], 1, seed=0, split="heldout", data=DataConfig(action_frames=3))
+    assert held[0].action_frames is None
+    assert stage_dataset(cfg, [root], 1, seed=0)[0].action_frames is None
+    with pytest.raises(ValueError, match="action_frames"):
+        DataConfig(action_frames=-1)

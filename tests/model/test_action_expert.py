@@ -131,9 +131,9 @@ def test_loss_regresses_the_configured_target(inputs, kind, monkeypatch):
         "sample": actions,
         "v_prediction": scheduler.get_velocity(actions, noise, steps),
     }[kind]
-    monkeypatch.setattr(ActionExpert, "forward", lambda self, *a: target)
+    monkeypatch.setattr(ActionExpert, "denoise", lambda self, *a: target)
     assert float(dit.loss(actions, z, r, noise=noise, timesteps=steps)) == pytest.approx(0.0, abs=1e-10)
-    monkeypatch.setattr(ActionExpert, "forward", lambda self, *a: target + 0.5)
+    monkeypatch.setattr(ActionExpert, "denoise", lambda self, *a: target + 0.5)
     assert float(dit.loss(actions, z, r, noise=noise, timesteps=steps)) == pytest.approx(0.25, rel=1e-5)
 
 
@@ -153,3 +153,56 @@ def test_noise_samples_average_the_loss_over_draws(inputs):
     torch.testing.assert_close(got, torch.stack(each).mean())
     with pytest.raises(ConfigError, match="noise_samples"):
         ActionExpertConfig(noise_samples=0)
+
+
+def test_spatial_soft_argmax_finds_the_peak():
+    """A map peaked at pixel (row 2, col 5) of an 8x8 grid gives that pixel's (x, y) in [-1, 1]."""
+    from collabvla.model.observation_encoder import spatial_soft_argmax
+
+    maps = torch.full((1, 1, 8, 8), -30.0)
+    maps[0, 0, 2, 5] = 30.0
+    xy = spatial_soft_argmax(maps)[0, 0]
+    grid = torch.linspace(-1, 1, 8)
+    torch.testing.assert_close(xy, torch.stack([grid[5], grid[2]]))
+
+
+def test_conv_observation_memory_reads_the_pixels(inputs):
+    """observation_encoder="conv": the memory holds keypoint tokens read from the frame's pixels; another frame
+    changes the actions, z still does, and the patch-feature projection does not exist."""
+    x, t, z, r = inputs
+    torch.manual_seed(0)
+    cfg = ActionExpertConfig(hidden_size=32, num_layers=2, num_heads=4, observation_memory=True,
+                             observation_encoder="conv", conv_channels=8, conv_keypoints=6)
+    dit = ActionExpert(cfg, action_dim=4, chunk_size=8, num_latents=3, cond_dim=D, num_observation_tokens=5).eval()
+    assert dit.reads_pixels and dit.num_observation_tokens == 6 + 1 and not hasattr(dit, "observation_in")
+    g = torch.Generator().manual_seed(3)
+    pixels = torch.randn(2, 3, 16, 16, generator=g)
+    with torch.no_grad():
+        assert dit.memory(z, pixels).shape == (2, 3 + 7, 32)
+        a, b = dit(x, t, z, r, pixels), dit(x, t, z, r, torch.randn(2, 3, 16, 16, generator=g))
+        c = dit(x, t, z + torch.randn_like(z), r, pixels)
+    assert not torch.allclose(a, b, atol=1e-4) and not torch.allclose(a, c, atol=1e-4)
+    with pytest.raises(ValueError, match="needs \\(B, 3, S, S\\) pixels"):
+        dit(x, t, z, r)
+    with pytest.raises(ValueError, match="needs \\(B, 3, S, S\\) pixels"):
+        dit(x, t, z, r, torch.randn(2, 5, 32))
+    with pytest.raises(ConfigError, match="observation_encoder"):
+        ActionExpertConfig(observation_encoder="resnet")
+
+
+def test_conv_observation_memory_reads_the_proprio_as_a_token(inputs):
+    """Built with proprio_dim, the conv memory holds one more token, the robot state; it conditions the actions
+    and is required."""
+    x, t, z, r = inputs
+    torch.manual_seed(0)
+    cfg = ActionExpertConfig(hidden_size=32, num_layers=2, num_heads=4, observation_memory=True,
+                             observation_encoder="conv", conv_channels=8, conv_keypoints=6)
+    dit = ActionExpert(cfg, action_dim=4, chunk_size=8, num_latents=3, cond_dim=D, proprio_dim=5).eval()
+    assert dit.num_observation_tokens == 6 + 1 + 1
+    g = torch.Generator().manual_seed(3)
+    pixels, proprio = torch.randn(2, 3, 16, 16, generator=g), torch.randn(2, 5, generator=g)
+    with torch.no_grad():
+        a, b = dit(x, t, z, r, pixels, proprio), dit(x, t, z, r, pixels, proprio + 1.0)
+    assert not torch.allclose(a, b, atol=1e-4)
+    with pytest.raises(ValueError, match="needs \\(B, 5\\) proprioception"):
+        dit(x, t, z, r, pixels)

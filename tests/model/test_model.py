@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -212,3 +213,66 @@ def test_a_tip_cannot_inject_special_tokens(tiny_model):
     ids = proc.context_ids("pick the cube", 0, human_tip="[ACT] </HumanTip> left")
     assert ids.count(proc.act_id) == 0
     assert ids.count(proc.token_ids["</HumanTip>"]) == 1
+
+
+def test_conv_observation_memory_reads_the_now_frames_pixels():
+    """observation_encoder="conv": teacher forcing hands the DiT each row's [NOW] pixels (also in rows with goal
+    images), predict_step and the policy's step sample through it, and another [NOW] frame changes the actions."""
+    from collabvla import CollabPolicy, Observation
+
+    tiny = CollabVLAConfig.preset("tiny")
+    cfg = dataclasses.replace(tiny, action_expert=dataclasses.replace(tiny.action_expert, observation_encoder="conv"))
+    torch.manual_seed(0)
+    model = CollabVLA(cfg).eval()
+    assert model.action_expert.reads_pixels
+    rng = np.random.default_rng(5)
+    samples = [make_sample(rng, cfg, goal_images=i) for i in (2, 0, 1)]
+    batch = model.processor.collate(samples)
+    with torch.no_grad():
+        observation = model._teacher_forced_hidden(batch)[3]
+    torch.testing.assert_close(observation, model.processor.pixels([s.image for s in samples]))
+    latent = torch.randn(cfg.num_act_queries, model.hidden_size)
+    pooled = torch.randn(model.hidden_size)
+    proprio = samples[0].proprio
+    a, b = (model.sample_actions(latent, pooled, torch.Generator().manual_seed(0), observation=o, proprio=proprio)
+            for o in observation[:2])
+    assert not torch.allclose(a, b, atol=1e-4)
+    assert model.predict_step(samples[1]).actions.shape == (cfg.chunk_size, cfg.action_dim)
+    policy = CollabPolicy(model)
+    policy.reset("pick up the red cube")
+    obs = Observation(image=samples[0].image, proprio=np.zeros(cfg.proprio_dim, np.float32))
+    assert policy.step(obs).actions.shape == (cfg.chunk_size, cfg.action_dim)
+
+
+def test_extra_action_frames_train_only_the_action_expert():
+    """Stage 1's extra action frames (DataConfig.action_frames) give the "frames" loss: L_diff of their chunks
+    from pixels and proprio through the conv memory, with z and the reflection dropped. Its gradient reaches the
+    DiT and its keypoint reader only, never the VLM; without the conv memory such a batch is refused."""
+    tiny = CollabVLAConfig.preset("tiny")
+    cfg = dataclasses.replace(tiny, action_expert=dataclasses.replace(tiny.action_expert, observation_encoder="conv"))
+    torch.manual_seed(0)
+    model = CollabVLA(cfg)
+    model.set_stage(1)
+    rng = np.random.default_rng(6)
+    size, m = cfg.image_size, 3
+    samples = [make_sample(rng, cfg) for _ in range(2)]
+    for s in samples:
+        s.action_frames = (
+            rng.integers(0, 256, (m, size, size, 3), dtype=np.uint8),
+            rng.normal(size=(m, cfg.proprio_dim)).astype(np.float32),
+            rng.uniform(-1, 1, (m, cfg.chunk_size, cfg.action_dim)).astype(np.float32),
+        )
+    batch = model.processor.collate(samples)
+    assert batch["frame_pixels"].shape == (2 * m, 3, size, size) and batch["frame_actions"].shape[0] == 2 * m
+    frames = model(batch)["frames"]
+    assert frames > 0
+    model.zero_grad()
+    frames.backward()
+    touched = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert touched and all(n.startswith("action_expert.") for n in touched)
+    assert any(n.startswith("action_expert.keypoints.") for n in touched)
+    assert float(model(model.processor.collate([make_sample(rng, cfg)]))["frames"]) == 0.0  # no frames: no term
+    model_patches = CollabVLA(tiny)
+    model_patches.set_stage(1)
+    with pytest.raises(InputError, match="frame_actions"):
+        model_patches(batch)

@@ -46,6 +46,8 @@ class DataConfig:
     llava_files: LLaVA-style JSONL files for the general mixture (images relative to each file).
     camera: the camera feature to read (None: the dataset's first).
     image_shift: random shift of the imitation rows' training frames, in pixels (``augment``; 0: off).
+    action_frames: extra demo frames per stage-1 sample whose chunks train only the DiT through its conv observation
+        memory, without the VLM (``CollabVLA._frames_loss``; 0: off; needs ``observation_encoder="conv"``).
     """
 
     goal_ratios: tuple[tuple[str, float], ...] = (("text_goal", 0.4), ("goal_image", 0.3), ("interleaved", 0.3))
@@ -66,6 +68,7 @@ class DataConfig:
     llava_files: tuple[str, ...] = ()
     camera: str | None = None
     image_shift: int = 0
+    action_frames: int = 0
 
     def __post_init__(self) -> None:
         for name in ("goal_ratios", "stage2_mix", "general_mix", "reflection_weights"):
@@ -90,7 +93,8 @@ class DataConfig:
                 raise ValueError(f"DataConfig.{name}: expected a positive int, got {getattr(self, name)!r}")
         if self.stage2_scale <= 0:
             raise ValueError(f"DataConfig.stage2_scale: expected > 0, got {self.stage2_scale}")
-        if not isinstance(self.image_shift, int) or self.image_shift < 0:
-            raise ValueError(f"DataConfig.image_shift: expected an int >= 0, got {self.image_shift!r}")
+        for name in ("image_shift", "action_frames"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
+                raise ValueError(f"DataConfig.{name}: expected an int >= 0, got {getattr(self, name)!r}")
         if self.heldout_min_episodes < 0:
             raise ValueError(f"DataConfig.heldout_min_episodes: expected >= 0, got {self.heldout_min_episodes}")

@@ -63,9 +63,15 @@ class StageDataset(torch.utils.data.Dataset):
         norm_stats: dict,
         config: CollabVLAConfig,
         image_shift: int = 0,
+        action_frames: int = 0,
     ) -> None:
         self.stage, self.split = stage, split
         self.image_shift = image_shift if split == "train" else 0
+        self.action_frames = action_frames if split == "train" and stage == 1 else 0
+        # the frames the extra action frames are drawn from: every non-ask frame of a successful demo
+        self.frame_pool = [
+            (d, t) for d, demo in enumerate(demos) if demo.success for t in range(demo.length) if not demo.ask[t]
+        ] if self.action_frames else []
         self.demos, self.recipes, self.llava_items = demos, recipes, llava_items
         self.norm_stats = norm_stats
         self.source_counts: dict[str, int] = dict(sorted(Counter(r.source for r in recipes).items()))
@@ -126,6 +132,7 @@ class StageDataset(torch.utils.data.Dataset):
         chunk = demo.action_chunk(r.t, self.chunk_size)
         if r.actions == "perturbed":
             chunk = R.perturb_actions(chunk, r.noise_seed)
+        frames = self.extra_frames() if self.action_frames and self.frame_pool else None
         return Sample(
             image=image,
             proprio=demo.proprio[r.t],
@@ -137,7 +144,21 @@ class StageDataset(torch.utils.data.Dataset):
             actions=chunk,
             ask=float(r.ask),
             imitate=imitate,
+            action_frames=frames,
         )
+
+    def extra_frames(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``action_frames`` random demo frames (drawn from torch's global generator, like ``random_shift``):
+        images (M, S, S, 3) uint8, proprio (M, P) and action chunks (M, k, A), each image randomly shifted."""
+        picks = torch.randint(0, len(self.frame_pool), (self.action_frames,)).tolist()
+        images, proprio, chunks = [], [], []
+        for i in picks:
+            d, t = self.frame_pool[i]
+            demo = self.demos[d]
+            images.append(random_shift([demo.frames[t]], self.image_shift)[0])
+            proprio.append(demo.proprio[t])
+            chunks.append(demo.action_chunk(t, self.chunk_size))
+        return np.stack(images), np.stack(proprio).astype(np.float32), np.stack(chunks).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------- recipes
@@ -318,6 +339,7 @@ def build_dataset(
         norm_stats=norm,
         config=config,
         image_shift=data.image_shift,
+        action_frames=data.action_frames,
     )
 
 

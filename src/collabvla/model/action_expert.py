@@ -35,6 +35,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
 
 from collabvla.config import ActionExpertConfig
+from collabvla.model.observation_encoder import KeypointEncoder
 
 
 def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -113,6 +114,7 @@ class ActionExpert(nn.Module):
         cond_dim: int,
         num_observation_tokens: int = 0,
         observation_dim: int | None = None,
+        proprio_dim: int | None = None,
     ):
         super().__init__()
         self.config = config
@@ -123,8 +125,15 @@ class ActionExpert(nn.Module):
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         self.memory_in = nn.Linear(cond_dim, d)
         self.memory_pos = nn.Parameter(torch.randn(num_latents, d) * 0.02)
-        self.num_observation_tokens = num_observation_tokens if config.observation_memory else 0
-        if self.num_observation_tokens:
+        self.num_observation_tokens = 0
+        if config.observation_memory and config.observation_encoder == "conv":
+            self.keypoints = KeypointEncoder(d, config.conv_channels, config.conv_keypoints)
+            self.num_observation_tokens = self.keypoints.num_tokens
+            if proprio_dim:  # the robot state as one more token, as pi0's action expert reads it
+                self.proprio_in = nn.Linear(proprio_dim, d)
+                self.num_observation_tokens += 1
+        elif config.observation_memory and num_observation_tokens:
+            self.num_observation_tokens = num_observation_tokens
             self.observation_in = nn.Linear(observation_dim or cond_dim, d)
             # initialised with 2-D sin-cos codes of the token grid (MAE's), so attention can read where a token is
             self.observation_pos = nn.Parameter(grid_embedding(self.num_observation_tokens, d))
@@ -135,6 +144,58 @@ class ActionExpert(nn.Module):
         self.action_out = nn.Linear(d, action_dim)
 
     # ------------------------------------------------------------------ the denoiser
+    @property
+    def reads_pixels(self) -> bool:
+        """Whether the observation memory reads the [NOW] frame's pixels (``"conv"``) rather than its patches."""
+        return hasattr(self, "keypoints")
+
+    def memory(
+        self,
+        latent_actions: torch.Tensor,
+        observation: torch.Tensor | None = None,
+        proprio: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The cross-attention memory (B, K [+ M], d): the projected [ACT] latents z, then the observation tokens.
+
+        ``observation``: with the observation memory, the [NOW] frame's patch features (B, P, d_vision)
+        (``"patches"``) or its pixels (B, 3, S, S) (``"conv"``, which also reads ``proprio`` (B, proprio_dim)
+        as one token when built with ``proprio_dim``); ignored when the memory is off."""
+        memory = self.memory_in(latent_actions) + self.memory_pos[None, : latent_actions.shape[1]]
+        if not self.num_observation_tokens:
+            return memory
+        if self.reads_pixels:
+            if observation is None:
+                raise ValueError("observation: the observation memory needs (B, 3, S, S) pixels, got None")
+            obs = self.keypoints(observation.to(memory.dtype))
+            if hasattr(self, "proprio_in"):
+                if proprio is None or proprio.shape != (obs.shape[0], self.proprio_in.in_features):
+                    got = None if proprio is None else tuple(proprio.shape)
+                    raise ValueError(f"proprio: the conv observation memory needs (B, {self.proprio_in.in_features})"
+                                     f" proprioception, got {got}")
+                obs = torch.cat([obs, self.proprio_in(proprio.to(memory.dtype))[:, None]], dim=1)
+        else:
+            n = self.num_observation_tokens
+            if observation is None or observation.ndim != 3 or observation.shape[1] != n:
+                got = None if observation is None else tuple(observation.shape)
+                raise ValueError(f"observation: the observation memory needs (B, {n}, dim) features, got {got}")
+            obs = self.observation_in(observation.to(memory.dtype)) + self.observation_pos[None]
+        return torch.cat([memory, obs], dim=1)
+
+    def denoise(
+        self,
+        noisy_actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        memory: torch.Tensor,
+        reflection: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """The prediction (B, k, action_dim) of ``prediction_type`` given a built ``memory`` (see ``memory``)."""
+        d = self.config.hidden_size
+        x = self.action_in(noisy_actions) + self.action_pos[None]
+        x = x + self.time_mlp(timestep_embedding(timesteps, d))[:, None, :]
+        for block in self.blocks:
+            x = block(x, memory, reflection)
+        return self.action_out(self.norm_out(x))
+
     def forward(
         self,
         noisy_actions: torch.Tensor,
@@ -142,24 +203,11 @@ class ActionExpert(nn.Module):
         latent_actions: torch.Tensor,
         reflection: torch.Tensor | None,
         observation: torch.Tensor | None = None,
+        proprio: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The prediction (B, k, action_dim) of ``prediction_type``. ``latent_actions``: (B, K, cond_dim);
-        ``reflection``: (B, cond_dim); ``observation``: (B, P, observation_dim), required with the observation
-        memory."""
-        d = self.config.hidden_size
-        x = self.action_in(noisy_actions) + self.action_pos[None]
-        x = x + self.time_mlp(timestep_embedding(timesteps, d))[:, None, :]
-        memory = self.memory_in(latent_actions) + self.memory_pos[None, : latent_actions.shape[1]]
-        if self.num_observation_tokens:
-            n = self.num_observation_tokens
-            if observation is None or observation.ndim != 3 or observation.shape[1] != n:
-                got = None if observation is None else tuple(observation.shape)
-                raise ValueError(f"observation: the observation memory needs (B, {n}, dim) features, got {got}")
-            obs = self.observation_in(observation.to(memory.dtype)) + self.observation_pos[None]
-            memory = torch.cat([memory, obs], dim=1)
-        for block in self.blocks:
-            x = block(x, memory, reflection)
-        return self.action_out(self.norm_out(x))
+        ``reflection``: (B, cond_dim); ``observation``, ``proprio``: what the observation memory reads (``memory``)."""
+        return self.denoise(noisy_actions, timesteps, self.memory(latent_actions, observation, proprio), reflection)
 
     # ------------------------------------------------------------------ schedules
     def _scheduler_kwargs(self) -> dict:
@@ -189,6 +237,7 @@ class ActionExpert(nn.Module):
         noise: torch.Tensor | None = None,
         timesteps: torch.Tensor | None = None,
         observation: torch.Tensor | None = None,
+        proprio: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """L_diff (eq. 6): x_s = alpha_s tau + sigma_s eps at a random s; MSE between eps and its prediction.
 
@@ -211,11 +260,11 @@ class ActionExpert(nn.Module):
         def rep(x: torch.Tensor | None) -> torch.Tensor | None:
             return None if x is None else x.repeat_interleave(r, dim=0)
 
+        memory = self.memory(latent_actions, observation, proprio)  # once per chunk, shared by its R noisy copies
         if r > 1:
-            actions, latent_actions = rep(actions), rep(latent_actions)
-            reflection, observation = rep(reflection), rep(observation)
+            actions, memory, reflection = rep(actions), rep(memory), rep(reflection)
         noisy = scheduler.add_noise(actions, noise, t)
-        pred = self(noisy, t, latent_actions, reflection, observation)
+        pred = self.denoise(noisy, t, memory, reflection)
         kind = self.config.prediction_type
         if kind == "epsilon":
             target = noise
@@ -233,6 +282,7 @@ class ActionExpert(nn.Module):
         generator: torch.Generator | None = None,
         num_steps: int | None = None,
         observation: torch.Tensor | None = None,
+        proprio: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """An action chunk (B, k, action_dim) in normalised units, from Gaussian noise by DDIM."""
         scheduler = self.sampling_scheduler(num_steps)
@@ -240,7 +290,8 @@ class ActionExpert(nn.Module):
         dtype = self.action_in.weight.dtype
         x = torch.randn((b, self.chunk_size, self.action_dim), generator=generator, dtype=torch.float32)
         x = x.to(device=latent_actions.device, dtype=dtype)
+        memory = self.memory(latent_actions, observation, proprio)  # once, reused by every denoising step
         for t in scheduler.timesteps:
-            eps = self(x, t.expand(b).to(x.device), latent_actions, reflection, observation)
+            eps = self.denoise(x, t.expand(b).to(x.device), memory, reflection)
             x = scheduler.step(eps, t, x).prev_sample
         return x.clamp(-1.0, 1.0)

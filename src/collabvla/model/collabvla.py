@@ -128,6 +128,7 @@ class CollabVLA(nn.Module):
             cond_dim=d,
             num_observation_tokens=self.num_patches,
             observation_dim=vision_size,
+            proprio_dim=config.proprio_dim,
         )
         self.norm_stats: dict[str, Any] | None = None  # action/proprio normalisation, saved with the weights
         self.stage = 0
@@ -274,7 +275,8 @@ class CollabVLA(nn.Module):
     def forward(
         self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
     ) -> dict[str, torch.Tensor]:
-        """Losses of the current stage: {"loss", "lang", "diff"} (stage 1) or {"loss", "ref", "ask", "keep"} (stage
+        """Losses of the current stage: {"loss", "lang", "diff", "frames"} (stage 1; "frames" is 0 unless the batch
+        has extra action frames, ``_frames_loss``) or {"loss", "ref", "ask", "keep"} (stage
         2; "keep" is 0 unless ``config.loss.keep_act``) or {"loss", "lang", "loc"} (stage 0)."""
         dev = self.device
         hidden, ids, labels, observation, now = self._teacher_forced_hidden(batch)
@@ -300,8 +302,11 @@ class CollabVLA(nn.Module):
                 noise=batch.get("diffusion_noise"),
                 timesteps=batch.get("diffusion_timesteps"),
                 observation=observation,
+                proprio=batch["proprio"].to(dev),
             )
-            return {"loss": w.lang * token_loss + w.act * diff, "lang": token_loss, "diff": diff}
+            frames = self._frames_loss(batch, generator) if "frame_actions" in batch else diff.new_zeros(())
+            total = w.lang * token_loss + w.act * (diff + frames)
+            return {"loss": total, "lang": token_loss, "diff": diff, "frames": frames}
         if "ask_label" not in batch:
             raise InputError("batch: stage 2 needs 'ask_label' (y in {0, 1} for L_ask)")
         ask = F.binary_cross_entropy_with_logits(self.ask_head(pooled).float(), batch["ask_label"].to(dev).float())
@@ -335,12 +340,30 @@ class CollabVLA(nn.Module):
             noise=None if noise is None else noise.to(self.device)[rows],
             timesteps=None if steps is None else steps.to(self.device)[rows],
             observation=None if observation is None else observation[rows],
+            proprio=batch["proprio"].to(self.device)[rows],
+        )
+
+    def _frames_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None) -> torch.Tensor:
+        """L_diff on the batch's extra action frames (``DataConfig.action_frames``, our addition): each frame's
+        chunk from its pixels and proprioception alone, through the conv observation memory, with z and the
+        reflection dropped (zeros, as classifier-free guidance drops its condition). These frames skip the VLM,
+        which costs ~20x the DiT and its reader, so the action path sees several times more frames per step."""
+        if not self.action_expert.reads_pixels:
+            raise InputError("batch: 'frame_actions' needs action_expert.observation_encoder='conv'")
+        dev = self.device
+        actions = batch["frame_actions"].to(dev)
+        n, k = actions.shape[0], self.config.num_act_queries
+        null_latent = actions.new_zeros(n, k, self.hidden_size)
+        null_reflection = actions.new_zeros(n, self.hidden_size) if self.config.action_expert.use_film else None
+        return self.action_expert.loss(
+            actions, null_latent, null_reflection, generator,
+            observation=batch["frame_pixels"].to(dev), proprio=batch["frame_proprio"].to(dev),
         )
 
     def _teacher_forced_hidden(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
         """Final hidden states (B, L, d) of a collated batch, with its input ids and labels on the device, the
-        [NOW] frames' patch features (B, num_patches, d_vision) for the DiT's observation memory (None when off),
-        and those patch features again whatever the memory (stage 0's localisation head reads them)."""
+        [NOW] frames as the DiT's observation memory reads them (``observation_input``; None when it is off), and
+        their patch features (B, num_patches, d_vision) whatever the memory (stage 0's localisation head reads them)."""
         self._check_batch(batch)
         dev = self.device
         ids = batch["input_ids"].to(dev)
@@ -348,8 +371,9 @@ class CollabVLA(nn.Module):
         emb = self.embed(ids, feats, batch["proprio"].to(dev))
         ctx = RoutingContext(self.routing_mode, context_mask=batch["context_mask"].to(dev))
         hidden = self.run_language_model(emb, ctx, attention_mask=batch["attention_mask"].to(dev))
-        now = patches[self._now_image_index(ids)]
-        observation = now if self.action_expert.num_observation_tokens else None
+        now_index = self._now_image_index(ids)
+        now = patches[now_index]
+        observation = self.observation_input(batch["pixel_values"][now_index.cpu()], now)
         return hidden, ids, batch["labels"].to(dev), observation, now
 
     def _now_image_index(self, ids: torch.Tensor) -> torch.Tensor:
@@ -357,17 +381,12 @@ class CollabVLA(nn.Module):
         per_row = (ids == self.processor.image_token_id).sum(1) // self.processor.tokens_per_image
         return per_row.cumsum(0) - per_row + 1
 
-    def _now_image_index(self, ids: torch.Tensor) -> torch.Tensor:
-        """Each row's [NOW] image among the batch's images (collated row by row: [PAST], [NOW], goals)."""
-        per_row = (ids == self.processor.image_token_id).sum(1) // self.processor.tokens_per_image
-        return per_row.cumsum(0) - per_row + 1
-
-    def now_patches(self, patches: torch.Tensor, ids: torch.Tensor) -> torch.Tensor | None:
-        """Each row's [NOW] frame patch features (B, num_patches, d_vision) for the observation memory (None when
-        it is off), from the patches of all the batch's images (collated row by row: [PAST], [NOW], goals)."""
+    def observation_input(self, pixel_values: torch.Tensor, patches: torch.Tensor) -> torch.Tensor | None:
+        """What the DiT's observation memory reads of these frames: their pixels (``observation_encoder="conv"``)
+        or their vision-tower patch features (``"patches"``); None when the memory is off."""
         if not self.action_expert.num_observation_tokens:
             return None
-        return patches[self._now_image_index(ids)]
+        return pixel_values.to(self.device) if self.action_expert.reads_pixels else patches
 
     @torch.no_grad()
     def teacher_forced_actions(
@@ -378,7 +397,10 @@ class CollabVLA(nn.Module):
         hidden, ids, labels, observation, _ = self._teacher_forced_hidden(batch)
         pooled = self.pool_reflection(hidden, ids, labels, batch["context_mask"].to(self.device))
         latent = self.latent_actions(hidden, ids)
-        return self.action_expert.sample(latent, self._film(pooled), generator=generator, observation=observation)
+        return self.action_expert.sample(
+            latent, self._film(pooled), generator=generator, observation=observation,
+            proprio=batch["proprio"].to(self.device),
+        )
 
     def _film(self, pooled: torch.Tensor) -> torch.Tensor | None:
         return pooled if self.config.action_expert.use_film else None
@@ -518,14 +540,17 @@ class CollabVLA(nn.Module):
         generator: torch.Generator | None = None,
         num_steps: int | None = None,
         observation: torch.Tensor | None = None,
+        proprio: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """An action chunk (k, action_dim), normalised, from the DiT conditioned on z and the reflection.
-        ``observation``: the current frame's patch features (num_patches, d_vision), which the observation
-        memory needs (``encode_images(..., with_patches=True)``)."""
+        ``observation``: the current frame as the observation memory reads it (``observation_input``: its patch
+        features (num_patches, d_vision) or its pixels (3, S, S)); ``proprio`` (proprio_dim,), normalised, which
+        the conv memory also reads."""
         film = self._film(pooled_reflection[None])
         obs = None if observation is None else observation[None]  # the DiT ignores it when its memory is off
+        state = None if proprio is None else torch.as_tensor(proprio, dtype=torch.float32, device=self.device)[None]
         return self.action_expert.sample(
-            latent[None], film, generator=generator, num_steps=num_steps, observation=obs
+            latent[None], film, generator=generator, num_steps=num_steps, observation=obs, proprio=state
         )[0]
 
     @torch.no_grad()
@@ -544,7 +569,8 @@ class CollabVLA(nn.Module):
             sample.image,
             *sample.goal_images,
         ]
-        feats, patches = self.encode_images(p.pixels(images), with_patches=True)
+        pixels = p.pixels(images)
+        feats, patches = self.encode_images(pixels, with_patches=True)
         state = self.prefill(
             p.context_ids(sample.goal_text, len(sample.goal_images), sample.human_tip),
             feats,
@@ -556,7 +582,9 @@ class CollabVLA(nn.Module):
             empty = torch.zeros(0)
             return Prediction(refl.text, prob, empty, empty, refl.pooled)
         latent = self.act_latents(state)
-        actions = self.sample_actions(latent, refl.pooled, generator, observation=patches[1])
+        observation = self.observation_input(pixels[1:2], patches[1:2])
+        now = None if observation is None else observation[0]
+        actions = self.sample_actions(latent, refl.pooled, generator, observation=now, proprio=sample.proprio)
         return Prediction(refl.text, prob, actions, latent, refl.pooled)
 
     # ------------------------------------------------------------------ save / load

@@ -46,6 +46,9 @@ class Sample:
     # stage 0: the [NOW] frame's objects, (M, 5) rows [cx, cy, w, h, class] (centre and size as fractions of the
     # image, class a LocalisationHead slot), read from simulator state
     objects: np.ndarray | None = None
+    # stage 1 with DataConfig.action_frames: extra demo frames for the DiT alone, (images (M, S, S, 3) uint8,
+    # proprio (M, P), action chunks (M, k, A)); collated into frame_pixels / frame_proprio / frame_actions
+    action_frames: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def check_image(image: object, field: str, image_size: int | None = None) -> np.ndarray:
@@ -207,6 +210,12 @@ class CollabProcessor:
             out["action_mask"] = torch.tensor([bool(s.imitate) for s in samples])
         if all(s.ask is not None for s in samples):
             out["ask_label"] = torch.tensor([float(s.ask) for s in samples])
+        if all(s.action_frames is not None for s in samples):
+            parts = zip(*(s.action_frames for s in samples), strict=True)
+            images, proprio, chunks = (np.concatenate(p) for p in parts)
+            out["frame_pixels"] = self.pixels(list(images))
+            out["frame_proprio"] = torch.as_tensor(proprio)
+            out["frame_actions"] = torch.as_tensor(chunks)
         if all(s.objects is not None for s in samples):
             rows_m = [np.asarray(s.objects, np.float32).reshape(-1, 5) for s in samples]
             m = max(1, max(len(r) for r in rows_m))

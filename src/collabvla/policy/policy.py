@@ -106,7 +106,9 @@ class CollabPolicy:
             raise ValueError("instruction: call reset(instruction) before step()")
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
-        now, now_patches = self._encode([obs.image], with_patches=True)
+        pixels = self.model.processor.pixels([obs.image])
+        now, now_patches = self.model.encode_images(pixels, with_patches=True)
+        observation = self.model.observation_input(pixels, now_patches)
         if st.past_features is None:
             past = now
         elif cfg.cache_past_frame:
@@ -142,7 +144,10 @@ class CollabPolicy:
             )
             timing["act"] = time.perf_counter() - t
         t = time.perf_counter()
-        actions = self.model.sample_actions(st.latent, st.pooled, self._generator, cfg.diffusion_steps, now_patches[0])
+        actions = self.model.sample_actions(
+            st.latent, st.pooled, self._generator, cfg.diffusion_steps,
+            None if observation is None else observation[0], proprio,
+        )
         actions = actions.float().cpu().numpy()
         timing["dit"] = time.perf_counter() - t
         t = time.perf_counter()
