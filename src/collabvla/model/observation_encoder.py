@@ -10,9 +10,9 @@ map it came from) and one summary token of all keypoints together.
 Why: on ``put_carrot_on_plate`` a regressor on the frame through this trunk predicted the action chunk nearly as
 well as one given the true object positions, far better than ``tiny`` through its vision-tower patches
 (docs/benchmark.md, "Where the precision is lost"): a 2-layer ViT trained on a few hundred demos does not turn
-an image into coordinates finely enough, while convolutions with a soft-argmax do so by construction. The paper's expert reads the image
-through z only; this reader is off in the paper's preset and trained with the DiT (stages 1 and 2 train the
-action expert; it never touches ``W0``).
+an image into coordinates finely enough, while convolutions with a soft-argmax do so by construction. The paper's
+expert reads the image through z only; this reader is off in the paper's preset and trained with the DiT (stages
+1 and 2 train the action expert; it never touches ``W0``).
 """
 
 from __future__ import annotations
