@@ -9,7 +9,10 @@ and one of three readers (``--reader``):
 - ``oracle``: the true image-plane centres of the current subgoal's object and target, from the boxes the
   collection recorded from simulator state (what perfect localisation would give);
 - ``conv``: the frame itself, through a 3-layer CoordConv trunk and a spatial soft-argmax
-  (``collabvla.model.observation_encoder``), trained with the MLP.
+  (``collabvla.model.observation_encoder``), trained with the MLP;
+- ``dit``: the frame and proprioception through ``tiny``'s own diffusion ``ActionExpert`` (conv observation
+  memory, z and the reflection zeros, as ``DataConfig.action_frames`` trains it), trained by L_diff and sampled
+  by DDIM: what the action path itself can learn from the frames, without the VLM.
 It prints the held-out chunk L1 per dimension (the held-out episodes of ``collabvla.data.splits``, as
 ``collabvla eval --open-loop``), and with ``--episodes N`` plays N closed-loop episodes of the first subgoal's
 family from seed 100000 (``--execute-steps`` actions of each chunk) and prints the success rate. This separates
@@ -30,9 +33,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from collabvla.cli_args import non_negative_int, positive_int
+from collabvla.config import ActionExpertConfig
 from collabvla.data.demos import load_demos
 from collabvla.data.lerobot_reader import LeRobotEpisodes
 from collabvla.data.splits import split_indices
+from collabvla.model.action_expert import ActionExpert
 from collabvla.model.observation_encoder import coordinate_channels, spatial_soft_argmax
 
 K, BATCH, SHIFT = 8, 64, 2
@@ -75,6 +80,34 @@ class Probe(nn.Module):
         return self.mlp(torch.cat(parts, -1)).view(-1, K, self.action_dim)
 
 
+class DiTProbe(nn.Module):
+    """``tiny``'s ActionExpert alone: conv keypoints and a proprio token as memory, z and the reflection zeros."""
+
+    reader = "dit"
+
+    def __init__(self, proprio_dim: int, action_dim: int, noise_samples: int = 4, width: int = 128):
+        super().__init__()
+        config = ActionExpertConfig(observation_memory=True, observation_encoder="conv", noise_samples=noise_samples)
+        self.width = width
+        self.expert = ActionExpert(config, action_dim, K, 1, cond_dim=width, proprio_dim=proprio_dim)
+        self.generator = torch.Generator().manual_seed(0)  # the sampler's noise, one stream per run
+        self.diffusion_steps: int | None = None  # DDIM steps (None: the config's 10)
+        self.noise_scale = 1.0
+
+    def _null(self, proprio: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return proprio.new_zeros(len(proprio), 1, self.width), proprio.new_zeros(len(proprio), self.width)
+
+    def loss(self, image, proprio, actions, generator) -> torch.Tensor:
+        pixels = image.float() / 127.5 - 1
+        return self.expert.loss(actions, *self._null(proprio), generator, observation=pixels, proprio=proprio)
+
+    def forward(self, image: torch.Tensor, proprio: torch.Tensor, oracle: torch.Tensor) -> torch.Tensor:
+        return self.expert.sample(
+            *self._null(proprio), self.generator, self.diffusion_steps,
+            observation=image.float() / 127.5 - 1, proprio=proprio, noise_scale=self.noise_scale,
+        )
+
+
 def samples(demos, indices) -> tuple[torch.Tensor, ...]:
     image, proprio, oracle, actions = [], [], [], []
     for i in indices:
@@ -107,12 +140,15 @@ def train(net: Probe, data: tuple[torch.Tensor, ...], held: tuple[torch.Tensor, 
     for step in range(1, steps + 1):
         i = torch.randint(0, len(data[0]), (BATCH,), generator=gen)
         image = data[0][i]
-        if net.reader == "conv":  # a random shift of up to SHIFT px
+        if net.reader in ("conv", "dit"):  # a random shift of up to SHIFT px
             size = image.shape[-1]
             image = F.pad(image.float(), (SHIFT,) * 4, mode="replicate")
             dx, dy = torch.randint(0, 2 * SHIFT + 1, (2,), generator=gen).tolist()
             image = image[:, :, dy : dy + size, dx : dx + size]
-        loss = F.mse_loss(net(image, data[1][i], data[2][i]), data[3][i])
+        if net.reader == "dit":
+            loss = net.loss(image, data[1][i], data[3][i], gen)
+        else:
+            loss = F.mse_loss(net(image, data[1][i], data[2][i]), data[3][i])
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -158,13 +194,20 @@ def closed_loop(net: Probe, stats, task: str, episodes: int, execute: int, seed:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", nargs="+", required=True, type=Path)
-    parser.add_argument("--reader", choices=("proprio", "oracle", "conv"), required=True)
-    parser.add_argument("--steps", type=positive_int, default=3000)
+    parser.add_argument("--reader", choices=("proprio", "oracle", "conv", "dit"), required=True)
+    parser.add_argument("--steps", type=non_negative_int, default=3000,
+                        help="training steps (default 3000; with --load: more steps from those weights, 0: none)")
     parser.add_argument("--episodes", type=non_negative_int, default=0)
     parser.add_argument("--task", default=None, help="closed-loop family (default: the data's first family)")
     parser.add_argument("--execute-steps", type=positive_int, default=4)
     parser.add_argument("--seed", type=int, default=100000)
     parser.add_argument("--threads", type=positive_int, default=2)
+    parser.add_argument("--save", type=Path, help="write the trained probe's weights here")
+    parser.add_argument("--load", type=Path, help="start from these saved weights (a fresh optimiser)")
+    parser.add_argument("--diffusion-steps", type=positive_int, nargs="+", default=[10],
+                        help="dit: DDIM steps, one closed-loop run per value (default 10)")
+    parser.add_argument("--noise-scale", type=float, nargs="+", default=[1.0],
+                        help="dit: initial-noise scale, one closed-loop run per value (default 1; 0: deterministic)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -177,13 +220,25 @@ def main() -> int:
     zero = held[3].abs().mean((0, 1))
     print(f"{len(data[0])} training frames, {len(held[0])} held out; predicting zero: chunk L1 {zero.mean():.3f} "
           f"(per dim {np.round(zero.tolist(), 3).tolist()})", flush=True)
-    net = Probe(args.reader, proprio_dim, action_dim)
-    train(net, data, held, args.steps)
-    if args.episodes:
-        task = args.task or demos[0].family
+    net = DiTProbe(proprio_dim, action_dim) if args.reader == "dit" else Probe(args.reader, proprio_dim, action_dim)
+    if args.load:
+        net.load_state_dict(torch.load(args.load))
+        print(f"loaded {args.load}; held-out chunk L1 {heldout_l1(net, held).mean():.3f}", flush=True)
+    if args.steps:
+        train(net, data, held, args.steps)
+    if args.save:
+        torch.save(net.state_dict(), args.save)
+    task = args.task or demos[0].family
+    samplers = [(s, n) for s in args.diffusion_steps for n in args.noise_scale] if args.reader == "dit" else [None]
+    for sampler in samplers if args.episodes else []:
+        label = args.reader
+        if sampler:
+            net.diffusion_steps, net.noise_scale = sampler
+            net.generator.manual_seed(0)
+            label += f" ({sampler[0]} DDIM steps, initial noise x{sampler[1]:g})"
         sr = closed_loop(net, stats, task, args.episodes, args.execute_steps, args.seed)
-        where = f"{task}/basic, {args.episodes} episodes from seed {args.seed}"
-        print(f"{args.reader}: closed-loop SR on {where}: {sr:.0%}")
+        print(f"{label}: closed-loop SR on {task}/basic, {args.episodes} episodes from seed {args.seed}: {sr:.0%}",
+              flush=True)
     return 0
 
 

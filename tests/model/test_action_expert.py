@@ -9,7 +9,7 @@ import torch
 
 from collabvla.config import ActionExpertConfig
 from collabvla.errors import ConfigError
-from collabvla.model.action_expert import ActionExpert
+from collabvla.model.action_expert import ActionExpert, CrossAttention
 
 D = 32
 
@@ -98,6 +98,26 @@ def test_schedulers_are_configurable_and_sampling_is_seeded(inputs):
     assert a.abs().max() <= 1.0
 
 
+@pytest.mark.parametrize("steps", [1, 4, 10])
+def test_sampling_starts_from_pure_noise(steps):
+    """DDIM's first step is the last training timestep, where x_T is pure noise, for any number of steps
+    ("trailing" spacing; "leading" would run 1 step at t=0 and start 10 steps at t=90)."""
+    dit = _expert(train_timesteps=100)
+    timesteps = dit.sampling_scheduler(steps).timesteps.tolist()
+    assert len(timesteps) == steps and timesteps[0] == 99 and timesteps == sorted(timesteps, reverse=True)
+
+
+def test_noise_scale_zero_samples_deterministically(inputs):
+    _, _, z, r = inputs
+    dit = _expert()
+    a = dit.sample(z, r, generator=torch.Generator().manual_seed(0), noise_scale=0.0)
+    b = dit.sample(z, r, generator=torch.Generator().manual_seed(1), noise_scale=0.0)
+    c = dit.sample(z, r + 1, generator=torch.Generator().manual_seed(1), noise_scale=0.0)
+    assert torch.equal(a, b) and not torch.allclose(a, c)
+    with pytest.raises(ValueError, match="noise_scale"):
+        dit.sample(z, r, noise_scale=-1.0)
+
+
 def test_denoising_loss_trains(inputs):
     _, _, z, r = inputs
     dit = _expert().train()
@@ -153,6 +173,20 @@ def test_noise_samples_average_the_loss_over_draws(inputs):
     torch.testing.assert_close(got, torch.stack(each).mean())
     with pytest.raises(ConfigError, match="noise_samples"):
         ActionExpertConfig(noise_samples=0)
+
+
+def test_cross_attention_shares_each_chunks_memory_across_its_noisy_copies():
+    """A memory (B, M, d) read by B*R action rows gives what the memory repeated R times gives, and each row
+    reads its own chunk's memory."""
+    torch.manual_seed(0)
+    attn = CrossAttention(D, 4)
+    x, memory = torch.randn(6, 8, D), torch.randn(2, 5, D)
+    with torch.no_grad():
+        shared = attn(x, memory)
+        torch.testing.assert_close(shared, attn(x, memory.repeat_interleave(3, dim=0)))
+        assert not torch.allclose(shared[:3], attn(x[:3], memory[1:]), atol=1e-4)
+    with pytest.raises(ValueError, match="multiple"):
+        attn(x[:5], memory)
 
 
 def test_spatial_soft_argmax_finds_the_peak():

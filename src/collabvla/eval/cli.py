@@ -20,6 +20,7 @@ from collabvla.cli_args import (
     add_task,
     add_variant,
     add_video,
+    non_negative_float,
     positive_int,
     usage_error,
 )
@@ -36,6 +37,7 @@ CLOSED_LOOP: dict[str, object] = {
     "workers": 1,
     "execute_steps": 4,
     "reflect_every": 1,
+    "noise_scale": 1.0,
     "video": False,
     "name": None,
     "max_steps": None,
@@ -65,6 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     loop.add_argument("--workers", type=positive_int, help="parallel worker processes (default 1)")
     loop.add_argument("--execute-steps", type=positive_int, help="actions executed open-loop per chunk (default 4)")
     loop.add_argument("--reflect-every", type=positive_int, help="decode a new reflection every N steps (default 1)")
+    loop.add_argument("--noise-scale", type=non_negative_float,
+                      help="scale of the DiT sampler's initial noise (default 1; 0: deterministic chunks)")
     add_video(loop, default=None)
     loop.add_argument("--name", default=None, help="model name in the results (default: checkpoint folder)")
     loop.add_argument("--max-steps", type=positive_int, help="cap control steps per episode (smoke tests)")
@@ -145,6 +149,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
             workers=s["workers"],
             execute_steps=s["execute_steps"],
             reflect_every=s["reflect_every"],
+            noise_scale=s["noise_scale"],
             video=s["video"],
             threads=args.threads or 1,
             llm_url=args.llm_url,

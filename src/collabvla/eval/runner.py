@@ -44,6 +44,7 @@ class EvalConfig:
     workers: int = 1
     execute_steps: int = 4
     reflect_every: int = 1
+    noise_scale: float = 1.0  # the DiT sampler's initial noise (PolicyConfig.noise_scale; 0: deterministic)
     video: bool = False
     threads: int = 1
     llm_url: str | None = None
@@ -69,6 +70,8 @@ class EvalConfig:
         for name in ("episodes", "workers", "execute_steps", "reflect_every", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if not self.noise_scale >= 0:
+            raise ValueError(f"noise_scale: expected >= 0, got {self.noise_scale}")
         if not self.human_timeout_s > 0:
             raise ValueError(f"human_timeout_s: expected > 0, got {self.human_timeout_s}")
 
@@ -165,7 +168,9 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
             worker.model,
             human=human if human is not None else _make_human(worker, script),
             seed=job.seed,
-            config=PolicyConfig(execute_steps=cfg.execute_steps, reflect_every=cfg.reflect_every),
+            config=PolicyConfig(
+                execute_steps=cfg.execute_steps, reflect_every=cfg.reflect_every, noise_scale=cfg.noise_scale
+            ),
         )
         policy.reset(obs["instruction"])
         frames: list[np.ndarray] = []

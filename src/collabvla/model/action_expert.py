@@ -70,6 +70,33 @@ class FiLM(nn.Module):
         return self.proj(reflection)[:, None, :].chunk(6, dim=-1)
 
 
+class CrossAttention(nn.Module):
+    """Multi-head attention from the action tokens (B*R, k, d) to a memory (B, M, d) shared by each chunk's R
+    noisy copies (``ActionExpertConfig.noise_samples``; rows ordered as ``repeat_interleave`` lays them out).
+    The memory's keys and values are projected once per chunk rather than once per copy: with the ~67 tokens of
+    the conv observation memory that projection was most of the DiT's cost (docs/model.md)."""
+
+    def __init__(self, hidden: int, heads: int):
+        super().__init__()
+        if hidden % heads:
+            raise ValueError(f"action_expert.hidden_size={hidden} must be a multiple of num_heads={heads}")
+        self.heads = heads
+        self.q_proj = nn.Linear(hidden, hidden)
+        self.kv_proj = nn.Linear(hidden, 2 * hidden)
+        self.out_proj = nn.Linear(hidden, hidden)
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        n, k, d = x.shape
+        b, m, _ = memory.shape
+        if n % b:
+            raise ValueError(f"cross-attention: {n} action rows are not a multiple of the memory's {b} rows")
+        r, h = n // b, self.heads
+        q = self.q_proj(x).view(b, r, k, h, d // h).transpose(2, 3)  # (b, r, h, k, dh)
+        key, value = self.kv_proj(memory).view(b, 1, m, 2, h, d // h).permute(3, 0, 1, 4, 2, 5)  # (b, 1, h, m, dh)
+        weights = torch.softmax(q @ key.transpose(-1, -2) * (d // h) ** -0.5, dim=-1)  # broadcast over the r copies
+        return self.out_proj((weights @ value).transpose(2, 3).reshape(n, k, d))
+
+
 class DiTBlock(nn.Module):
     """Self-attention, cross-attention to the latent action tokens, MLP; each pre-normed and FiLM-modulated."""
 
@@ -78,7 +105,7 @@ class DiTBlock(nn.Module):
         self.norm1 = nn.LayerNorm(hidden, elementwise_affine=False)
         self.self_attn = nn.MultiheadAttention(hidden, heads, batch_first=True)
         self.norm2 = nn.LayerNorm(hidden, elementwise_affine=False)
-        self.cross_attn = nn.MultiheadAttention(hidden, heads, batch_first=True)
+        self.cross_attn = CrossAttention(hidden, heads)
         self.norm3 = nn.LayerNorm(hidden, elementwise_affine=False)
         self.mlp = nn.Sequential(
             nn.Linear(hidden, int(hidden * mlp_ratio)), nn.GELU(), nn.Linear(int(hidden * mlp_ratio), hidden)
@@ -97,7 +124,7 @@ class DiTBlock(nn.Module):
         h = mod(self.norm1(x), g1, b1)
         x = x + self.self_attn(h, h, h, need_weights=False)[0]
         h = mod(self.norm2(x), g2, b2)
-        x = x + self.cross_attn(h, memory, memory, need_weights=False)[0]
+        x = x + self.cross_attn(h, memory)
         h = mod(self.norm3(x), g3, b3)
         return x + self.mlp(h)
 
@@ -188,7 +215,8 @@ class ActionExpert(nn.Module):
         memory: torch.Tensor,
         reflection: torch.Tensor | None,
     ) -> torch.Tensor:
-        """The prediction (B, k, action_dim) of ``prediction_type`` given a built ``memory`` (see ``memory``)."""
+        """The prediction (B*R, k, action_dim) of ``prediction_type`` for noisy chunks (B*R, k, action_dim) given
+        their chunks' built ``memory`` (B, M, d) (see ``memory``), R noisy copies per chunk (R = 1 when sampling)."""
         d = self.config.hidden_size
         x = self.action_in(noisy_actions) + self.action_pos[None]
         x = x + self.time_mlp(timestep_embedding(timesteps, d))[:, None, :]
@@ -223,7 +251,10 @@ class ActionExpert(nn.Module):
         return DDPMScheduler(**self._scheduler_kwargs())
 
     def sampling_scheduler(self, num_steps: int | None = None) -> DDIMScheduler:
-        scheduler = DDIMScheduler(**self._scheduler_kwargs(), set_alpha_to_one=True)
+        # "trailing" spacing: the first step is the last training timestep, where x_T is pure noise (with
+        # "leading", 10 steps of 100 start at t=90, whose x_t the DiT learned to hold 14% signal, and 1 step runs at
+        # t=0); Lin et al. 2024, "Common Diffusion Noise Schedules and Sample Steps are Flawed".
+        scheduler = DDIMScheduler(**self._scheduler_kwargs(), set_alpha_to_one=True, timestep_spacing="trailing")
         scheduler.set_timesteps(num_steps or self.config.inference_steps)
         return scheduler
 
@@ -262,7 +293,7 @@ class ActionExpert(nn.Module):
 
         memory = self.memory(latent_actions, observation, proprio)  # once per chunk, shared by its R noisy copies
         if r > 1:
-            actions, memory, reflection = rep(actions), rep(memory), rep(reflection)
+            actions, reflection = rep(actions), rep(reflection)
         noisy = scheduler.add_noise(actions, noise, t)
         pred = self.denoise(noisy, t, memory, reflection)
         kind = self.config.prediction_type
@@ -283,13 +314,19 @@ class ActionExpert(nn.Module):
         num_steps: int | None = None,
         observation: torch.Tensor | None = None,
         proprio: torch.Tensor | None = None,
+        noise_scale: float = 1.0,
     ) -> torch.Tensor:
-        """An action chunk (B, k, action_dim) in normalised units, from Gaussian noise by DDIM."""
+        """An action chunk (B, k, action_dim) in normalised units, from Gaussian noise by DDIM.
+
+        ``noise_scale`` multiplies the initial noise x_T (1: the sampler as trained; 0: every call starts from
+        the same x_T = 0, so the chunk is a deterministic function of the conditioning, as a regressor's is)."""
+        if noise_scale < 0:
+            raise ValueError(f"noise_scale: must be >= 0, got {noise_scale}")
         scheduler = self.sampling_scheduler(num_steps)
         b = latent_actions.shape[0]
         dtype = self.action_in.weight.dtype
         x = torch.randn((b, self.chunk_size, self.action_dim), generator=generator, dtype=torch.float32)
-        x = x.to(device=latent_actions.device, dtype=dtype)
+        x = (x * noise_scale).to(device=latent_actions.device, dtype=dtype)
         memory = self.memory(latent_actions, observation, proprio)  # once, reused by every denoising step
         for t in scheduler.timesteps:
             eps = self.denoise(x, t.expand(b).to(x.device), memory, reflection)

@@ -541,16 +541,18 @@ class CollabVLA(nn.Module):
         num_steps: int | None = None,
         observation: torch.Tensor | None = None,
         proprio: torch.Tensor | None = None,
+        noise_scale: float = 1.0,
     ) -> torch.Tensor:
         """An action chunk (k, action_dim), normalised, from the DiT conditioned on z and the reflection.
         ``observation``: the current frame as the observation memory reads it (``observation_input``: its patch
         features (num_patches, d_vision) or its pixels (3, S, S)); ``proprio`` (proprio_dim,), normalised, which
-        the conv memory also reads."""
+        the conv memory also reads; ``noise_scale``: the sampler's initial noise (``ActionExpert.sample``)."""
         film = self._film(pooled_reflection[None])
         obs = None if observation is None else observation[None]  # the DiT ignores it when its memory is off
         state = None if proprio is None else torch.as_tensor(proprio, dtype=torch.float32, device=self.device)[None]
         return self.action_expert.sample(
-            latent[None], film, generator=generator, num_steps=num_steps, observation=obs, proprio=state
+            latent[None], film, generator=generator, num_steps=num_steps, observation=obs, proprio=state,
+            noise_scale=noise_scale,
         )[0]
 
     @torch.no_grad()

@@ -17,11 +17,14 @@ class PolicyConfig:
     ensemble_window: int = 4  # K: cached predictions blended per timestep
     ensemble_alpha: float = 0.1
     diffusion_steps: int | None = None  # DDIM steps (None: the model config's)
+    noise_scale: float = 1.0  # scale of the DDIM sampler's initial noise (0: deterministic chunks; docs/model.md)
 
     def __post_init__(self) -> None:
         if self.reflect_every < 1:
             raise ValueError(f"reflect_every must be >= 1, got {self.reflect_every}")
         if self.execute_steps < 1:
             raise ValueError(f"execute_steps must be >= 1, got {self.execute_steps}")
+        if self.noise_scale < 0:
+            raise ValueError(f"noise_scale must be >= 0, got {self.noise_scale}")
         if self.ensemble_window < 0:
             raise ValueError(f"ensemble_window must be >= 0, got {self.ensemble_window}")

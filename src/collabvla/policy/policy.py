@@ -146,7 +146,7 @@ class CollabPolicy:
         t = time.perf_counter()
         actions = self.model.sample_actions(
             st.latent, st.pooled, self._generator, cfg.diffusion_steps,
-            None if observation is None else observation[0], proprio,
+            None if observation is None else observation[0], proprio, noise_scale=cfg.noise_scale,
         )
         actions = actions.float().cpu().numpy()
         timing["dit"] = time.perf_counter() - t
