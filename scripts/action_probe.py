@@ -43,6 +43,11 @@ from collabvla.model.observation_encoder import coordinate_channels, spatial_sof
 K, BATCH, SHIFT = 8, 64, 2
 
 
+def to_pixels(image: torch.Tensor) -> torch.Tensor:
+    """uint8 frames (B, 3, S, S) as the readers take them, in [-1, 1]."""
+    return image.float() / 127.5 - 1
+
+
 def targets(boxes: dict, object_name, target_name, size: int) -> list[float]:
     """The oracle's input: the centres of the subgoal's object and target (``centre``)."""
     return centre(boxes.get(object_name), size) + centre(boxes.get(target_name), size)
@@ -75,7 +80,7 @@ class Probe(nn.Module):
         if self.reader == "oracle":
             parts.append(oracle)
         if self.reader == "conv":
-            pixels = coordinate_channels(image.float() / 127.5 - 1)
+            pixels = coordinate_channels(to_pixels(image))
             parts.append(spatial_soft_argmax(self.trunk(pixels)).flatten(1))
         return self.mlp(torch.cat(parts, -1)).view(-1, K, self.action_dim)
 
@@ -98,13 +103,12 @@ class DiTProbe(nn.Module):
         return proprio.new_zeros(len(proprio), 1, self.width), proprio.new_zeros(len(proprio), self.width)
 
     def loss(self, image, proprio, actions, generator) -> torch.Tensor:
-        pixels = image.float() / 127.5 - 1
-        return self.expert.loss(actions, *self._null(proprio), generator, observation=pixels, proprio=proprio)
+        return self.expert.loss(actions, *self._null(proprio), generator, observation=to_pixels(image), proprio=proprio)
 
     def forward(self, image: torch.Tensor, proprio: torch.Tensor, oracle: torch.Tensor) -> torch.Tensor:
         return self.expert.sample(
             *self._null(proprio), self.generator, self.diffusion_steps,
-            observation=image.float() / 127.5 - 1, proprio=proprio, noise_scale=self.noise_scale,
+            observation=to_pixels(image), proprio=proprio, noise_scale=self.noise_scale,
         )
 
 
@@ -228,9 +232,11 @@ def main() -> int:
         train(net, data, held, args.steps)
     if args.save:
         torch.save(net.state_dict(), args.save)
+    if not args.episodes:
+        return 0
     task = args.task or demos[0].family
     samplers = [(s, n) for s in args.diffusion_steps for n in args.noise_scale] if args.reader == "dit" else [None]
-    for sampler in samplers if args.episodes else []:
+    for sampler in samplers:  # one closed-loop run per DDIM setting (dit), once for the regressors
         label = args.reader
         if sampler:
             net.diffusion_steps, net.noise_scale = sampler

@@ -37,11 +37,10 @@ def _rows(run_dir: Path) -> list[dict]:
 def _assert_same_weights(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor], rtol: float, atol: float) -> None:
     assert a.keys() == b.keys()
     for name in a:
-        # The key part of an attention's input-projection bias (in_proj_bias; the DiT cross-attention's
-        # kv_proj.bias) has an analytically zero gradient (softmax ignores a constant added to every key), so
-        # Adam turns float-rounding noise of ~1e-12 into steps of ~lr: those biases match to 1e-4 only. Every
-        # other tensor is held to the tolerance given.
-        tol = max(atol, 1e-4) if name.endswith(("in_proj_bias", "kv_proj.bias")) else atol
+        # The key part of an attention's in_proj_bias has an analytically zero gradient (softmax ignores a
+        # constant added to every key), so Adam turns float-rounding noise of ~1e-12 into steps of ~lr: those
+        # biases match to 1e-4 only. Every other tensor is held to the tolerance given.
+        tol = max(atol, 1e-4) if name.endswith("in_proj_bias") else atol
         torch.testing.assert_close(a[name], b[name], rtol=rtol, atol=tol, msg=name)
 
 

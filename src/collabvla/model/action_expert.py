@@ -74,7 +74,8 @@ class CrossAttention(nn.Module):
     """Multi-head attention from the action tokens (B*R, k, d) to a memory (B, M, d) shared by each chunk's R
     noisy copies (``ActionExpertConfig.noise_samples``; rows ordered as ``repeat_interleave`` lays them out).
     The memory's keys and values are projected once per chunk rather than once per copy: with the ~67 tokens of
-    the conv observation memory that projection was most of the DiT's cost (docs/model.md)."""
+    the conv observation memory that projection was most of the DiT's cost (docs/model.md). The keys carry no
+    bias: softmax ignores a constant added to every key, so such a bias would get no gradient."""
 
     def __init__(self, hidden: int, heads: int):
         super().__init__()
@@ -82,7 +83,8 @@ class CrossAttention(nn.Module):
             raise ValueError(f"action_expert.hidden_size={hidden} must be a multiple of num_heads={heads}")
         self.heads = heads
         self.q_proj = nn.Linear(hidden, hidden)
-        self.kv_proj = nn.Linear(hidden, 2 * hidden)
+        self.k_proj = nn.Linear(hidden, hidden, bias=False)
+        self.v_proj = nn.Linear(hidden, hidden)
         self.out_proj = nn.Linear(hidden, hidden)
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
@@ -91,8 +93,8 @@ class CrossAttention(nn.Module):
         if n % b:
             raise ValueError(f"cross-attention: {n} action rows are not a multiple of the memory's {b} rows")
         r, h = n // b, self.heads
-        q = self.q_proj(x).view(b, r, k, h, d // h).transpose(2, 3)  # (b, r, h, k, dh)
-        key, value = self.kv_proj(memory).view(b, 1, m, 2, h, d // h).permute(3, 0, 1, 4, 2, 5)  # (b, 1, h, m, dh)
+        q = self.q_proj(x).view(b, r, k, h, d // h).transpose(2, 3)  # (b, r, h, k, dh); keys, values (b, 1, h, m, dh)
+        key, value = (proj(memory).view(b, 1, m, h, d // h).transpose(2, 3) for proj in (self.k_proj, self.v_proj))
         weights = torch.softmax(q @ key.transpose(-1, -2) * (d // h) ** -0.5, dim=-1)  # broadcast over the r copies
         return self.out_proj((weights @ value).transpose(2, 3).reshape(n, k, d))
 
