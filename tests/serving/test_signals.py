@@ -31,12 +31,17 @@ def test_sigterm_drains_requests_in_flight() -> None:
                 os.kill(os.getpid(), signal.SIGTERM)
             waiter.join(10)
 
+    robots: list[threading.Thread] = []
+
     async def main() -> None:
         serving = asyncio.create_task(server.serve())  # installs the SIGINT/SIGTERM handlers
         await server.ready.wait()
-        threading.Thread(target=robot, args=(server.port,), daemon=True).start()
+        robots.append(threading.Thread(target=robot, args=(server.port,), daemon=True))
+        robots[0].start()
         await serving
 
     asyncio.run(asyncio.wait_for(main(), 20))
+    # The server may finish closing before the robot's thread has unpacked the reply: wait for the robot.
+    robots[0].join(15)
     assert outcome["reply"]["actions"].shape == (SPEC.chunk_size, SPEC.action_dim)
     assert signal.getsignal(signal.SIGTERM) == before  # our handler is removed again
