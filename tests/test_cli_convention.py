@@ -109,6 +109,8 @@ def _exit_code(argv: list[str]) -> int:
         (["--open-loop", "D", "--human", "scripted"], "ignore --human"),  # the default, given: still refused
         (["--context-reflection", "D", "--task", "stack_block"], "ignore --task"),
         (["--open-loop", "D", "--llm-url", "http://x"], "ignore --llm-url"),
+        (["--open-loop", "D", "--ask-threshold", "0.3"], "ignore --ask-threshold"),
+        (["--ask-threshold", "1.5"], "--ask-threshold: expected a number in [0, 1]"),
         (["--open-loop", "D", "--context-reflection", "D"], "give one of them"),
         (["--task", "fly"], "unknown task 'fly'"),
         (["--task", "all", "stack_block"], "'all' cannot be combined"),
@@ -161,6 +163,8 @@ def test_shared_validators():
         (cli_args.non_negative_float, ("0", 0.0), ("-0.1", "inf", "x")),
         (cli_args.fraction, ("0.25", 0.25), ("1", "-0.1", "x")),
         (cli_args.port, ("0", 0), ("65536", "-1", "x")),
+        (cli_args.probability, ("1", 1.0), ("1.01", "-0.1", "nan", "x")),
+        (cli_args.miss_level, ("0.05", 0.05), ("0", "1", "nan", "x")),
         (cli_args.int_range(32, 512), ("64", 64), ("16", "1024", "x")),
     ]:
         assert check(good[0]) == good[1]

@@ -84,6 +84,22 @@ def fraction(text: str) -> float:
     return value
 
 
+def probability(text: str) -> float:
+    """A probability in [0, 1] (an ask threshold)."""
+    value = _number(text, float, "a number in [0, 1]")
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    return value
+
+
+def miss_level(text: str) -> float:
+    """A miss level ε in (0, 1) (``collabvla calibrate --epsilon``)."""
+    value = _number(text, float, "a number in (0, 1)")
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}")
+    return value
+
+
 def int_range(low: int, high: int) -> Callable[[str], int]:
     """A validator for integers in ``low..high`` (both included)."""
 

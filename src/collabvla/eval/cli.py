@@ -22,6 +22,7 @@ from collabvla.cli_args import (
     add_video,
     non_negative_float,
     positive_int,
+    probability,
     usage_error,
 )
 from collabvla.sim.names import TASKS
@@ -41,9 +42,10 @@ CLOSED_LOOP: dict[str, object] = {
     "video": False,
     "name": None,
     "max_steps": None,
+    "ask_threshold": None,  # None: the checkpoint's calibrated threshold, else its config's
 }
 # Flags a mode uses besides --checkpoint, --out, --seed, --threads and --quiet (the rest of CLOSED_LOOP it refuses).
-MODE_USES = {"open_loop": set(), "context_reflection": {"llm_url", "llm_model"}}
+MODE_USES = {"open_loop": set(), "context_reflection": {"llm_url", "llm_model", "ask_threshold"}}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,6 +60,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     add_quiet(parser)
     add_llm(parser)
+    parser.add_argument(
+        "--ask-threshold",
+        type=probability,
+        default=None,
+        help="ask when p(ask) >= this (closed loop and --context-reflection; default: the checkpoint's calibrated "
+        "threshold from `collabvla calibrate`, else its config's ask_threshold)",
+    )
     loop = parser.add_argument_group("closed loop (refused by --open-loop and --context-reflection)")
     add_task(loop, help=f"task families, or all (default): {', '.join(TASKS)}")
     loop.add_argument("--episodes", type=positive_int, help="episodes per task, fixed seeds (default 10)")
@@ -156,6 +165,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
             llm_model=args.llm_model,
             name=s["name"],
             max_steps=s["max_steps"],
+            ask_threshold=s["ask_threshold"],
         )
     except ValueError as exc:
         sys.stderr.write(f"{PROG}: error: {exc}\n")
@@ -189,7 +199,12 @@ def _context_reflection(args: argparse.Namespace) -> int:
     judge = LLMJudge(JudgeConfig(args.llm_url, args.llm_model)) if args.llm_url and args.llm_model else None
     model = _load_model(args)
     results = evaluate_context_reflection(
-        model, args.context_reflection, judge=judge, seed=args.seed, progress=not args.quiet
+        model,
+        args.context_reflection,
+        judge=judge,
+        seed=args.seed,
+        progress=not args.quiet,
+        ask_threshold=args.ask_threshold,
     )
     path = write_context_reflection(results, args.out)
     print(json.dumps({k: v for k, v in results.items() if k != "examples"}, indent=2))

@@ -3,12 +3,16 @@
 On episodes never seen in training (``collabvla.data.heldout``) the model reflects on each Context Reflection
 sample; we score
 
-* the ask decision against the ground-truth label: accuracy, precision, recall, F1;
+* the ask decision against the ground-truth label: accuracy, precision, recall, F1, at the threshold the policy
+  asks at (an explicit one, else the checkpoint's calibrated one, else the config's: ``collabvla.calibration``);
 * the reflection against the reference: ROUGE-L F and token F1 (automatic), and an LLM judge's score when an
   OpenAI-compatible endpoint is configured;
 * multimodal retention: exact-match accuracy on held-out simulator-scene questions (colours, counts,
   left/right, what is in the gripper), so the claim that stage 2 keeps multimodal understanding can be checked
   against No-Tuning (a stage-1 checkpoint).
+
+``heldout_ask_scores`` gives the ask head's raw scores and labels on the same split, which ``collabvla
+calibrate`` turns into a calibrated threshold.
 """
 
 from __future__ import annotations
@@ -17,8 +21,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
+from collabvla.calibration import resolve_ask_threshold
 from collabvla.eval.judge import LLMJudge
 from collabvla.eval.metrics import ask_metrics, reflection_text_metrics, scene_qa_accuracy
 from collabvla.io import atomic_write_json
@@ -35,13 +41,20 @@ def evaluate_context_reflection(
     max_questions: int = 50,
     seed: int = 0,
     progress: bool = True,
+    ask_threshold: float | None = None,
 ) -> dict[str, Any]:
-    """Metrics of ``model`` (a ``CollabVLA``) on the held-out split of the datasets at ``roots``."""
+    """Metrics of ``model`` (a ``CollabVLA``) on the held-out split of the datasets at ``roots``.
+
+    Asks are scored at ``ask_threshold`` when given, else at the checkpoint's calibrated threshold, else at the
+    config's (``out["ask_threshold"]`` says which).
+    """
     from collabvla.data.heldout import heldout_split
     from collabvla.data.mixture import stage_dataset
 
     model.eval()
-    threshold = model.config.ask_threshold
+    threshold, threshold_source = resolve_ask_threshold(
+        model.config.ask_threshold, model.ask_calibration, ask_threshold
+    )
     refl_set = heldout_split(model.config, roots, seed=seed)
     n = min(len(refl_set), max_samples)
     labels, asks, predictions, references = [], [], [], []
@@ -55,6 +68,7 @@ def evaluate_context_reflection(
     out: dict[str, Any] = {
         "samples": n,
         "ask": ask_metrics(labels, asks) if n else None,
+        "ask_threshold": {"value": threshold, "source": threshold_source},
         "reflection": reflection_text_metrics(predictions, references) if n else None,
     }
     if judge is not None and n:
@@ -76,6 +90,28 @@ def evaluate_context_reflection(
         for r, p, y, a in list(zip(references, predictions, labels, asks, strict=True))[:20]
     ]
     return out
+
+
+def heldout_ask_scores(
+    model: Any, roots: Sequence[str | Path], *, samples: int, seed: int = 0, progress: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ask head's score p(ask) and the ground-truth ask label (True: asking was needed) of ``samples`` held-out
+    Context Reflection samples of the datasets at ``roots`` (episodes never trained on; ``heldout_split``).
+
+    Each score is what ``CollabPolicy`` compares with its threshold: ``ask_probability`` of the pooled reflection
+    the model decodes for the sample (``predict_step``).
+    """
+    from collabvla.data.data_config import DataConfig
+    from collabvla.data.heldout import heldout_split
+
+    model.eval()
+    refl_set = heldout_split(model.config, roots, data=DataConfig(heldout_samples=samples), seed=seed)
+    scores, labels = [], []
+    for i in tqdm(range(len(refl_set)), desc="ask scores", disable=not progress):
+        sample = refl_set[i]
+        scores.append(model.predict_step(sample, with_actions=False).ask_probability)
+        labels.append(bool(sample.ask))
+    return np.asarray(scores, dtype=np.float64), np.asarray(labels, dtype=bool)
 
 
 def write_context_reflection(results: dict[str, Any], out_dir: str | Path) -> Path:

@@ -52,6 +52,7 @@ class EvalConfig:
     name: str | None = None
     max_steps: int | None = None  # cap on control steps per episode (smoke tests); None: the script's budget
     human_timeout_s: float = 60.0  # seconds a terminal human has to reply
+    ask_threshold: float | None = None  # PolicyConfig.ask_threshold (None: the calibrated one, else the config's)
 
     def __post_init__(self) -> None:
         from collabvla.sim.names import TASKS
@@ -74,6 +75,8 @@ class EvalConfig:
             raise ValueError(f"noise_scale: expected >= 0, got {self.noise_scale}")
         if not self.human_timeout_s > 0:
             raise ValueError(f"human_timeout_s: expected > 0, got {self.human_timeout_s}")
+        if self.ask_threshold is not None and not 0.0 <= self.ask_threshold <= 1.0:
+            raise ValueError(f"ask_threshold: expected a number in [0, 1] or None, got {self.ask_threshold}")
 
 
 @dataclass(frozen=True)
@@ -169,7 +172,10 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
             human=human if human is not None else _make_human(worker, script),
             seed=job.seed,
             config=PolicyConfig(
-                execute_steps=cfg.execute_steps, reflect_every=cfg.reflect_every, noise_scale=cfg.noise_scale
+                execute_steps=cfg.execute_steps,
+                reflect_every=cfg.reflect_every,
+                noise_scale=cfg.noise_scale,
+                ask_threshold=cfg.ask_threshold,
             ),
         )
         policy.reset(obs["instruction"])
@@ -280,8 +286,25 @@ def evaluate(
     results = results_from_episodes(config.name or Path(checkpoint).name, logs, collaborative=use_ask)
     results["checkpoint"] = checkpoint
     results["eval_config"] = asdict(config)
+    results["ask_threshold"] = _ask_threshold(checkpoint, config)
     atomic_write_json(out / "results.json", results, indent=2)
     return results
+
+
+def _ask_threshold(checkpoint: str, config: EvalConfig) -> dict[str, Any]:
+    """The threshold the episodes asked at and where it came from (``collabvla.calibration``)."""
+    from collabvla.calibration import load_ask_calibration, resolve_ask_threshold
+    from collabvla.config import CollabVLAConfig
+    from collabvla.model.collabvla import WEIGHTS_FILE
+
+    folder = Path(checkpoint)
+    model_config = CollabVLAConfig.from_json((folder / "config.json").read_text())
+    calibration = load_ask_calibration(folder, folder / WEIGHTS_FILE)
+    value, source = resolve_ask_threshold(model_config.ask_threshold, calibration, config.ask_threshold)
+    out: dict[str, Any] = {"value": value, "source": source}
+    if calibration is not None:
+        out["calibration"] = calibration.to_dict()
+    return out
 
 
 def _use_ask(checkpoint: str) -> bool:

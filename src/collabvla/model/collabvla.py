@@ -30,6 +30,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from transformers import DynamicCache
 
+from collabvla.calibration import AskCalibration, load_ask_calibration
 from collabvla.config import CollabVLAConfig, config_diff
 from collabvla.errors import CheckpointError, InputError
 from collabvla.io import atomic_folder
@@ -131,6 +132,9 @@ class CollabVLA(nn.Module):
             proprio_dim=config.proprio_dim,
         )
         self.norm_stats: dict[str, Any] | None = None  # action/proprio normalisation, saved with the weights
+        # The checkpoint's calibrated ask threshold (`collabvla calibrate`; collabvla.calibration), read by
+        # from_pretrained and used by CollabPolicy. save_pretrained never writes it: new weights need a new one.
+        self.ask_calibration: AskCalibration | None = None
         self.stage = 0
         self.set_stage(1)
 
@@ -602,7 +606,11 @@ class CollabVLA(nn.Module):
         return {k: v.detach().contiguous().cpu() for k, v in state.items()}
 
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
-        """Write config, weights (safetensors), tokenizer and metadata atomically (temp folder + rename)."""
+        """Write config, weights (safetensors), tokenizer and metadata atomically (temp folder + rename).
+
+        The folder is replaced whole, so an ``ask_calibration.json`` there goes with it: a calibration belongs to
+        the weights it was measured on (run ``collabvla calibrate`` on the saved folder).
+        """
         target = Path(directory)
         with atomic_folder(target) as tmp:
             (tmp / CONFIG_FILE).write_text(self.config.to_json())
@@ -621,7 +629,11 @@ class CollabVLA(nn.Module):
     def from_pretrained(
         cls, directory: str | os.PathLike, *, expect_config: CollabVLAConfig | None = None
     ) -> CollabVLA:
-        """Load a folder written by ``save_pretrained``; never half-loads (errors name the file and problem)."""
+        """Load a folder written by ``save_pretrained``; never half-loads (errors name the file and problem).
+
+        An ``ask_calibration.json`` in the folder (``collabvla calibrate``) becomes ``model.ask_calibration``; one
+        made for other weights raises ``CheckpointError``.
+        """
         folder = Path(directory)
         if not folder.is_dir():
             raise CheckpointError(f"checkpoint {str(folder)!r}: no such folder")
@@ -642,6 +654,7 @@ class CollabVLA(nn.Module):
             raise CheckpointError(
                 f"checkpoint {str(folder)!r}: {WEIGHTS_FILE} is truncated or corrupt ({exc})"
             ) from None
+        calibration = load_ask_calibration(folder, folder / WEIGHTS_FILE)
         tokenizer = load_tokenizer(str(folder / TOKENIZER_DIR))
         model = cls(config, tokenizer=tokenizer, base_vocab_size=int(meta["base_vocab_size"]))
         model.set_stage(int(meta.get("stage", 1)))
@@ -658,6 +671,7 @@ class CollabVLA(nn.Module):
         state.update({k: own[k] for k in own if k.startswith(LOCALISATION_PREFIX) and k not in state})
         model.load_state_dict(state, strict=not config.backbone.pretrained_path)
         model.norm_stats = meta.get("norm_stats")
+        model.ask_calibration = calibration
         return model
 
     def export_backbone(self, directory: str | os.PathLike) -> Path:

@@ -18,6 +18,9 @@ class PolicyConfig:
     ensemble_alpha: float = 0.1
     diffusion_steps: int | None = None  # DDIM steps (None: the model config's)
     noise_scale: float = 1.0  # scale of the DDIM sampler's initial noise (0: deterministic chunks; docs/model.md)
+    # Ask when p(ask) >= this. None: the checkpoint's calibrated threshold (`collabvla calibrate`), else the model
+    # config's ask_threshold (collabvla.calibration.resolve_ask_threshold); a number here wins over both.
+    ask_threshold: float | None = None
 
     def __post_init__(self) -> None:
         if self.reflect_every < 1:
@@ -26,5 +29,7 @@ class PolicyConfig:
             raise ValueError(f"execute_steps must be >= 1, got {self.execute_steps}")
         if self.noise_scale < 0:
             raise ValueError(f"noise_scale must be >= 0, got {self.noise_scale}")
+        if self.ask_threshold is not None and not 0.0 <= self.ask_threshold <= 1.0:
+            raise ValueError(f"ask_threshold must be in [0, 1] or None, got {self.ask_threshold}")
         if self.ensemble_window < 0:
             raise ValueError(f"ensemble_window must be >= 0, got {self.ensemble_window}")

@@ -4,9 +4,10 @@ One ``step(Observation)`` per control step:
 
 1. encode the ``[NOW]`` frame; the ``[PAST]`` features are the previous step's ``[NOW]`` (cached);
 2. prefill the prompt and decode a short reflection, stopping at the first ``[ACT]`` token id;
-3. the ask head reads the pooled reflection; if it asks and a human is there, the reflection (the question)
-   goes to ``human.answer``; the reply is appended to the goal as ``<HumanTip>...</HumanTip>`` (a visual cue
-   becomes one more goal image) and a second pass runs;
+3. the ask head reads the pooled reflection; it asks when ``p(ask) >= ask_threshold`` (``PolicyConfig.ask_threshold``,
+   else the checkpoint's calibrated one, else the config's; ``collabvla.calibration``); if a human is there, the
+   reflection (the question) goes to ``human.answer``; the reply is appended to the goal as
+   ``<HumanTip>...</HumanTip>`` (a visual cue becomes one more goal image) and a second pass runs;
 4. the K ``[ACT]`` queries are filled in one parallel forward, and the DiT samples the action chunk conditioned
    on them (cross-attention) and on the reflection embedding (FiLM);
 5. the similarity-weighted ensemble (eq. 9) blends the chunk with cached predictions of the same timesteps.
@@ -27,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from collabvla.calibration import resolve_ask_threshold
 from collabvla.data.norm_stats import NormStats
 from collabvla.model.collabvla import CollabVLA
 from collabvla.model.processor import check_image, check_vector
@@ -73,6 +75,9 @@ class CollabPolicy:
         self._generator = torch.Generator().manual_seed(seed)
         self._action_stats = self._stats("action")
         self._proprio_stats = self._stats("proprio")
+        self.ask_threshold, self.ask_threshold_source = resolve_ask_threshold(
+            model.config.ask_threshold, model.ask_calibration, self.config.ask_threshold
+        )
 
     # ------------------------------------------------------------------ episode
     def reset(self, instruction: str, goal_images: tuple[np.ndarray, ...] | list[np.ndarray] = ()) -> None:
@@ -127,7 +132,7 @@ class CollabPolicy:
         if reflect:
             state, refl = self._reflect(past, now, proprio, timing)
             prob = self.model.ask_probability(refl.pooled)
-            if self.model.config.use_ask and prob >= self.model.config.ask_threshold:
+            if self.model.config.use_ask and prob >= self.ask_threshold:
                 asked, question = True, refl.text or FALLBACK_QUESTION
                 st.num_asks += 1
                 reply = self._ask(question, obs.image, timing)

@@ -18,6 +18,7 @@ from collabvla.cli_args import (
     add_variant,
     add_video,
     positive_int,
+    probability,
     usage_error,
 )
 
@@ -35,6 +36,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_video(parser)
     parser.add_argument("--execute-steps", type=positive_int, default=4, help="actions executed per chunk (4)")
     parser.add_argument("--max-steps", type=positive_int, default=None, help="cap on control steps (default: none)")
+    parser.add_argument(
+        "--ask-threshold",
+        type=probability,
+        default=None,
+        help="ask when p(ask) >= this (default: the checkpoint's calibrated threshold, else its config's)",
+    )
     add_llm(parser)
 
 
@@ -56,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
             max_steps=args.max_steps,
             llm_url=args.llm_url,
             llm_model=args.llm_model,
+            ask_threshold=args.ask_threshold,
         )
     except ValueError as exc:
         return usage_error(PROG, str(exc))
