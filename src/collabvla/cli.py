@@ -21,6 +21,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("collabvla.data.cli", "inspect training data (counts per source, contact sheet)"),
     "train": ("collabvla.train.cli", "train stage 0 (visual pre-training), 1 (action grounding) or 2 (reflection)"),
     "eval": ("collabvla.eval.cli", "closed-loop evaluation in Collab-Sim with a simulated human"),
+    "calibrate": (
+        "collabvla.eval.calibrate_cli",
+        "calibrate the ask threshold (split conformal): ask in >= 1 - ε of the cases that need it",
+    ),
     "report": ("collabvla.eval.report_cli", "render Table 2-style reports from results.json files"),
     "serve": ("collabvla.serving.cli", "serve a checkpoint over the openpi websocket protocol"),
     "run": ("collabvla.policy.run_cli", "run one episode in Collab-Sim, printing reflections and questions"),

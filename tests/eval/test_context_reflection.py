@@ -21,6 +21,7 @@ def test_context_reflection_metrics_on_the_heldout_split(tmp_path_factory):
     ask = out["ask"]
     assert ask["tp"] + ask["fp"] + ask["tn"] + ask["fn"] == 6
     assert 0.0 <= ask["accuracy"] <= 1.0
+    assert out["ask_threshold"] == {"value": model.config.ask_threshold, "source": "config"}  # no calibration
     assert 0.0 <= out["reflection"]["rouge_l_f"] <= 1.0
     assert out["multimodal_retention"]["questions"] >= 1
     assert 0.0 <= out["multimodal_retention"]["accuracy"] <= 1.0

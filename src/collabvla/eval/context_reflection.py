@@ -18,6 +18,7 @@ calibrate`` turns into a calibrated threshold.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -92,9 +93,26 @@ def evaluate_context_reflection(
     return out
 
 
+@dataclass(frozen=True)
+class AskScores:
+    """The ask head's scores on held-out samples: ``scores[i]`` = p(ask), ``labels[i]`` = asking was needed, and
+    where each sample comes from (``episodes[i]``, ``frames[i]``: its demo index and timestep in the split)."""
+
+    scores: np.ndarray
+    labels: np.ndarray
+    episodes: np.ndarray
+    frames: np.ndarray
+
+    def distinct(self, label: bool) -> dict[str, int]:
+        """How many samples of ``label``, and how many distinct episodes and (episode, frame) cases they come from."""
+        keep = self.labels == label
+        cases = set(zip(self.episodes[keep].tolist(), self.frames[keep].tolist(), strict=True))
+        return {"samples": int(keep.sum()), "episodes": len({e for e, _ in cases}), "cases": len(cases)}
+
+
 def heldout_ask_scores(
     model: Any, roots: Sequence[str | Path], *, samples: int, seed: int = 0, progress: bool = True
-) -> tuple[np.ndarray, np.ndarray]:
+) -> AskScores:
     """The ask head's score p(ask) and the ground-truth ask label (True: asking was needed) of ``samples`` held-out
     Context Reflection samples of the datasets at ``roots`` (episodes never trained on; ``heldout_split``).
 
@@ -111,7 +129,13 @@ def heldout_ask_scores(
         sample = refl_set[i]
         scores.append(model.predict_step(sample, with_actions=False).ask_probability)
         labels.append(bool(sample.ask))
-    return np.asarray(scores, dtype=np.float64), np.asarray(labels, dtype=bool)
+    recipes = refl_set.recipes[: len(scores)]
+    return AskScores(
+        scores=np.asarray(scores, dtype=np.float64),
+        labels=np.asarray(labels, dtype=bool),
+        episodes=np.asarray([r.demo for r in recipes], dtype=np.int64),
+        frames=np.asarray([r.t for r in recipes], dtype=np.int64),
+    )
 
 
 def write_context_reflection(results: dict[str, Any], out_dir: str | Path) -> Path:

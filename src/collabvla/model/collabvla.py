@@ -627,12 +627,17 @@ class CollabVLA(nn.Module):
 
     @classmethod
     def from_pretrained(
-        cls, directory: str | os.PathLike, *, expect_config: CollabVLAConfig | None = None
+        cls,
+        directory: str | os.PathLike,
+        *,
+        expect_config: CollabVLAConfig | None = None,
+        with_calibration: bool = True,
     ) -> CollabVLA:
         """Load a folder written by ``save_pretrained``; never half-loads (errors name the file and problem).
 
         An ``ask_calibration.json`` in the folder (``collabvla calibrate``) becomes ``model.ask_calibration``; one
-        made for other weights raises ``CheckpointError``.
+        made for other weights raises ``CheckpointError``. ``with_calibration=False`` leaves it unread (``None``),
+        as ``collabvla calibrate`` does before it writes a new one.
         """
         folder = Path(directory)
         if not folder.is_dir():
@@ -654,7 +659,7 @@ class CollabVLA(nn.Module):
             raise CheckpointError(
                 f"checkpoint {str(folder)!r}: {WEIGHTS_FILE} is truncated or corrupt ({exc})"
             ) from None
-        calibration = load_ask_calibration(folder, folder / WEIGHTS_FILE)
+        calibration = load_ask_calibration(folder, folder / WEIGHTS_FILE) if with_calibration else None
         tokenizer = load_tokenizer(str(folder / TOKENIZER_DIR))
         model = cls(config, tokenizer=tokenizer, base_vocab_size=int(meta["base_vocab_size"]))
         model.set_stage(int(meta.get("stage", 1)))
