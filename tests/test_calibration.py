@@ -9,6 +9,7 @@ import pytest
 
 from collabvla.calibration import (
     AskCalibration,
+    TooFewCasesError,
     calibrate_and_verify,
     calibrate_ask_threshold,
     clopper_pearson,
@@ -78,7 +79,7 @@ def test_threshold_is_the_kth_smallest_score():
 def test_too_few_cases_raise_naming_how_many_epsilon_needs():
     assert min_calibration_cases(0.1) == 9 and min_calibration_cases(0.05) == 19 and min_calibration_cases(0.3) == 3
     calibrate_ask_threshold(np.linspace(0, 1, 9), 0.1)  # exactly enough
-    with pytest.raises(ConfigError, match="at least 9"):
+    with pytest.raises(TooFewCasesError, match="at least 9"):
         calibrate_ask_threshold(np.linspace(0, 1, 8), 0.1)
     with pytest.raises(ConfigError, match="at least 19"):
         calibrate_ask_threshold([], 0.05)

@@ -29,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from fractions import Fraction
@@ -43,6 +44,10 @@ from collabvla.io import atomic_write_json
 CALIBRATION_FILE = "ask_calibration.json"
 CALIBRATION_VERSION = 1
 CONFIDENCE = 0.95  # of the Clopper-Pearson intervals the verification prints
+
+
+class TooFewCasesError(ConfigError):
+    """Fewer calibration cases that need help than ε needs for a finite threshold (n < 1/ε - 1)."""
 
 
 # ---------------------------------------------------------------------------------------------- the calibration
@@ -119,7 +124,7 @@ class AskCalibration:
 
 def check_epsilon(epsilon: float) -> float:
     """``epsilon`` if it is a miss level in (0, 1), else a ``ConfigError``."""
-    if isinstance(epsilon, bool) or not isinstance(epsilon, int | float) or not 0.0 < epsilon < 1.0:
+    if isinstance(epsilon, bool) or not isinstance(epsilon, numbers.Real) or not 0.0 < epsilon < 1.0:
         raise ConfigError(f"epsilon: expected a miss level in (0, 1), got {epsilon!r}")
     return float(epsilon)
 
@@ -151,14 +156,14 @@ def calibrate_ask_threshold(
     With the n scores sorted, the threshold is the k-th smallest, k = floor(ε (n + 1)). Asking when
     ``score >= threshold`` then misses a new exchangeable needing case with probability k/(n+1) <= ε for
     continuous scores (at most that with ties): coverage in [1 - ε, 1 - ε + 1/(n+1)). Raises ``ConfigError``
-    when k = 0, i.e. n < 1/ε - 1, naming how many cases ε needs.
+    when k = 0, i.e. n < 1/ε - 1, naming how many cases ε needs (``TooFewCasesError``).
     """
     epsilon = check_epsilon(epsilon)
     values = np.sort(_scores(scores, "calibration scores"))
     n = int(values.size)
     k = conformal_rank(n, epsilon)
     if k == 0:
-        raise ConfigError(
+        raise TooFewCasesError(
             f"epsilon={epsilon}: {n} calibration cases that need help are too few for a finite threshold; "
             f"split conformal needs n >= 1/ε - 1, i.e. at least {min_calibration_cases(epsilon)}"
         )
@@ -433,6 +438,7 @@ __all__ = [
     "CalibrationRun",
     "CoverageCheck",
     "RateCheck",
+    "TooFewCasesError",
     "calibrate_and_verify",
     "calibrate_ask_threshold",
     "check_epsilon",

@@ -85,7 +85,7 @@ def test_a_folder_that_is_not_a_checkpoint_or_a_dataset_is_refused(tmp_path, dat
 def test_too_few_needing_samples_for_epsilon_say_how_many_it_needs(checkpoint, dataset, capsys):
     assert _calibrate(checkpoint, dataset, "--epsilon", "0.01") == 2
     err = capsys.readouterr().err
-    assert "too few" in err and "at least 99" in err and len(err.strip().splitlines()) == 1
+    assert "too few" in err and "at least 99" in err and "--samples" in err and len(err.strip().splitlines()) == 1
     assert not (checkpoint / CALIBRATION_FILE).exists()
 
 

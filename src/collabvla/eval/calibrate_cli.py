@@ -109,9 +109,13 @@ def run(args: argparse.Namespace) -> int:
         return _fail(str(exc))
     if not model.config.use_ask:
         return _fail(f"--checkpoint {args.checkpoint!r}: a No-Ask model (config.use_ask=false) never asks")
+    from collabvla.calibration import TooFewCasesError
+
     try:
         run_, report = calibrate_checkpoint(model, args)
-    except ValueError as exc:  # too few samples that need help, no held-out episodes, ...
+    except TooFewCasesError as exc:
+        return _fail(f"{exc} (score more with --samples, or hold out less with --heldout-fraction)")
+    except ValueError as exc:  # no held-out episodes, a dataset of another robot, ...
         return _fail(str(exc))
     return _write(args, run_, report)
 
