@@ -112,6 +112,10 @@ class ActionExpertConfig:
     conv_channels: int = 32
     conv_keypoints: int = 64
     noise_samples: int = 1  # noisy copies of each chunk per step in L_diff (action_expert.py)
+    # Tanh gates at 0 on what the DiT reads of z and of the reflection (our addition, off by default;
+    # action_expert.py): the DiT starts unconditioned, as DataConfig.action_frames trains it, and takes the
+    # condition in as far as the conditioned samples' L_diff opens the gates (Flamingo's gated cross-attention).
+    condition_gate: bool = False
 
     def __post_init__(self) -> None:
         if self.noise_samples < 1:

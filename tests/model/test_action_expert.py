@@ -240,3 +240,24 @@ def test_conv_observation_memory_reads_the_proprio_as_a_token(inputs):
     assert not torch.allclose(a, b, atol=1e-4)
     with pytest.raises(ValueError, match="needs \\(B, 5\\) proprioception"):
         dit(x, t, z, r, pixels)
+
+
+def test_closed_condition_gates_make_the_dit_ignore_z_and_the_reflection(inputs):
+    x, t, z, r = inputs
+    dit = _expert(condition_gate=True)
+    with torch.no_grad():
+        torch.testing.assert_close(dit(x, t, z, r), dit(x, t, torch.zeros_like(z), torch.zeros_like(r)))
+    loss = dit.train().loss(x, z, r, torch.Generator().manual_seed(0))
+    loss.backward()
+    gates = [dit.memory_gate] + [block.film.gate for block in dit.blocks]
+    assert all(g.grad is not None and float(g.grad.abs()) > 0 for g in gates)  # the condition can come in
+    with torch.no_grad():
+        for g in gates:
+            g.fill_(0.5)
+        a, b = dit.eval()(x, t, z, r), dit(x, t, z + torch.randn_like(z), r + torch.randn_like(r))
+    assert not torch.allclose(a, b, atol=1e-4)  # open gates condition the actions again
+
+
+def test_condition_gates_are_off_by_default(inputs):
+    dit = _expert()
+    assert dit.memory_gate is None and all(block.film.gate is None for block in dit.blocks)

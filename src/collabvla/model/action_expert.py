@@ -21,6 +21,12 @@ pretrained VLM; a VLM trained from scratch on ~100 demos did not learn to route 
 quickstart data the sampled actions moved by 0.003 when the images were swapped, by 0.2 when the proprio was;
 docs/model.md).
 
+Condition gates (``ActionExpertConfig.condition_gate``, our addition, off by default): what the DiT reads of
+z and of the reflection is scaled by tanh(g), one learned scalar g per path and block, initialised at 0, as
+Flamingo gates its new cross-attention layers. ``DataConfig.action_frames`` trains the DiT on many frames with
+z and the reflection at zero; with the gates closed the conditioned samples see the same DiT, and the
+condition comes in only as far as their L_diff opens the gates.
+
 Schedules and samplers are diffusers': DDPM for training (many timesteps), DDIM for sampling (few steps).
 Schedulers hold per-call state, so one is created per sampling call and never kept on the module.
 """
@@ -58,16 +64,23 @@ def grid_embedding(n: int, dim: int) -> torch.Tensor:
 
 
 class FiLM(nn.Module):
-    """Per-block FiLM from the reflection embedding: (gamma, beta) for each of the block's 3 sub-layers."""
+    """Per-block FiLM from the reflection embedding: (gamma, beta) for each of the block's 3 sub-layers.
 
-    def __init__(self, cond_dim: int, hidden: int):
+    ``gated`` (``ActionExpertConfig.condition_gate``): (gamma, beta) are scaled by tanh(g), g a learned scalar
+    initialised at 0, so the block starts unmodulated whatever the reflection."""
+
+    def __init__(self, cond_dim: int, hidden: int, gated: bool = False):
         super().__init__()
         self.proj = nn.Linear(cond_dim, 6 * hidden)
         nn.init.normal_(self.proj.weight, std=0.02)
         nn.init.zeros_(self.proj.bias)
+        self.gate = nn.Parameter(torch.zeros(())) if gated else None
 
     def forward(self, reflection: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return self.proj(reflection)[:, None, :].chunk(6, dim=-1)
+        out = self.proj(reflection)
+        if self.gate is not None:
+            out = torch.tanh(self.gate) * out
+        return out[:, None, :].chunk(6, dim=-1)
 
 
 class CrossAttention(nn.Module):
@@ -102,7 +115,9 @@ class CrossAttention(nn.Module):
 class DiTBlock(nn.Module):
     """Self-attention, cross-attention to the latent action tokens, MLP; each pre-normed and FiLM-modulated."""
 
-    def __init__(self, hidden: int, heads: int, mlp_ratio: float, cond_dim: int, use_film: bool):
+    def __init__(
+        self, hidden: int, heads: int, mlp_ratio: float, cond_dim: int, use_film: bool, gated: bool = False
+    ):
         super().__init__()
         self.norm1 = nn.LayerNorm(hidden, elementwise_affine=False)
         self.self_attn = nn.MultiheadAttention(hidden, heads, batch_first=True)
@@ -112,7 +127,7 @@ class DiTBlock(nn.Module):
         self.mlp = nn.Sequential(
             nn.Linear(hidden, int(hidden * mlp_ratio)), nn.GELU(), nn.Linear(int(hidden * mlp_ratio), hidden)
         )
-        self.film = FiLM(cond_dim, hidden) if use_film else None
+        self.film = FiLM(cond_dim, hidden, gated) if use_film else None
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, reflection: torch.Tensor | None) -> torch.Tensor:
         if self.film is not None and reflection is not None:
@@ -154,6 +169,8 @@ class ActionExpert(nn.Module):
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         self.memory_in = nn.Linear(cond_dim, d)
         self.memory_pos = nn.Parameter(torch.randn(num_latents, d) * 0.02)
+        # condition_gate: z enters the memory as tanh(g) * memory_in(z), g = 0 at first (the memory_pos stay)
+        self.memory_gate = nn.Parameter(torch.zeros(())) if config.condition_gate else None
         self.num_observation_tokens = 0
         if config.observation_memory and config.observation_encoder == "conv":
             self.keypoints = KeypointEncoder(d, config.conv_channels, config.conv_keypoints)
@@ -167,7 +184,8 @@ class ActionExpert(nn.Module):
             # initialised with 2-D sin-cos codes of the token grid (MAE's), so attention can read where a token is
             self.observation_pos = nn.Parameter(grid_embedding(self.num_observation_tokens, d))
         self.blocks = nn.ModuleList(
-            DiTBlock(d, config.num_heads, config.mlp_ratio, cond_dim, config.use_film) for _ in range(config.num_layers)
+            DiTBlock(d, config.num_heads, config.mlp_ratio, cond_dim, config.use_film, config.condition_gate)
+            for _ in range(config.num_layers)
         )
         self.norm_out = nn.LayerNorm(d)
         self.action_out = nn.Linear(d, action_dim)
@@ -189,7 +207,10 @@ class ActionExpert(nn.Module):
         ``observation``: with the observation memory, the [NOW] frame's patch features (B, P, d_vision)
         (``"patches"``) or its pixels (B, 3, S, S) (``"conv"``, which also reads ``proprio`` (B, proprio_dim)
         as one token when built with ``proprio_dim``); ignored when the memory is off."""
-        memory = self.memory_in(latent_actions) + self.memory_pos[None, : latent_actions.shape[1]]
+        latent = self.memory_in(latent_actions)
+        if self.memory_gate is not None:
+            latent = torch.tanh(self.memory_gate) * latent
+        memory = latent + self.memory_pos[None, : latent_actions.shape[1]]
         if not self.num_observation_tokens:
             return memory
         if self.reads_pixels:
