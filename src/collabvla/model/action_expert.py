@@ -115,9 +115,7 @@ class CrossAttention(nn.Module):
 class DiTBlock(nn.Module):
     """Self-attention, cross-attention to the latent action tokens, MLP; each pre-normed and FiLM-modulated."""
 
-    def __init__(
-        self, hidden: int, heads: int, mlp_ratio: float, cond_dim: int, use_film: bool, gated: bool = False
-    ):
+    def __init__(self, hidden: int, heads: int, mlp_ratio: float, cond_dim: int, use_film: bool, gated: bool = False):
         super().__init__()
         self.norm1 = nn.LayerNorm(hidden, elementwise_affine=False)
         self.self_attn = nn.MultiheadAttention(hidden, heads, batch_first=True)
