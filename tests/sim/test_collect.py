@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -24,6 +26,12 @@ def flaky_expert(task: str, variant: str, seed: int, image_size: int = 64):
         success=seed % 3 != 1,
         instruction=f"{task} #{seed}",
     )
+
+
+def slow_first_expert(task: str, variant: str, seed: int, image_size: int = 64):
+    """Seed 0 takes longest, so with two workers the later seeds finish before it."""
+    time.sleep(1.0 if seed == 0 else 0.05)
+    return flaky_expert(task, variant, seed, image_size)
 
 
 def failing_expert(task: str, variant: str, seed: int, image_size: int = 64):
@@ -100,6 +108,16 @@ def test_two_robots_two_datasets_with_worker_processes(tmp_path):
     assert set(report.datasets) == {"fetch", "panda"}
     assert _seeds(tmp_path / "demos" / "fetch") == [("pick_item", 0), ("pick_item", 2)]
     assert _seeds(tmp_path / "demos" / "panda") == [("stack_block", 0), ("stack_block", 2)]
+
+
+def test_worker_processes_write_episodes_in_the_order_the_jobs_were_handed_out(tmp_path):
+    report = collect(
+        _config(tmp_path, tasks=("stack_block",), episodes=4, workers=2), expert_fn=slow_first_expert, progress=False
+    )
+    assert report.ok, report.summary()
+    ds = LeRobotEpisodes(tmp_path / "demos")
+    # seeds 0, 2, 3, 5 succeed (1 and 4 fail); seed 0 finished last but is written first, as one worker writes
+    assert [ds.episode_meta(i)["collabvla/seed"] for i in range(len(ds))] == [0, 2, 3, 5]
 
 
 @pytest.mark.parametrize(

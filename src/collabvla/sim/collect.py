@@ -19,7 +19,9 @@ written.
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import itertools
 import multiprocessing as mp
 import os
 import queue
@@ -304,36 +306,45 @@ def _run_inline(config, expert, sched, handle, guard) -> None:
 
 
 def _run_pool(config, expert, sched, handle, guard) -> None:
+    """Run the jobs on worker processes, handling (writing) the results in the order the jobs were handed out,
+    whichever worker finishes first, and handing out the next job only when one is handled. The sequence of
+    jobs, and so a dataset's episode order and everything seeded from it (the training recipes), is then the
+    same on every run and machine; a worker may wait for a slow job ahead of its own, which the window of
+    jobs kept in flight (4 per worker) mostly hides."""
     results: queue.Queue = queue.Queue()
     pool = mp.get_context("spawn").Pool(config.workers, initializer=_init_worker)
-    in_flight = 0
+    order: collections.deque[int] = collections.deque()  # tickets of the jobs handed out and not yet handled
+    arrived: dict[int, tuple] = {}  # ticket -> (job, record) of finished jobs waiting for their turn
+    tickets = itertools.count()
     try:
 
-        def submit() -> bool:
+        def submit() -> None:
             job = sched.next_job()
             if job is None:
-                return False
+                return
+            ticket = next(tickets)
+            order.append(ticket)
             pool.apply_async(
                 expert,
                 (job.task, config.variant, job.seed),
                 _expert_kwargs(config, job),
-                callback=lambda rec, job=job: results.put((job, rec, None)),
-                error_callback=lambda exc, job=job: results.put((job, None, exc)),
+                callback=lambda rec, job=job, ticket=ticket: results.put((ticket, job, rec, None)),
+                error_callback=lambda exc, job=job, ticket=ticket: results.put((ticket, job, None, exc)),
             )
-            return True
 
-        for _ in range(2 * config.workers):  # keep every worker busy, one job queued behind each
-            in_flight += submit()
-        while in_flight:
+        for _ in range(4 * config.workers):
+            submit()
+        while order:
             try:
-                job, record, exc = results.get(timeout=0.2)
+                ticket, job, record, exc = results.get(timeout=0.2)
             except queue.Empty:
                 continue
-            in_flight -= 1
             if exc is not None:
                 raise _ExpertRaised(_describe(config, job, exc))
-            handle(job, record, guard)
-            in_flight += submit()
+            arrived[ticket] = (job, record)
+            while order and order[0] in arrived:
+                handle(*arrived.pop(order.popleft()), guard)
+                submit()
         pool.close()
         pool.join()
     finally:
