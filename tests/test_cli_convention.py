@@ -110,6 +110,7 @@ def _exit_code(argv: list[str]) -> int:
         (["--context-reflection", "D", "--task", "stack_block"], "ignore --task"),
         (["--open-loop", "D", "--llm-url", "http://x"], "ignore --llm-url"),
         (["--open-loop", "D", "--ask-threshold", "0.3"], "ignore --ask-threshold"),
+        (["--open-loop", "D", "--no-ensemble"], "ignore --no-ensemble"),
         (["--ask-threshold", "1.5"], "--ask-threshold: expected a number in [0, 1]"),
         (["--open-loop", "D", "--context-reflection", "D"], "give one of them"),
         (["--task", "fly"], "unknown task 'fly'"),

@@ -103,3 +103,17 @@ def test_eval_cli_refuses_a_missing_checkpoint(tmp_path):
         text=True,
     )
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1
+
+
+def test_no_ensemble_reaches_the_eval_config():
+    import argparse
+
+    from collabvla.eval.cli import add_arguments, closed_loop_settings
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    base = ["--checkpoint", "c", "--out", "o"]
+    assert closed_loop_settings(parser.parse_args(base))["ensemble"] is True
+    assert closed_loop_settings(parser.parse_args([*base, "--no-ensemble"]))["ensemble"] is False
+    assert EvalConfig(tasks=("stack_block",)).ensemble
+    assert not EvalConfig(tasks=("stack_block",), ensemble=False).ensemble

@@ -39,6 +39,7 @@ CLOSED_LOOP: dict[str, object] = {
     "execute_steps": 4,
     "reflect_every": 1,
     "noise_scale": 1.0,
+    "ensemble": True,
     "video": False,
     "name": None,
     "max_steps": None,
@@ -78,6 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     loop.add_argument("--reflect-every", type=positive_int, help="decode a new reflection every N steps (default 1)")
     loop.add_argument("--noise-scale", type=non_negative_float,
                       help="scale of the DiT sampler's initial noise (default 1; 0: deterministic chunks)")
+    loop.add_argument("--no-ensemble", dest="ensemble", action="store_const", const=False, default=None,
+                      help="execute each chunk as sampled, without the similarity-weighted ensemble (eq. 9)")
     add_video(loop, default=None)
     loop.add_argument("--name", default=None, help="model name in the results (default: checkpoint folder)")
     loop.add_argument("--max-steps", type=positive_int, help="cap control steps per episode (smoke tests)")
@@ -116,7 +119,7 @@ def mode_error(args: argparse.Namespace) -> str | None:
 
 
 def _flag(dest: str) -> str:
-    return "--" + dest.replace("_", "-")
+    return "--no-ensemble" if dest == "ensemble" else "--" + dest.replace("_", "-")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -159,6 +162,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
             execute_steps=s["execute_steps"],
             reflect_every=s["reflect_every"],
             noise_scale=s["noise_scale"],
+            ensemble=s["ensemble"],
             video=s["video"],
             threads=args.threads or 1,
             llm_url=args.llm_url,

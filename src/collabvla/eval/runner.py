@@ -45,6 +45,7 @@ class EvalConfig:
     execute_steps: int = 4
     reflect_every: int = 1
     noise_scale: float = 1.0  # the DiT sampler's initial noise (PolicyConfig.noise_scale; 0: deterministic)
+    ensemble: bool = True  # the similarity-weighted chunk ensemble (eq. 9; PolicyConfig.ensemble); False: raw chunks
     video: bool = False
     threads: int = 1
     llm_url: str | None = None
@@ -175,6 +176,7 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
                 execute_steps=cfg.execute_steps,
                 reflect_every=cfg.reflect_every,
                 noise_scale=cfg.noise_scale,
+                ensemble=cfg.ensemble,
                 ask_threshold=cfg.ask_threshold,
             ),
         )
