@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import itertools
 import multiprocessing as mp
 import os
 import queue
@@ -313,37 +312,36 @@ def _run_pool(config, expert, sched, handle, guard) -> None:
     jobs kept in flight (4 per worker) mostly hides."""
     results: queue.Queue = queue.Queue()
     pool = mp.get_context("spawn").Pool(config.workers, initializer=_init_worker)
-    order: collections.deque[int] = collections.deque()  # tickets of the jobs handed out and not yet handled
-    arrived: dict[int, tuple] = {}  # ticket -> (job, record) of finished jobs waiting for their turn
-    tickets = itertools.count()
+    order: collections.deque[_Job] = collections.deque()  # jobs handed out and not yet handled (each is unique)
+    arrived: dict[_Job, EpisodeRecord] = {}  # finished jobs waiting for their turn
     try:
 
         def submit() -> None:
             job = sched.next_job()
             if job is None:
                 return
-            ticket = next(tickets)
-            order.append(ticket)
+            order.append(job)
             pool.apply_async(
                 expert,
                 (job.task, config.variant, job.seed),
                 _expert_kwargs(config, job),
-                callback=lambda rec, job=job, ticket=ticket: results.put((ticket, job, rec, None)),
-                error_callback=lambda exc, job=job, ticket=ticket: results.put((ticket, job, None, exc)),
+                callback=lambda rec, job=job: results.put((job, rec, None)),
+                error_callback=lambda exc, job=job: results.put((job, None, exc)),
             )
 
         for _ in range(4 * config.workers):
             submit()
         while order:
             try:
-                ticket, job, record, exc = results.get(timeout=0.2)
+                job, record, exc = results.get(timeout=0.2)
             except queue.Empty:
                 continue
             if exc is not None:
                 raise _ExpertRaised(_describe(config, job, exc))
-            arrived[ticket] = (job, record)
+            arrived[job] = record
             while order and order[0] in arrived:
-                handle(*arrived.pop(order.popleft()), guard)
+                head = order.popleft()
+                handle(head, arrived.pop(head), guard)
                 submit()
         pool.close()
         pool.join()
