@@ -113,7 +113,7 @@ def test_no_ensemble_reaches_the_eval_config():
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     base = ["--checkpoint", "c", "--out", "o"]
-    assert closed_loop_settings(parser.parse_args(base))["ensemble"] is True
-    assert closed_loop_settings(parser.parse_args([*base, "--no-ensemble"]))["ensemble"] is False
+    assert closed_loop_settings(parser.parse_args(base))["no_ensemble"] is False
+    assert closed_loop_settings(parser.parse_args([*base, "--no-ensemble"]))["no_ensemble"] is True
     assert EvalConfig(tasks=("stack_block",)).ensemble
     assert not EvalConfig(tasks=("stack_block",), ensemble=False).ensemble

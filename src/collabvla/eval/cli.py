@@ -39,7 +39,7 @@ CLOSED_LOOP: dict[str, object] = {
     "execute_steps": 4,
     "reflect_every": 1,
     "noise_scale": 1.0,
-    "ensemble": True,
+    "no_ensemble": False,
     "video": False,
     "name": None,
     "max_steps": None,
@@ -79,7 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     loop.add_argument("--reflect-every", type=positive_int, help="decode a new reflection every N steps (default 1)")
     loop.add_argument("--noise-scale", type=non_negative_float,
                       help="scale of the DiT sampler's initial noise (default 1; 0: deterministic chunks)")
-    loop.add_argument("--no-ensemble", dest="ensemble", action="store_const", const=False, default=None,
+    loop.add_argument("--no-ensemble", action="store_const", const=True, default=None,
                       help="execute each chunk as sampled, without the similarity-weighted ensemble (eq. 9)")
     add_video(loop, default=None)
     loop.add_argument("--name", default=None, help="model name in the results (default: checkpoint folder)")
@@ -119,7 +119,7 @@ def mode_error(args: argparse.Namespace) -> str | None:
 
 
 def _flag(dest: str) -> str:
-    return "--no-ensemble" if dest == "ensemble" else "--" + dest.replace("_", "-")
+    return "--" + dest.replace("_", "-")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -162,7 +162,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
             execute_steps=s["execute_steps"],
             reflect_every=s["reflect_every"],
             noise_scale=s["noise_scale"],
-            ensemble=s["ensemble"],
+            ensemble=not s["no_ensemble"],
             video=s["video"],
             threads=args.threads or 1,
             llm_url=args.llm_url,

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from collabvla.config import CollabVLAConfig
 from collabvla.eval.metrics import EpisodeLog, results_from_episodes
 from collabvla.io import atomic_write_json
 from collabvla.policy.human import HUMANS, make_human
@@ -284,35 +285,27 @@ def evaluate(
         bar.close()
         stream.close()
     logs.sort(key=lambda lg: (config.tasks.index(lg.task), lg.seed))
-    use_ask = _use_ask(checkpoint)
-    results = results_from_episodes(config.name or Path(checkpoint).name, logs, collaborative=use_ask)
+    model_config = CollabVLAConfig.from_json((Path(checkpoint) / "config.json").read_text())
+    results = results_from_episodes(config.name or Path(checkpoint).name, logs, collaborative=model_config.use_ask)
     results["checkpoint"] = checkpoint
     results["eval_config"] = asdict(config)
-    results["ask_threshold"] = _ask_threshold(checkpoint, config)
+    results["ask_threshold"] = _ask_threshold(checkpoint, model_config, config)
     atomic_write_json(out / "results.json", results, indent=2)
     return results
 
 
-def _ask_threshold(checkpoint: str, config: EvalConfig) -> dict[str, Any]:
+def _ask_threshold(checkpoint: str, model_config: CollabVLAConfig, config: EvalConfig) -> dict[str, Any]:
     """The threshold the episodes asked at and where it came from (``collabvla.calibration``)."""
     from collabvla.calibration import load_ask_calibration, resolve_ask_threshold
-    from collabvla.config import CollabVLAConfig
     from collabvla.model.collabvla import WEIGHTS_FILE
 
     folder = Path(checkpoint)
-    model_config = CollabVLAConfig.from_json((folder / "config.json").read_text())
     calibration = load_ask_calibration(folder, folder / WEIGHTS_FILE)
     value, source = resolve_ask_threshold(model_config.ask_threshold, calibration, config.ask_threshold)
     out: dict[str, Any] = {"value": value, "source": source}
     if calibration is not None:
         out["calibration"] = calibration.to_dict()
     return out
-
-
-def _use_ask(checkpoint: str) -> bool:
-    from collabvla.config import CollabVLAConfig
-
-    return CollabVLAConfig.from_json((Path(checkpoint) / "config.json").read_text()).use_ask
 
 
 def _iterate(checkpoint: str, config: EvalConfig, out: Path, todo: list[EpisodeJob]) -> Iterator[EpisodeLog]:
