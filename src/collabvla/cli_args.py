@@ -76,28 +76,27 @@ def non_negative_float(text: str) -> float:
     return value
 
 
+def _in_interval(text: str, shown: str, low_open: bool, high_open: bool) -> float:
+    """``text`` as a number in the interval ``shown`` ("[0, 1)" and the like) between 0 and 1."""
+    value = _number(text, float, f"a number in {shown}")
+    if not ((0 < value) if low_open else (0 <= value)) or not ((value < 1) if high_open else (value <= 1)):
+        raise argparse.ArgumentTypeError(f"expected a number in {shown}, got {text!r}")
+    return value
+
+
 def fraction(text: str) -> float:
     """A share in [0, 1)."""
-    value = _number(text, float, "a number in [0, 1)")
-    if not 0 <= value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
-    return value
+    return _in_interval(text, "[0, 1)", low_open=False, high_open=True)
 
 
 def probability(text: str) -> float:
     """A probability in [0, 1] (an ask threshold)."""
-    value = _number(text, float, "a number in [0, 1]")
-    if not 0 <= value <= 1:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
-    return value
+    return _in_interval(text, "[0, 1]", low_open=False, high_open=False)
 
 
 def miss_level(text: str) -> float:
     """A miss level ε in (0, 1) (``collabvla calibrate --epsilon``)."""
-    value = _number(text, float, "a number in (0, 1)")
-    if not 0 < value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}")
-    return value
+    return _in_interval(text, "(0, 1)", low_open=True, high_open=True)
 
 
 def int_range(low: int, high: int) -> Callable[[str], int]:
