@@ -94,6 +94,14 @@ def probability(text: str) -> float:
     return _in_interval(text, "[0, 1]", low_open=False, high_open=False)
 
 
+def probabilities(text: str) -> list[float]:
+    """Comma-separated probabilities in [0, 1] (``collabvla eval --ask-thresholds``)."""
+    items = [item.strip() for item in text.split(",")]
+    if not all(items):
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers in [0, 1], got {text!r}")
+    return [probability(item) for item in items]
+
+
 def miss_level(text: str) -> float:
     """A miss level ε in (0, 1) (``collabvla calibrate --epsilon``)."""
     return _in_interval(text, "(0, 1)", low_open=True, high_open=True)
@@ -165,9 +173,11 @@ def add_task(
     default: Any = None,
     required: bool = False,
     help: str | None = None,
+    flag: str = "--task",
 ) -> None:
     """``--task NAME [NAME ...]``: families (a tuple; ``all`` expands to every family), or with ``many=False``
-    ``--task NAME``: exactly one (a str; a second name is an unrecognised argument).
+    ``--task NAME``: exactly one (a str; a second name is an unrecognised argument). ``flag`` renames the option
+    (``collabvla calibrate --rollouts``).
 
     ``default`` is stored as given (``add_task(p, default=TASKS)`` for "every family unless told").
     """
@@ -176,7 +186,7 @@ def add_task(
     names = ", ".join(TASKS)
     text = help or (f"task families, or {ALL}: {names}" if many else f"the task family: {names}")
     parser.add_argument(
-        "--task",
+        flag,
         nargs="+" if many else None,
         action=TaskAction,
         many=many,

@@ -94,3 +94,70 @@ def test_a_no_ask_model_is_refused(tmp_path, dataset, capsys):
     ckpt = CollabVLA(scene_config(max_reflection_tokens=2).with_ablation("no_ask")).save_pretrained(tmp_path / "na")
     assert _calibrate(ckpt, dataset, "--epsilon", "0.2") == 2
     assert "never asks" in capsys.readouterr().err
+
+
+def _rollout_log(variant: str, seed: int, max_ask: float, error: str | None = None):
+    from collabvla.eval.metrics import EpisodeLog
+
+    return EpisodeLog(task="open_close_drawer", variant=variant, seed=seed, success=False, subgoal_fraction=0.0,
+                      wall_time_s=1.0, num_candidates=2 if variant == "ambiguous" else None,
+                      max_ask_probability=max_ask, error=error)
+
+
+@pytest.fixture
+def fake_rollouts(monkeypatch):
+    """``evaluate`` replaced by episodes whose highest p(ask) is known: ambiguous ones score 0.6-0.99, basic 0-0.39."""
+    from collabvla.eval import runner
+
+    played = []
+
+    def evaluate(checkpoint, config, out_dir, progress=True):
+        played.append(config)
+        scores = {"ambiguous": (0.6, 0.99), "basic": (0.0, 0.39)}[config.variant]
+        logs = [_rollout_log(config.variant, config.base_seed + i, float(s))
+                for i, s in enumerate(torch.linspace(*scores, config.episodes).tolist())]
+        return {"episode_logs": [lg.to_dict() for lg in logs]}
+
+    monkeypatch.setattr(runner, "evaluate", evaluate)
+    return played
+
+
+def test_rollouts_score_each_episode_by_its_highest_ask_probability(checkpoint, fake_rollouts, tmp_path, capsys):
+    argv = ["calibrate", "--checkpoint", str(checkpoint), "--rollouts", "open_close_drawer", "--episodes", "20",
+            "--epsilon", "0.1", "--out", str(tmp_path / "o"), "--quiet"]
+    assert main(argv) == 0
+    assert [(c.variant, c.human, c.base_seed, c.episodes) for c in fake_rollouts] == [
+        ("ambiguous", "none", 300_000, 20), ("basic", "none", 300_000, 20)]
+    report = json.loads((tmp_path / "o" / "ask_calibration_report.json").read_text())
+    assert report["unit"] == "episode" and report["needing_help"]["episodes"] == 20
+    assert report["not_needing_help"]["episodes"] == 20
+    row = report["rows"][0]
+    assert 0.6 <= row["calibration"]["threshold"] <= 0.99  # set by the ambiguous episodes' scores
+    assert row["check"]["false_asks"]["rate"] == 0.0  # every basic episode scores below it
+    assert "per episode" in capsys.readouterr().out
+    assert CollabVLA.from_pretrained(checkpoint).ask_calibration.threshold == row["calibration"]["threshold"]
+
+
+def test_rollouts_and_data_are_one_or_the_other(checkpoint, dataset, capsys):
+    base = ["calibrate", "--checkpoint", str(checkpoint), "--epsilon", "0.2"]
+    assert main(base) == 2
+    assert "give --data" in capsys.readouterr().err
+    assert main([*base, "--data", str(dataset), "--rollouts", "open_close_drawer"]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert main([*base, "--data", str(dataset), "--episodes", "5"]) == 2
+    assert "--episodes does not apply to --data" in capsys.readouterr().err
+    assert main([*base, "--rollouts", "open_close_drawer", "--samples", "5"]) == 2
+    assert "--samples does not apply to --rollouts" in capsys.readouterr().err
+
+
+def test_a_crashed_rollout_is_refused_not_scored(checkpoint, monkeypatch, capsys):
+    from collabvla.eval import runner
+
+    def evaluate(checkpoint, config, out_dir, progress=True):
+        logs = [_rollout_log(config.variant, 0, 0.5), _rollout_log(config.variant, 1, 0.0, error="RuntimeError: x")]
+        return {"episode_logs": [lg.to_dict() for lg in logs]}
+
+    monkeypatch.setattr(runner, "evaluate", evaluate)
+    argv = ["calibrate", "--checkpoint", str(checkpoint), "--rollouts", "open_close_drawer", "--epsilon", "0.5"]
+    assert main(argv) == 2
+    assert "calibration episodes crashed" in capsys.readouterr().err

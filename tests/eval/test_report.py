@@ -137,7 +137,7 @@ def test_cli_bad_inputs_exit_2_with_one_line(tmp_path, capsys, setup, message):
 
 def test_cli_needs_something_to_report(capsys):
     assert main(["report"]) == 2
-    assert "RUN_DIR or --real-world" in capsys.readouterr().err
+    assert "RUN_DIR, --real-world SHEET.csv or --ask-sweep DIR" in capsys.readouterr().err
 
 
 def test_metrics_and_report_stay_light():

@@ -10,6 +10,13 @@ no help (all of them: they never set a threshold). The table is printed, the who
 (``--store``, default the first) written into the checkpoint as ``ask_calibration.json``, where
 ``CollabPolicy`` finds it; ``collabvla eval --ask-threshold`` still overrides it. docs/runtime.md, "Calibrated
 asking", says what the guarantee covers and what it does not.
+
+``--rollouts TASK...`` calibrates on closed-loop episodes instead (``rollout_scores``): ``--episodes`` ambiguous
+episodes per family (they need help) and as many basic ones (they do not), played with nobody to answer
+(``--human none``), from ``--rollout-seed``. An episode's score is its highest p(ask). With nobody answering, a
+question changes nothing, so the episode is the one a policy with any threshold plays until its first question;
+such a policy therefore asks at least once in the episode exactly when the score reaches its threshold, and the
+guarantee holds per episode: it asks at least once in at least 1 - ε of new ambiguous episodes.
 """
 
 from __future__ import annotations
@@ -19,9 +26,11 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from collabvla.cli_args import add_quiet, fraction, miss_level, positive_int, usage_error
+from collabvla.cli_args import add_quiet, add_task, fraction, miss_level, positive_int, usage_error
 
 PROG = "collabvla calibrate"
+ROLLOUT_SEED = 300_000  # episodes for calibration: away from demos (0, 50000, ...) and evaluation (100000, ...)
+ROLLOUT_FOLDER = "calibration_rollouts"  # under --out: one eval folder per variant
 REPORT_FILE = "ask_calibration_report.json"  # the default --out, in the checkpoint folder
 NONE = "none"
 
@@ -39,10 +48,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--data",
         nargs="+",
-        required=True,
+        default=None,
         metavar="DATA",
         help="LeRobot datasets; their held-out Context Reflection samples are scored (the training datasets: "
-        "the held-out split is the episodes training never saw)",
+        "the held-out split is the episodes training never saw). Give this or --rollouts",
+    )
+    add_task(
+        parser,
+        flag="--rollouts",
+        help="calibrate on closed-loop episodes of these families instead (or all): ambiguous episodes need help, "
+        "basic ones do not; each episode is scored by its highest p(ask), with nobody answering",
     )
     parser.add_argument(
         "--epsilon",
@@ -68,9 +83,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "calibrate on all of them, check nothing)",
     )
     parser.add_argument(
-        "--samples", type=positive_int, default=400, help="held-out Context Reflection samples to score (400)"
+        "--samples", type=positive_int, default=None, help="--data: held-out Context Reflection samples to score (400)"
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the samples drawn and of the split (default 0)")
+    parser.add_argument(
+        "--episodes", type=positive_int, default=None, help="--rollouts: episodes per family and variant (default 20)"
+    )
+    parser.add_argument(
+        "--rollout-seed",
+        type=int,
+        default=None,
+        help=f"--rollouts: episode i plays this + i (default {ROLLOUT_SEED}, away from demo and eval seeds)",
+    )
+    parser.add_argument("--workers", type=positive_int, default=None, help="--rollouts: parallel episode workers (1)")
     parser.add_argument(
         "--out", default=None, help=f"output folder for the JSON report, {REPORT_FILE} (default: the checkpoint)"
     )
@@ -83,7 +108,15 @@ def _input_error(args: argparse.Namespace) -> str | None:
     for name in ("config.json", "model.safetensors"):
         if not (checkpoint / name).is_file():
             return f"--checkpoint {args.checkpoint!r}: not a checkpoint folder (missing {name})"
-    missing = [d for d in args.data if not (Path(d) / "meta" / "info.json").is_file()]
+    if (args.data is None) == (args.rollouts is None):
+        return "give --data DATA... (held-out samples) or --rollouts TASK... (closed-loop episodes), not both"
+    given = [f for f, v in (("--samples", args.samples), ("--episodes", args.episodes),
+                            ("--rollout-seed", args.rollout_seed), ("--workers", args.workers)) if v is not None]
+    wrong = [f for f in given if (f == "--samples") == (args.rollouts is not None)]
+    if wrong:
+        mode = "--rollouts" if args.rollouts is not None else "--data"
+        return f"{wrong[0]} does not apply to {mode}"
+    missing = [d for d in args.data or () if not (Path(d) / "meta" / "info.json").is_file()]
     if missing:
         return f"--data: not a LeRobot dataset: {missing[0]!r} (no meta/info.json)"
     if len(set(args.epsilon)) != len(args.epsilon):
@@ -123,17 +156,24 @@ def run(args: argparse.Namespace) -> int:
 def calibrate_checkpoint(model: Any, args: argparse.Namespace) -> tuple[CalibrationRun, dict[str, Any]]:
     """Score, split, calibrate and check (see the module docstring): the run and its JSON report."""
     from collabvla.calibration import calibrate_and_verify
-    from collabvla.eval.context_reflection import heldout_ask_scores
 
-    scored = heldout_ask_scores(model, args.data, samples=args.samples, seed=args.seed, progress=not args.quiet)
-    needing, other = scored.distinct(True), scored.distinct(False)
-    source = (
-        f"held-out Context Reflection samples of {', '.join(str(d) for d in args.data)} (seed {args.seed}): "
-        f"{needing['samples']} need help, from {needing['cases']} frames of {needing['episodes']} episodes"
-    )
+    if args.rollouts is not None:
+        scores, labels, needing, other, source, inputs = rollout_scores(args)
+    else:
+        from collabvla.eval.context_reflection import heldout_ask_scores
+
+        samples = args.samples or 400
+        scored = heldout_ask_scores(model, args.data, samples=samples, seed=args.seed, progress=not args.quiet)
+        scores, labels = scored.scores, scored.labels
+        needing, other = scored.distinct(True), scored.distinct(False)
+        source = (
+            f"held-out Context Reflection samples of {', '.join(str(d) for d in args.data)} (seed {args.seed}): "
+            f"{needing['samples']} need help, from {needing['cases']} frames of {needing['episodes']} episodes"
+        )
+        inputs = {"unit": "sample", "data": [str(d) for d in args.data]}
     run_ = calibrate_and_verify(
-        scored.scores,
-        scored.labels,
+        scores,
+        labels,
         args.epsilon,
         heldout_fraction=args.heldout_fraction,
         seed=args.seed,
@@ -141,8 +181,8 @@ def calibrate_checkpoint(model: Any, args: argparse.Namespace) -> tuple[Calibrat
     )
     report = {
         "checkpoint": str(args.checkpoint),
-        "data": [str(d) for d in args.data],
-        "samples": int(scored.scores.size),
+        **inputs,
+        "samples": int(len(scores)),
         "needing_help": needing,
         "not_needing_help": other,
         "config_ask_threshold": model.config.ask_threshold,
@@ -150,6 +190,44 @@ def calibrate_checkpoint(model: Any, args: argparse.Namespace) -> tuple[Calibrat
         "all_ok": all(r.check.ok for r in run_.rows if r.check is not None),
     }
     return run_, report
+
+
+def rollout_scores(args: argparse.Namespace) -> tuple[Any, Any, dict[str, int], dict[str, int], str, dict[str, Any]]:
+    """Play ``--episodes`` ambiguous and basic episodes of each ``--rollouts`` family with nobody answering
+    (``collabvla eval --human none``, written under ``--out``/calibration_rollouts/) and score each episode by
+    its highest p(ask); an episode needs help when its hidden script is ambiguous."""
+    import numpy as np
+
+    from collabvla.eval.metrics import EpisodeLog
+    from collabvla.eval.runner import EvalConfig, evaluate
+
+    episodes = args.episodes or 20
+    seed = ROLLOUT_SEED if args.rollout_seed is None else args.rollout_seed
+    root = (Path(args.out) if args.out else Path(args.checkpoint)) / ROLLOUT_FOLDER
+    logs: list[EpisodeLog] = []
+    for variant in ("ambiguous", "basic"):
+        config = EvalConfig(
+            tasks=tuple(args.rollouts), episodes=episodes, variant=variant, human="none", base_seed=seed,
+            workers=args.workers or 1, threads=args.threads or 1, name=f"calibration-{variant}",
+        )
+        results = evaluate(args.checkpoint, config, root / variant, progress=not args.quiet)
+        logs += [EpisodeLog.from_dict(d) for d in results["episode_logs"]]
+    crashed = [lg for lg in logs if lg.error is not None]
+    if crashed:
+        raise ValueError(f"{len(crashed)} calibration episodes crashed (first: {crashed[0].error.splitlines()[0]}); "
+                         f"see {root}")
+    scores = np.array([lg.max_ask_probability for lg in logs])
+    labels = np.array([lg.num_candidates is not None for lg in logs])
+    count = lambda n: {"samples": n, "cases": n, "episodes": n}  # noqa: E731 - one episode is one case
+    needing, other = count(int(labels.sum())), count(int((~labels).sum()))
+    source = (
+        f"closed-loop rollouts of {', '.join(args.rollouts)} with nobody answering "
+        f"(seeds {seed}-{seed + episodes - 1}): {needing['episodes']} ambiguous episodes need help, "
+        f"{other['episodes']} basic ones do not; an episode's score is its highest p(ask)"
+    )
+    inputs = {"unit": "episode", "rollouts": list(args.rollouts), "episodes": episodes, "rollout_seed": seed,
+              "rollout_folder": str(root)}
+    return scores, labels, needing, other, source, inputs
 
 
 def _stored_calibration(args: argparse.Namespace, run_: CalibrationRun) -> AskCalibration | None:
@@ -174,11 +252,18 @@ def _write(args: argparse.Namespace, run_: CalibrationRun, report: dict[str, Any
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out, report, indent=2, end="\n")
     need, other = report["needing_help"], report["not_needing_help"]
-    print(
-        f"{report['samples']} held-out samples: {need['samples']} need help ({need['cases']} distinct frames of "
-        f"{need['episodes']} episodes), {other['samples']} do not; {run_.calibration_cases} calibrate, "
-        f"{run_.heldout_cases} check (seed {run_.seed})"
-    )
+    if report["unit"] == "episode":
+        print(
+            f"{report['samples']} closed-loop episodes: {need['episodes']} ambiguous (need help), "
+            f"{other['episodes']} basic (do not); {run_.calibration_cases} calibrate, {run_.heldout_cases} check "
+            f"(seed {run_.seed}); the guarantee is per episode (asks at least once)"
+        )
+    else:
+        print(
+            f"{report['samples']} held-out samples: {need['samples']} need help ({need['cases']} distinct frames of "
+            f"{need['episodes']} episodes), {other['samples']} do not; {run_.calibration_cases} calibrate, "
+            f"{run_.heldout_cases} check (seed {run_.seed})"
+        )
     print(render_calibration_table(run_))
     if not report["all_ok"]:
         print("warning: a held-out miss rate is above its ε beyond its 95% interval (docs/runtime.md)")

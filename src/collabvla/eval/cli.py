@@ -22,6 +22,7 @@ from collabvla.cli_args import (
     add_video,
     non_negative_float,
     positive_int,
+    probabilities,
     probability,
     usage_error,
 )
@@ -44,6 +45,7 @@ CLOSED_LOOP: dict[str, object] = {
     "name": None,
     "max_steps": None,
     "ask_threshold": None,  # None: the checkpoint's calibrated threshold, else its config's
+    "ask_thresholds": None,  # a sweep: the same episodes once per threshold (eval.ask_sweep)
 }
 # Flags a mode uses besides --checkpoint, --out, --seed, --threads and --quiet (the rest of CLOSED_LOOP it refuses).
 MODE_USES = {"open_loop": set(), "context_reflection": {"llm_url", "llm_model", "ask_threshold"}}
@@ -84,6 +86,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_video(loop, default=None)
     loop.add_argument("--name", default=None, help="model name in the results (default: checkpoint folder)")
     loop.add_argument("--max-steps", type=positive_int, help="cap control steps per episode (smoke tests)")
+    loop.add_argument(
+        "--ask-thresholds",
+        type=probabilities,
+        default=None,
+        metavar="T1,T2,...",
+        help="the asking trade-off: play the same episodes once per threshold (the checkpoint's default one is "
+        "added) into OUT/threshold_<t>/, and write OUT/ask_sweep.json for `collabvla report --ask-sweep`",
+    )
     modes = parser.add_argument_group("other modes (held-out data instead of episodes; give one)")
     modes.add_argument(
         "--context-reflection",
@@ -105,6 +115,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def mode_error(args: argparse.Namespace) -> str | None:
     """Why the flags cannot go together (a mode given a flag it would ignore, or two modes), or None."""
+    if args.ask_threshold is not None and args.ask_thresholds is not None:
+        return "--ask-threshold and --ask-thresholds: give one of them"
     modes = [m for m in MODE_USES if getattr(args, m) is not None]
     if len(modes) > 1:
         return f"{_flag(modes[0])} and {_flag(modes[1])}: give one of them"
@@ -174,6 +186,8 @@ def _closed_loop(args: argparse.Namespace) -> int:
     except ValueError as exc:
         sys.stderr.write(f"{PROG}: error: {exc}\n")
         return 2
+    if s["ask_thresholds"] is not None:
+        return _ask_sweep(args, config, s["ask_thresholds"])
     results = evaluate(args.checkpoint, config, args.out, progress=not args.quiet)
     from collabvla.eval.report import build_sim_table, render_sim_markdown, render_variants_markdown
 
@@ -181,6 +195,20 @@ def _closed_loop(args: argparse.Namespace) -> int:
     print(render_sim_markdown(table))
     print(render_variants_markdown(table))
     print(f"results: {Path(args.out) / 'results.json'}")
+    return 0
+
+
+def _ask_sweep(args: argparse.Namespace, config, thresholds: list[float]) -> int:
+    from collabvla.eval.ask_sweep import SWEEP_FILE, render_sweep_markdown
+    from collabvla.eval.runner import evaluate_ask_thresholds
+
+    try:
+        sweep = evaluate_ask_thresholds(args.checkpoint, config, thresholds, args.out, progress=not args.quiet)
+    except ValueError as exc:
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
+        return 2
+    print(render_sweep_markdown([sweep]))
+    print(f"results: {Path(args.out) / SWEEP_FILE}")
     return 0
 
 

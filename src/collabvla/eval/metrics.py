@@ -61,6 +61,8 @@ class EpisodeLog:
     error: str | None = None
     video: str | None = None  # path of the episode's mp4, when one was recorded
     num_candidates: int | None = None  # plausible targets of an ambiguous episode (from its hidden script)
+    # the highest p(ask) of the episode's steps (``collabvla calibrate --rollouts`` scores episodes by it)
+    max_ask_probability: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.task, str) or not self.task:

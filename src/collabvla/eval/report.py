@@ -331,7 +331,7 @@ def render_sim_latex(table: SimTable, caption: str = "Results on Collab-Sim.") -
 # --------------------------------------------------------------------------------------------------------
 
 
-def _new_figure(width: float, height: float) -> Any:
+def new_figure(width: float, height: float) -> Any:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -340,13 +340,13 @@ def _new_figure(width: float, height: float) -> Any:
     return fig
 
 
-def _save_png(fig: Any, path: str | os.PathLike[str]) -> Path:
+def save_png(fig: Any, path: str | os.PathLike[str]) -> Path:
     return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
 
 
 def plot_sr_per_task(table: SimTable, path: str | os.PathLike[str]) -> Path:
     """Grouped bars: SR (%) per task, one bar per model (a missing task draws no bar)."""
-    fig = _new_figure(max(6.0, 1.1 * len(table.tasks) + 2), 3.8)
+    fig = new_figure(max(6.0, 1.1 * len(table.tasks) + 2), 3.8)
     ax = fig.add_subplot()
     width = 0.8 / len(table.models)
     for i, m in enumerate(table.models):
@@ -364,13 +364,13 @@ def plot_sr_per_task(table: SimTable, path: str | os.PathLike[str]) -> Path:
     ax.set_ylim(0, 100)
     ax.set_title("Success rate per task")
     ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    return _save_png(fig, path)
+    return save_png(fig, path)
 
 
 def plot_sr_vs_dream(table: SimTable, path: str | os.PathLike[str]) -> Path:
     """The effectiveness-efficiency trade-off: mean SR over tasks against Dream, one point per model.
     A model without Dream (the paper's "-") is drawn hollow at Dream = 0."""
-    fig = _new_figure(5.0, 4.0)
+    fig = new_figure(5.0, 4.0)
     ax = fig.add_subplot()
     for i, m in enumerate(table.models):  # colour i: the same colour as the model's bars
         srs = [v for v in table.sr[m].values() if v is not None]
@@ -390,7 +390,7 @@ def plot_sr_vs_dream(table: SimTable, path: str | os.PathLike[str]) -> Path:
     ax.set_ylim(0, 100)
     ax.set_xlim(left=-0.2)
     ax.set_title("SR vs Dream")
-    return _save_png(fig, path)
+    return save_png(fig, path)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -3,7 +3,10 @@
 Reads each run's ``results.json`` and prints Table 2 (per task sr/len, then Time/Dream; models as rows) as
 Markdown, and writes ``table2.md``, ``table2.tex``, ``sr_per_task.png`` and ``sr_vs_dream.png``. With
 ``--real-world SHEET.csv`` it also scores a filled-in real-world sheet (columns in ``docs/metrics.md``) and
-prints and writes the paper's real-world table. Unknown or malformed files: one line on stderr, exit 2.
+prints and writes the paper's real-world table. With ``--ask-sweep DIR...`` (folders written by ``collabvla eval
+--ask-thresholds``) it prints the asking trade-off and writes ``ask_tradeoff.md`` and ``ask_tradeoff.png``: SR and
+asks per episode against the ask threshold, per episode variant, the calibrated point starred. Unknown or
+malformed files: one line on stderr, exit 2.
 """
 
 from __future__ import annotations
@@ -33,6 +36,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="score a filled-in real-world sheet",
     )
     parser.add_argument(
+        "--ask-sweep",
+        nargs="+",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="plot the asking trade-off of these `collabvla eval --ask-thresholds` folders (e.g. one of basic and "
+        "one of ambiguous episodes)",
+    )
+    parser.add_argument(
         "--labels", default=None, help="comma-separated row names, one per RUN_DIR (default: model)"
     )
 
@@ -42,6 +54,8 @@ def _default_out(args: argparse.Namespace) -> Path:
         first = Path(args.runs[0])
         run_dir = first if first.is_dir() else first.parent
         return run_dir.parent / "report"
+    if args.ask_sweep:
+        return Path(args.ask_sweep[0]).parent / "report"
     return Path(args.real_world).parent / "report"
 
 
@@ -49,8 +63,10 @@ def run(args: argparse.Namespace) -> int:
     from collabvla.eval import report
     from collabvla.eval.metrics import score_real_world
 
-    if not args.runs and args.real_world is None:
-        sys.stderr.write("collabvla report: error: give at least one RUN_DIR or --real-world SHEET.csv\n")
+    if not args.runs and args.real_world is None and not args.ask_sweep:
+        sys.stderr.write(
+            "collabvla report: error: give at least one RUN_DIR, --real-world SHEET.csv or --ask-sweep DIR\n"
+        )
         return 2
     labels = None
     if args.labels is not None:
@@ -75,6 +91,13 @@ def run(args: argparse.Namespace) -> int:
             scores = score_real_world(report.read_real_world_sheet(args.real_world))
             print(report.render_real_markdown(scores))
             written.update({f"real_world_{k}": v for k, v in report.write_real_report(scores, out).items()})
+        if args.ask_sweep:
+            from collabvla.eval import ask_sweep
+
+            sweeps = [ask_sweep.load_sweep(d) for d in args.ask_sweep]
+            print("Asking trade-off (the same episodes at each ask threshold):\n")
+            print(ask_sweep.render_sweep_markdown(sweeps))
+            written.update(ask_sweep.write_sweep_report(sweeps, out))
     except (OSError, ValueError) as exc:
         sys.stderr.write(f"collabvla report: error: {exc}\n")
         return 2

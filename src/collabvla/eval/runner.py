@@ -21,7 +21,7 @@ import os
 import time
 import traceback
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -83,11 +83,13 @@ class EvalConfig:
 
 @dataclass(frozen=True)
 class EpisodeJob:
-    """One episode to play: ``task``'s episode number ``index``, with its fixed ``seed``."""
+    """One episode to play: ``task``'s episode number ``index``, with its fixed ``seed``; ``ask_threshold``
+    overrides the config's for this episode (``evaluate_ask_thresholds``)."""
 
     task: str
     index: int
     seed: int
+    ask_threshold: float | None = None
 
 
 @dataclass
@@ -150,7 +152,7 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
     variant = cfg.variant
     t0 = time.perf_counter()
     log = dict(reflections=[], questions=[], replies=[])
-    success, frac, asks, gens = False, 0.0, 0, 0
+    success, frac, asks, gens, max_ask = False, 0.0, 0, 0, 0.0
     video_path, candidates = None, None
     try:
         import collabvla.sim as sim
@@ -178,7 +180,7 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
                 reflect_every=cfg.reflect_every,
                 noise_scale=cfg.noise_scale,
                 ensemble=cfg.ensemble,
-                ask_threshold=cfg.ask_threshold,
+                ask_threshold=cfg.ask_threshold if job.ask_threshold is None else job.ask_threshold,
             ),
         )
         policy.reset(obs["instruction"])
@@ -186,6 +188,7 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
         done = False
         while not done:
             res = policy.step(Observation(image=obs["image"], proprio=obs["proprio"]))
+            max_ask = max(max_ask, float(res.ask_probability))
             if on_step is not None:
                 on_step(policy.stats["steps"], res)
             if res.reflection and (not log["reflections"] or log["reflections"][-1] != res.reflection):
@@ -223,12 +226,13 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
         error=error,
         video=video_path,
         num_candidates=candidates,
+        max_ask_probability=max_ask,
     )
 
 
-def _run_job(job: EpisodeJob) -> EpisodeLog:
+def _run_job(job: EpisodeJob) -> tuple[EpisodeJob, EpisodeLog]:
     assert _WORKER is not None, "worker not initialised"
-    return run_episode(_WORKER, job)
+    return job, run_episode(_WORKER, job)
 
 
 def _caption(frame: np.ndarray, reflection: str, question: str | None, reply: str | None) -> np.ndarray:
@@ -265,33 +269,81 @@ def evaluate(
     checkpoint: str | os.PathLike, config: EvalConfig, out_dir: str | os.PathLike, progress: bool = True
 ) -> dict[str, Any]:
     """Evaluate a checkpoint; writes ``results.json`` (schema in docs/metrics.md) and ``episodes.jsonl``."""
+    out = Path(out_dir)
+    return _run(str(checkpoint), config, out, {out: config.ask_threshold}, progress)[out]
+
+
+def evaluate_ask_thresholds(
+    checkpoint: str | os.PathLike,
+    config: EvalConfig,
+    thresholds: list[float],
+    out_dir: str | os.PathLike,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Play the same episodes once per ask threshold (``collabvla eval --ask-thresholds``), in one worker pool.
+
+    The checkpoint's default threshold (calibrated, else its config's) is always among them. Each threshold's
+    ``results.json`` and ``episodes.jsonl`` go to ``out_dir/threshold_<t>/``; ``out_dir/ask_sweep.json`` holds
+    the trade-off (``eval.ask_sweep``), which is returned.
+    """
+    from collabvla.eval import ask_sweep
+
+    checkpoint, out = str(checkpoint), Path(out_dir)
+    model_config = CollabVLAConfig.from_json((Path(checkpoint) / "config.json").read_text())
+    default = _ask_threshold(checkpoint, model_config, replace(config, ask_threshold=None))
+    values = ask_sweep.sweep_thresholds(thresholds, default["value"])
+    folders = {out / ask_sweep.threshold_folder(t): t for t in values}
+    if config.video:
+        raise ValueError("video: a sweep plays every episode once per threshold; record one threshold's episodes "
+                         "with --ask-threshold T --video instead")
+    results = _run(checkpoint, config, out, folders, progress)
+    points = {t: [EpisodeLog.from_dict(d) for d in results[folder]["episode_logs"]] for folder, t in folders.items()}
+    sweep = ask_sweep.build_sweep(config.name or Path(checkpoint).name, points, default, asdict(config))
+    atomic_write_json(out / ask_sweep.SWEEP_FILE, sweep, indent=2)
+    return sweep
+
+
+def _run(
+    checkpoint: str, config: EvalConfig, work_dir: Path, groups: dict[Path, float | None], progress: bool
+) -> dict[Path, dict[str, Any]]:
+    """Play ``jobs(config)`` once per group (an output folder and the ask threshold its episodes use), all in
+    one pool whose workers write videos and question frames under ``work_dir``; each folder gets its
+    ``episodes.jsonl`` (streamed) and ``results.json``."""
     from tqdm import tqdm
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    checkpoint = str(checkpoint)
-    todo = jobs(config)
-    logs: list[EpisodeLog] = []
-    stream = (out / "episodes.jsonl").open("w")
+    folder_of = {threshold: folder for folder, threshold in groups.items()}
+    todo = [replace(job, ask_threshold=t) for t in folder_of for job in jobs(config)]
+    logs: dict[Path, list[EpisodeLog]] = {folder: [] for folder in groups}
+    streams = {}
+    for folder in groups:
+        folder.mkdir(parents=True, exist_ok=True)
+        streams[folder] = (folder / "episodes.jsonl").open("w")
     bar = tqdm(total=len(todo), desc=f"eval {config.name or Path(checkpoint).name}", disable=not progress)
     try:
-        for log in _iterate(checkpoint, config, out, todo):
-            logs.append(log)
-            stream.write(json.dumps(asdict(log)) + "\n")
-            stream.flush()
+        for job, log in _iterate(checkpoint, config, work_dir, todo):
+            folder = folder_of[job.ask_threshold]
+            logs[folder].append(log)
+            streams[folder].write(json.dumps(asdict(log)) + "\n")
+            streams[folder].flush()
             bar.update(1)
-            bar.set_postfix(sr=f"{100 * np.mean([lg.success for lg in logs]):.0f}%")
+            done = [lg.success for group in logs.values() for lg in group]
+            bar.set_postfix(sr=f"{100 * np.mean(done):.0f}%")
     finally:
         bar.close()
-        stream.close()
-    logs.sort(key=lambda lg: (config.tasks.index(lg.task), lg.seed))
+        for stream in streams.values():
+            stream.close()
     model_config = CollabVLAConfig.from_json((Path(checkpoint) / "config.json").read_text())
-    results = results_from_episodes(config.name or Path(checkpoint).name, logs, collaborative=model_config.use_ask)
-    results["checkpoint"] = checkpoint
-    results["eval_config"] = asdict(config)
-    results["ask_threshold"] = _ask_threshold(checkpoint, model_config, config)
-    atomic_write_json(out / "results.json", results, indent=2)
-    return results
+    out: dict[Path, dict[str, Any]] = {}
+    for folder, threshold in groups.items():
+        group = sorted(logs[folder], key=lambda lg: (config.tasks.index(lg.task), lg.seed))
+        results = results_from_episodes(config.name or Path(checkpoint).name, group, collaborative=model_config.use_ask)
+        group_config = replace(config, ask_threshold=threshold)
+        results["checkpoint"] = checkpoint
+        results["eval_config"] = asdict(group_config)
+        results["ask_threshold"] = _ask_threshold(checkpoint, model_config, group_config)
+        atomic_write_json(folder / "results.json", results, indent=2)
+        out[folder] = results
+    return out
 
 
 def _ask_threshold(checkpoint: str, model_config: CollabVLAConfig, config: EvalConfig) -> dict[str, Any]:
@@ -308,12 +360,14 @@ def _ask_threshold(checkpoint: str, model_config: CollabVLAConfig, config: EvalC
     return out
 
 
-def _iterate(checkpoint: str, config: EvalConfig, out: Path, todo: list[EpisodeJob]) -> Iterator[EpisodeLog]:
+def _iterate(
+    checkpoint: str, config: EvalConfig, out: Path, todo: list[EpisodeJob]
+) -> Iterator[tuple[EpisodeJob, EpisodeLog]]:
     if config.workers == 1:
         worker = load_worker(checkpoint, config, str(out))
         try:
             for job in todo:
-                yield run_episode(worker, job)
+                yield job, run_episode(worker, job)
         finally:
             close_worker(worker)
         return
