@@ -276,3 +276,38 @@ def test_extra_action_frames_train_only_the_action_expert():
     model_patches.set_stage(1)
     with pytest.raises(InputError, match="frame_actions"):
         model_patches(batch)
+
+
+def test_frames_only_skips_the_vlm_and_trains_only_the_action_expert(monkeypatch):
+    """TrainConfig.action_warmup_steps: forward(frames_only=True) is λ_act·L_frames alone (the same L_frames on the
+    same noise), never runs the VLM (its language model is not called), and its gradient reaches only the DiT."""
+    tiny = CollabVLAConfig.preset("tiny")
+    cfg = dataclasses.replace(tiny, action_expert=dataclasses.replace(tiny.action_expert, observation_encoder="conv"))
+    torch.manual_seed(0)
+    model = CollabVLA(cfg)
+    model.set_stage(1)
+    rng = np.random.default_rng(7)
+    samples = [make_sample(rng, cfg) for _ in range(2)]
+    for s in samples:
+        s.action_frames = (
+            rng.integers(0, 256, (2, cfg.image_size, cfg.image_size, 3), dtype=np.uint8),
+            rng.normal(size=(2, cfg.proprio_dim)).astype(np.float32),
+            rng.uniform(-1, 1, (2, cfg.chunk_size, cfg.action_dim)).astype(np.float32),
+        )
+    batch = model.processor.collate(samples)
+    model.eval()  # no dropout: the two losses below draw the same noise from the same generator state
+    expected = model._frames_loss(batch, torch.Generator().manual_seed(3))
+
+    def no_vlm(*args, **kwargs):
+        raise AssertionError("the VLM ran")
+
+    monkeypatch.setattr(model, "run_language_model", no_vlm)
+    out = model(batch, generator=torch.Generator().manual_seed(3), frames_only=True)
+    torch.testing.assert_close(out["frames"], expected)
+    assert out["lang"] == 0 and out["diff"] == 0
+    torch.testing.assert_close(out["loss"], cfg.loss.act * expected)
+    out["loss"].backward()
+    touched = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert touched and all(n.startswith("action_expert.") for n in touched)
+    with pytest.raises(InputError, match="frames_only"):
+        model(model.processor.collate([make_sample(rng, cfg)]), frames_only=True)

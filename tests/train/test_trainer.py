@@ -11,7 +11,7 @@ from safetensors.torch import load_file
 
 from collabvla import CollabVLA
 from collabvla.errors import CheckpointError, ConfigError
-from collabvla.train.checkpoint import latest_checkpoint, list_checkpoints, verify_checkpoint
+from collabvla.train.checkpoint import latest_checkpoint, list_checkpoints, step_dir, verify_checkpoint
 from collabvla.train.stages import fresh_model, prepare_model
 from collabvla.train.trainer import TrainConfig, resolve_mixed_precision, train
 from tests.train.helpers import make_dataset, small_config
@@ -155,6 +155,8 @@ def test_resume_refuses_another_run_shape_or_config(tmp_path):
         ({"mixed_precision": "fp8"}, "mixed_precision: expected one of"),
         ({"scheduler": "cosine", "steps": None, "minutes": 1.0}, "decays over --steps"),
         ({"stage": 3}, "stage: expected 0, 1 or 2"),
+        ({"stage": 2, "action_warmup_steps": 2}, "a stage-1 option"),
+        ({"action_warmup_steps": 6}, "leaves none of the 6 steps"),
     ],
 )
 def test_train_config_names_the_bad_field(changes, message):
@@ -186,3 +188,35 @@ def test_dataloader_workers_do_not_change_the_run(tmp_path):
     b = fresh_model(config, 1, norm_stats=dataset.norm_stats)
     train(b, dataset, _cfg(steps=2, workers=2), tmp_path / "b")
     assert [r["loss"] for r in _rows(tmp_path / "a")] == [r["loss"] for r in _rows(tmp_path / "b")]
+
+
+def test_action_warmup_trains_the_dit_alone_then_the_whole_model(tmp_path):
+    """TrainConfig.action_warmup_steps: the first steps log only the frames loss and leave every weight outside
+    the DiT as it was; the steps after it train the whole stage-1 recipe."""
+    import dataclasses
+
+    import numpy as np
+
+    config = small_config()
+    config = dataclasses.replace(
+        config, action_expert=dataclasses.replace(config.action_expert, observation_encoder="conv")
+    )
+    dataset = make_dataset(config, 8)
+    rng = np.random.default_rng(0)
+    for sample in dataset.samples:
+        sample.action_frames = (
+            rng.integers(0, 256, (2, config.image_size, config.image_size, 3), dtype=np.uint8),
+            rng.normal(size=(2, config.proprio_dim)).astype(np.float32),
+            rng.uniform(-1, 1, (2, config.chunk_size, config.action_dim)).astype(np.float32),
+        )
+    model = fresh_model(config, 1, norm_stats=dataset.norm_stats)
+    before = _weights(model)
+    train(model, dataset, _cfg(steps=3, action_warmup_steps=2, save_every=1, keep_checkpoints=3), tmp_path)
+    rows = _rows(tmp_path)
+    assert [(r["lang"], r["diff"]) for r in rows[:2]] == [(0.0, 0.0)] * 2 and all(r["frames"] > 0 for r in rows)
+    assert rows[2]["lang"] > 0 and rows[2]["diff"] > 0
+    for step, whole in ((2, False), (3, True)):
+        saved = load_file(str(step_dir(tmp_path, step) / "model" / "model.safetensors"))
+        moved = {n for n, t in saved.items() if n in before and not torch.equal(t, before[n])}
+        assert any(n.startswith("action_expert.") for n in moved)
+        assert any(not n.startswith("action_expert.") for n in moved) == whole, (step, sorted(moved)[:5])

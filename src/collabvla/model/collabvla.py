@@ -277,11 +277,20 @@ class CollabVLA(nn.Module):
 
     # ------------------------------------------------------------------ training losses
     def forward(
-        self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
+        self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None, frames_only: bool = False
     ) -> dict[str, torch.Tensor]:
         """Losses of the current stage: {"loss", "lang", "diff", "frames"} (stage 1; "frames" is 0 unless the batch
         has extra action frames, ``_frames_loss``) or {"loss", "ref", "ask", "keep"} (stage
-        2; "keep" is 0 unless ``config.loss.keep_act``) or {"loss", "lang", "loc"} (stage 0)."""
+        2; "keep" is 0 unless ``config.loss.keep_act``) or {"loss", "lang", "loc"} (stage 0).
+
+        ``frames_only`` (stage 1, ``TrainConfig.action_warmup_steps``): the loss is ``λ_act·L_frames`` alone and the
+        VLM does not run, so only the DiT and its pixel reader get gradients; "lang" and "diff" are 0."""
+        if frames_only:
+            if self.stage != 1 or "frame_actions" not in batch:
+                raise InputError("frames_only: a stage-1 batch with extra action frames (data.action_frames > 0)")
+            frames = self._frames_loss(batch, generator)
+            zero = frames.new_zeros(())
+            return {"loss": self.config.loss.act * frames, "lang": zero, "diff": zero, "frames": frames}
         dev = self.device
         hidden, ids, labels, observation, now = self._teacher_forced_hidden(batch)
         targets = labels[:, 1:]

@@ -238,6 +238,11 @@ def _run_fields(args: argparse.Namespace, base: RunConfig | None) -> RunConfig:
         raise ConfigError("--data: give the dataset folder(s) (or --from-run a run that names them)")
     if args.backbone is not None and (run_config.train.stage != 1 or run_config.init is not None):
         raise ConfigError("--backbone: starts a stage-1 run from scratch (not with --stage 0/2 or --init)")
+    if run_config.train.action_warmup_steps and not run_config.data.action_frames:
+        raise ConfigError(
+            "train.action_warmup_steps: trains the DiT on the extra action frames; set data.action_frames > 0 "
+            "(and model.action_expert.observation_encoder=conv)"
+        )
     return run_config
 
 

@@ -77,6 +77,10 @@ class TrainConfig:
     progress: bool = True
     plot: bool = True
     find_unused_parameters: bool = False  # DDP: needed only if some trainable parameter gets no gradient
+    # stage 1: the first N optimizer steps train only the DiT and its pixel reader on the extra action frames
+    # (data.action_frames; CollabVLA.forward(frames_only=True)), skipping the VLM (with DDP, set
+    # find_unused_parameters). The steps count towards ``steps`` and the learning-rate schedule.
+    action_warmup_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.stage not in (0, 1, 2):
@@ -91,7 +95,7 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0:
                 raise ConfigError(f"{name}: expected a positive int, got {value!r}")
-        for name in ("warmup_steps", "workers", "keep_checkpoints"):
+        for name in ("warmup_steps", "workers", "keep_checkpoints", "action_warmup_steps"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 0:
                 raise ConfigError(f"{name}: expected a non-negative int, got {value!r}")
@@ -111,6 +115,13 @@ class TrainConfig:
             raise ConfigError(
                 f"scheduler: {self.scheduler!r} decays over --steps; with only --minutes use "
                 "'constant' or 'constant_with_warmup'"
+            )
+        if self.action_warmup_steps and self.stage != 1:
+            raise ConfigError(f"action_warmup_steps: a stage-1 option (the DiT alone), not stage {self.stage}")
+        if self.action_warmup_steps and self.steps is not None and self.action_warmup_steps >= self.steps:
+            raise ConfigError(
+                f"action_warmup_steps: {self.action_warmup_steps} leaves none of the {self.steps} steps for the "
+                "whole model; give fewer"
             )
         if self.report_to not in REPORT_TO:
             raise ConfigError(f"report_to: expected one of {REPORT_TO}, got {self.report_to!r}")
@@ -314,7 +325,7 @@ def train(
                     batch.update(diffusion_noise_for(order, state.micro_batches, unwrapped, config.seed))
                 gen = noise_generator(config.seed, state.micro_batches, rank, accelerator.device)
                 with accelerator.accumulate(prepared):
-                    out = prepared(batch, generator=gen)
+                    out = prepared(batch, generator=gen, frames_only=state.step < config.action_warmup_steps)
                     accelerator.backward(out["loss"])
                     if accelerator.sync_gradients and config.max_grad_norm is not None:
                         accelerator.clip_grad_norm_(trainable, config.max_grad_norm)
