@@ -33,6 +33,27 @@ def make_sample(
     )
 
 
+def random_action_frames(
+    rng: np.random.Generator, config: CollabVLAConfig, m: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``m`` random extra action frames for a stage-1 sample (``Sample.action_frames``: images, proprio, chunks)."""
+    size = config.image_size
+    return (
+        rng.integers(0, 256, (m, size, size, 3), dtype=np.uint8),
+        rng.normal(size=(m, config.proprio_dim)).astype(np.float32),
+        rng.uniform(-1, 1, (m, config.chunk_size, config.action_dim)).astype(np.float32),
+    )
+
+
+def conv_config(config: CollabVLAConfig) -> CollabVLAConfig:
+    """``config`` with the DiT's convolutional observation memory (what the extra action frames need)."""
+    import dataclasses
+
+    return dataclasses.replace(
+        config, action_expert=dataclasses.replace(config.action_expert, observation_encoder="conv")
+    )
+
+
 @pytest.fixture(scope="session")
 def tiny_config() -> CollabVLAConfig:
     return CollabVLAConfig.preset("tiny")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
@@ -12,7 +11,7 @@ import torch
 from collabvla import CollabVLA, CollabVLAConfig
 from collabvla.errors import CheckpointError, InputError
 from collabvla.model.experts import RoutingContext
-from tests.conftest import make_sample
+from tests.conftest import conv_config, make_sample, random_action_frames
 
 
 def _step_lowers(model, batch, keys, lr):
@@ -221,7 +220,7 @@ def test_conv_observation_memory_reads_the_now_frames_pixels():
     from collabvla import CollabPolicy, Observation
 
     tiny = CollabVLAConfig.preset("tiny")
-    cfg = dataclasses.replace(tiny, action_expert=dataclasses.replace(tiny.action_expert, observation_encoder="conv"))
+    cfg = conv_config(tiny)
     torch.manual_seed(0)
     model = CollabVLA(cfg).eval()
     assert model.action_expert.reads_pixels
@@ -249,7 +248,7 @@ def test_extra_action_frames_train_only_the_action_expert():
     from pixels and proprio through the conv memory, with z and the reflection dropped. Its gradient reaches the
     DiT and its keypoint reader only, never the VLM; without the conv memory such a batch is refused."""
     tiny = CollabVLAConfig.preset("tiny")
-    cfg = dataclasses.replace(tiny, action_expert=dataclasses.replace(tiny.action_expert, observation_encoder="conv"))
+    cfg = conv_config(tiny)
     torch.manual_seed(0)
     model = CollabVLA(cfg)
     model.set_stage(1)
@@ -257,11 +256,7 @@ def test_extra_action_frames_train_only_the_action_expert():
     size, m = cfg.image_size, 3
     samples = [make_sample(rng, cfg) for _ in range(2)]
     for s in samples:
-        s.action_frames = (
-            rng.integers(0, 256, (m, size, size, 3), dtype=np.uint8),
-            rng.normal(size=(m, cfg.proprio_dim)).astype(np.float32),
-            rng.uniform(-1, 1, (m, cfg.chunk_size, cfg.action_dim)).astype(np.float32),
-        )
+        s.action_frames = random_action_frames(rng, cfg, m)
     batch = model.processor.collate(samples)
     assert batch["frame_pixels"].shape == (2 * m, 3, size, size) and batch["frame_actions"].shape[0] == 2 * m
     frames = model(batch)["frames"]
@@ -281,19 +276,14 @@ def test_extra_action_frames_train_only_the_action_expert():
 def test_frames_only_skips_the_vlm_and_trains_only_the_action_expert(monkeypatch):
     """TrainConfig.action_warmup_steps: forward(frames_only=True) is λ_act·L_frames alone (the same L_frames on the
     same noise), never runs the VLM (its language model is not called), and its gradient reaches only the DiT."""
-    tiny = CollabVLAConfig.preset("tiny")
-    cfg = dataclasses.replace(tiny, action_expert=dataclasses.replace(tiny.action_expert, observation_encoder="conv"))
+    cfg = conv_config(CollabVLAConfig.preset("tiny"))
     torch.manual_seed(0)
     model = CollabVLA(cfg)
     model.set_stage(1)
     rng = np.random.default_rng(7)
     samples = [make_sample(rng, cfg) for _ in range(2)]
     for s in samples:
-        s.action_frames = (
-            rng.integers(0, 256, (2, cfg.image_size, cfg.image_size, 3), dtype=np.uint8),
-            rng.normal(size=(2, cfg.proprio_dim)).astype(np.float32),
-            rng.uniform(-1, 1, (2, cfg.chunk_size, cfg.action_dim)).astype(np.float32),
-        )
+        s.action_frames = random_action_frames(rng, cfg, 2)
     batch = model.processor.collate(samples)
     model.eval()  # no dropout: the two losses below draw the same noise from the same generator state
     expected = model._frames_loss(batch, torch.Generator().manual_seed(3))

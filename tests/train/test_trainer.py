@@ -193,22 +193,15 @@ def test_dataloader_workers_do_not_change_the_run(tmp_path):
 def test_action_warmup_trains_the_dit_alone_then_the_whole_model(tmp_path):
     """TrainConfig.action_warmup_steps: the first steps log only the frames loss and leave every weight outside
     the DiT as it was; the steps after it train the whole stage-1 recipe."""
-    import dataclasses
-
     import numpy as np
 
-    config = small_config()
-    config = dataclasses.replace(
-        config, action_expert=dataclasses.replace(config.action_expert, observation_encoder="conv")
-    )
+    from tests.conftest import conv_config, random_action_frames
+
+    config = conv_config(small_config())
     dataset = make_dataset(config, 8)
     rng = np.random.default_rng(0)
     for sample in dataset.samples:
-        sample.action_frames = (
-            rng.integers(0, 256, (2, config.image_size, config.image_size, 3), dtype=np.uint8),
-            rng.normal(size=(2, config.proprio_dim)).astype(np.float32),
-            rng.uniform(-1, 1, (2, config.chunk_size, config.action_dim)).astype(np.float32),
-        )
+        sample.action_frames = random_action_frames(rng, config, 2)
     model = fresh_model(config, 1, norm_stats=dataset.norm_stats)
     before = _weights(model)
     train(model, dataset, _cfg(steps=3, action_warmup_steps=2, save_every=1, keep_checkpoints=3), tmp_path)
