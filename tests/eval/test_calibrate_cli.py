@@ -43,7 +43,7 @@ def test_calibrate_checks_each_epsilon_and_stores_the_first(checkpoint, dataset,
     first = report["rows"][0]
     assert first["calibration"]["epsilon"] == 0.2 and first["check"]["misses"]["cases"] == report["heldout_cases"]
     assert first["check"]["false_asks"]["cases"] == report["not_needing_help"]["samples"]
-    assert report["stored"]["epsilon"] == 0.2
+    assert report["stored"]["epsilon"] == 0.2 and len(report["stored"]["weights_sha256"]) == 64
     loaded = CollabVLA.from_pretrained(checkpoint)
     assert loaded.ask_calibration.threshold == first["calibration"]["threshold"]
     assert CollabPolicy(loaded).ask_threshold_source == "calibrated"

@@ -117,3 +117,43 @@ def test_no_ensemble_reaches_the_eval_config():
     assert closed_loop_settings(parser.parse_args([*base, "--no-ensemble"]))["no_ensemble"] is True
     assert EvalConfig(tasks=("stack_block",)).ensemble
     assert not EvalConfig(tasks=("stack_block",), ensemble=False).ensemble
+
+
+def test_time_covers_the_episode_not_the_env_creation(monkeypatch, tmp_path):
+    """Table 2's Time: an episode's clock starts at reset, so the first episode of a worker, which builds the
+    env, is not charged for it (a fake clock jumps 100 s while the env is made)."""
+    import time
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    import collabvla.sim as sim
+    from collabvla.eval.runner import EpisodeJob, EvalWorker, run_episode
+
+    offset = [0.0]
+    real = time.perf_counter
+    monkeypatch.setattr(time, "perf_counter", lambda: real() + offset[0])
+    config = CollabVLAConfig.preset("tiny", proprio_dim=12, max_reflection_tokens=2)
+    size = config.image_size
+
+    class Env:
+        unwrapped = SimpleNamespace(hidden_script=SimpleNamespace(ambiguity=None))
+        obs = {"image": np.zeros((size, size, 3), np.uint8), "proprio": np.zeros(12, np.float32), "instruction": "go"}
+
+        def reset(self, seed):
+            return self.obs, {}
+
+        def step(self, action):
+            return self.obs, 0.0, True, False, {"success": True, "subgoal_fraction": 1.0, "elapsed_steps": 1}
+
+    def slow_make(task, **kwargs):
+        offset[0] += 100.0
+        return Env()
+
+    monkeypatch.setattr(sim, "make", slow_make)
+    torch.manual_seed(0)
+    cfg = EvalConfig(tasks=("open_close_drawer",), variant="basic")
+    worker = EvalWorker("untrained", cfg, tmp_path, CollabVLA(config))
+    first = run_episode(worker, EpisodeJob("open_close_drawer", 0, 100_000))
+    assert first.error is None and first.success
+    assert first.wall_time_s < 100.0  # the env's creation (100 s on the fake clock) is not in it

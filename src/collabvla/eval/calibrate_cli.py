@@ -22,6 +22,7 @@ guarantee holds per episode: it asks at least once in at least 1 - ε of new amb
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -245,7 +246,7 @@ def _write(args: argparse.Namespace, run_: CalibrationRun, report: dict[str, Any
     calibration = _stored_calibration(args, run_)
     if calibration is not None:
         path = save_ask_calibration(checkpoint, calibration, checkpoint / WEIGHTS_FILE)
-        report["stored"] = {"path": str(path), **calibration.to_dict()}
+        report["stored"] = {"path": str(path), **json.loads(path.read_text())}  # as written: with the weights' SHA
     else:
         report["stored"] = None
     out = (Path(args.out) if args.out else checkpoint) / REPORT_FILE

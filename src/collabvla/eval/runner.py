@@ -150,7 +150,7 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
 
     cfg = worker.config
     variant = cfg.variant
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()  # restarted at reset; kept from here only when the env cannot be built
     log = dict(reflections=[], questions=[], replies=[])
     success, frac, asks, gens, max_ask = False, 0.0, 0, 0, 0.0
     video_path, candidates = None, None
@@ -168,6 +168,7 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
                 render_mode="rgb_array" if cfg.video else None,
             )
         env = worker.envs[key]
+        t0 = time.perf_counter()  # Time covers the episode alone, from reset on: never the env's creation
         obs, info = env.reset(seed=job.seed)
         script = env.unwrapped.hidden_script
         candidates = len(script.ambiguity.candidates) if script.ambiguity is not None else None
