@@ -141,27 +141,32 @@ def render_sweep_markdown(sweeps: Sequence[dict[str, Any]]) -> str:
 
 def plot_sweep(sweeps: Sequence[dict[str, Any]], path: str | os.PathLike[str]) -> Path:
     """SR (left) and asks per episode (right) against the ask threshold, one line per variant; the default
-    (calibrated) point is drawn as a star. Asks on unambiguous episodes are dashed."""
+    (calibrated) point is drawn as a star. Asks on unambiguous episodes are dashed. The thresholds are evenly
+    spaced, labelled with their values: the ones that matter for a saturated ask head differ in the 4th decimal."""
     from collabvla.eval.report import new_figure, save_png
 
-    fig = new_figure(9.0, 3.6)
+    series = _series(sweeps)
+    ticks = sorted({t for items in series.values() for t, _, _ in items})
+    where = {t: i for i, t in enumerate(ticks)}
+    fig = new_figure(max(9.0, 0.9 * len(ticks) * 2), 3.8)
     ax_sr, ax_asks = fig.subplots(1, 2)
-    for i, (variant, items) in enumerate(_series(sweeps).items()):
-        xs = [t for t, _, _ in items]
+    for i, (variant, items) in enumerate(series.items()):
+        xs = [where[t] for t, _, _ in items]
         colour = f"C{i}"
         ax_sr.plot(xs, [s["sr"] for _, s, _ in items], marker="o", color=colour, label=variant)
         ax_asks.plot(xs, [s["asks_per_episode"] for _, s, _ in items], marker="o", color=colour, label=variant)
-        unamb = [(t, s["asks_per_unambiguous_episode"]) for t, s, _ in items if s["unambiguous_episodes"]]
+        unamb = [(where[t], s["asks_per_unambiguous_episode"]) for t, s, _ in items if s["unambiguous_episodes"]]
         if unamb and any(s["unambiguous_episodes"] < s["episodes"] for _, s, _ in items):
-            ax_asks.plot([t for t, _ in unamb], [a for _, a in unamb], linestyle="--", color=colour,
+            ax_asks.plot([x for x, _ in unamb], [a for _, a in unamb], linestyle="--", color=colour,
                          label=f"{variant}: unambiguous episodes")
         for t, s, default in items:
             if default:
-                ax_sr.scatter([t], [s["sr"]], marker="*", s=180, color=colour, zorder=3)
-                ax_asks.scatter([t], [s["asks_per_episode"]], marker="*", s=180, color=colour, zorder=3)
+                ax_sr.scatter([where[t]], [s["sr"]], marker="*", s=180, color=colour, zorder=3)
+                ax_asks.scatter([where[t]], [s["asks_per_episode"]], marker="*", s=180, color=colour, zorder=3)
     sources = ", ".join(sorted({s["default"].get("source", "?") for s in sweeps}))
     for ax, label in ((ax_sr, "SR (%)"), (ax_asks, "asks per episode")):
-        ax.set_xlabel("ask threshold (ask when p(ask) >= threshold)")
+        ax.set_xticks(range(len(ticks)), [f"{t:.6g}" for t in ticks], rotation=30, ha="right")
+        ax.set_xlabel("ask threshold (ask when p(ask) >= it; evenly spaced)")
         ax.set_ylabel(label)
     ax_sr.set_ylim(0, 100)
     ax_asks.set_ylim(bottom=0)
