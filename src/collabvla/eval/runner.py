@@ -289,14 +289,14 @@ def evaluate_ask_thresholds(
     """
     from collabvla.eval import ask_sweep
 
+    if config.video:
+        raise ValueError("video: a sweep plays every episode once per threshold; record one threshold's episodes "
+                         "with --ask-threshold T --video instead")
     checkpoint, out = str(checkpoint), Path(out_dir)
     model_config = CollabVLAConfig.from_json((Path(checkpoint) / "config.json").read_text())
     default = _ask_threshold(checkpoint, model_config, replace(config, ask_threshold=None))
     values = ask_sweep.sweep_thresholds(thresholds, default["value"])
     folders = {out / ask_sweep.threshold_folder(t): t for t in values}
-    if config.video:
-        raise ValueError("video: a sweep plays every episode once per threshold; record one threshold's episodes "
-                         "with --ask-threshold T --video instead")
     results = _run(checkpoint, config, out, folders, progress)
     points = {t: [EpisodeLog.from_dict(d) for d in results[folder]["episode_logs"]] for folder, t in folders.items()}
     sweep = ask_sweep.build_sweep(config.name or Path(checkpoint).name, points, default, asdict(config))
