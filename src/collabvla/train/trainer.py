@@ -317,7 +317,11 @@ def train(
     prepared.train()
     last_ckpt: Path | None = ckpt
     try:
-        while not _finished(config, state, accelerator, elapsed_before + time.perf_counter() - segment_start):
+        while True:
+            # the time the stop decision reads is the one recorded: a run cut by --minutes reports >= its bound
+            state.elapsed_s = elapsed_before + time.perf_counter() - segment_start
+            if _finished(config, state, accelerator, state.elapsed_s):
+                break
             sums = torch.zeros(len(loss_keys), device=accelerator.device)
             for _ in range(config.grad_accum):
                 batch = next(batches)
