@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from collabvla.eval.metrics import EpisodeLog
+from collabvla.eval.metrics import EpisodeLog, success_rate
 
 SWEEP_FILE = "ask_sweep.json"
 ALL = "all"  # the pooled group's name beside the variants
@@ -45,7 +45,7 @@ def _group_stats(logs: Sequence[EpisodeLog]) -> dict[str, Any]:
     unambiguous = [lg for lg in logs if lg.num_candidates is None]
     return {
         "episodes": len(logs),
-        "sr": 100.0 * float(np.mean([lg.success for lg in logs])),
+        "sr": success_rate(logs),
         "asks_per_episode": float(np.mean([lg.num_asks for lg in logs])),
         "unambiguous_episodes": len(unambiguous),
         "asks_per_unambiguous_episode": float(np.mean([lg.num_asks for lg in unambiguous])) if unambiguous else None,

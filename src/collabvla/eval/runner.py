@@ -270,8 +270,8 @@ def evaluate(
     checkpoint: str | os.PathLike, config: EvalConfig, out_dir: str | os.PathLike, progress: bool = True
 ) -> dict[str, Any]:
     """Evaluate a checkpoint; writes ``results.json`` (schema in docs/metrics.md) and ``episodes.jsonl``."""
-    out = Path(out_dir)
-    return _run(str(checkpoint), config, out, {out: config.ask_threshold}, progress)[out]
+    checkpoint, out = str(checkpoint), Path(out_dir)
+    return _run(checkpoint, _asking(checkpoint), config, out, {out: config.ask_threshold}, progress)[out][0]
 
 
 def evaluate_ask_thresholds(
@@ -293,23 +293,45 @@ def evaluate_ask_thresholds(
         raise ValueError("video: a sweep plays every episode once per threshold; record one threshold's episodes "
                          "with --ask-threshold T --video instead")
     checkpoint, out = str(checkpoint), Path(out_dir)
-    model_config = CollabVLAConfig.from_json((Path(checkpoint) / "config.json").read_text())
-    default = _ask_threshold(checkpoint, model_config, replace(config, ask_threshold=None))
+    asking = _asking(checkpoint)
+    default = _ask_threshold(asking, None)
     values = ask_sweep.sweep_thresholds(thresholds, default["value"])
     folders = {out / ask_sweep.threshold_folder(t): t for t in values}
-    results = _run(checkpoint, config, out, folders, progress)
-    points = {t: [EpisodeLog.from_dict(d) for d in results[folder]["episode_logs"]] for folder, t in folders.items()}
+    played = _run(checkpoint, asking, config, out, folders, progress)
+    points = {t: played[folder][1] for folder, t in folders.items()}
     sweep = ask_sweep.build_sweep(config.name or Path(checkpoint).name, points, default, asdict(config))
     atomic_write_json(out / ask_sweep.SWEEP_FILE, sweep, indent=2)
     return sweep
 
 
+@dataclass(frozen=True)
+class _Asking:
+    """What decides where a checkpoint's episodes ask: its config and its calibration (read once per run)."""
+
+    model_config: CollabVLAConfig
+    calibration: Any  # collabvla.calibration.AskCalibration | None
+
+
+def _asking(checkpoint: str) -> _Asking:
+    from collabvla.calibration import load_ask_calibration
+    from collabvla.model.collabvla import WEIGHTS_FILE
+
+    folder = Path(checkpoint)
+    model_config = CollabVLAConfig.from_json((folder / "config.json").read_text())
+    return _Asking(model_config, load_ask_calibration(folder, folder / WEIGHTS_FILE))
+
+
 def _run(
-    checkpoint: str, config: EvalConfig, work_dir: Path, groups: dict[Path, float | None], progress: bool
-) -> dict[Path, dict[str, Any]]:
+    checkpoint: str,
+    asking: _Asking,
+    config: EvalConfig,
+    work_dir: Path,
+    groups: dict[Path, float | None],
+    progress: bool,
+) -> dict[Path, tuple[dict[str, Any], list[EpisodeLog]]]:
     """Play ``jobs(config)`` once per group (an output folder and the ask threshold its episodes use), all in
     one pool whose workers write videos and question frames under ``work_dir``; each folder gets its
-    ``episodes.jsonl`` (streamed) and ``results.json``."""
+    ``episodes.jsonl`` (streamed) and ``results.json``. Returns each folder's results and its episodes."""
     from tqdm import tqdm
 
     folder_of = {threshold: folder for folder, threshold in groups.items()}
@@ -333,31 +355,27 @@ def _run(
         bar.close()
         for stream in streams.values():
             stream.close()
-    model_config = CollabVLAConfig.from_json((Path(checkpoint) / "config.json").read_text())
-    out: dict[Path, dict[str, Any]] = {}
+    out: dict[Path, tuple[dict[str, Any], list[EpisodeLog]]] = {}
+    name, collaborative = config.name or Path(checkpoint).name, asking.model_config.use_ask
     for folder, threshold in groups.items():
         group = sorted(logs[folder], key=lambda lg: (config.tasks.index(lg.task), lg.seed))
-        results = results_from_episodes(config.name or Path(checkpoint).name, group, collaborative=model_config.use_ask)
-        group_config = replace(config, ask_threshold=threshold)
+        results = results_from_episodes(name, group, collaborative=collaborative)
         results["checkpoint"] = checkpoint
-        results["eval_config"] = asdict(group_config)
-        results["ask_threshold"] = _ask_threshold(checkpoint, model_config, group_config)
+        results["eval_config"] = asdict(replace(config, ask_threshold=threshold))
+        results["ask_threshold"] = _ask_threshold(asking, threshold)
         atomic_write_json(folder / "results.json", results, indent=2)
-        out[folder] = results
+        out[folder] = (results, group)
     return out
 
 
-def _ask_threshold(checkpoint: str, model_config: CollabVLAConfig, config: EvalConfig) -> dict[str, Any]:
+def _ask_threshold(asking: _Asking, override: float | None) -> dict[str, Any]:
     """The threshold the episodes asked at and where it came from (``collabvla.calibration``)."""
-    from collabvla.calibration import load_ask_calibration, resolve_ask_threshold
-    from collabvla.model.collabvla import WEIGHTS_FILE
+    from collabvla.calibration import resolve_ask_threshold
 
-    folder = Path(checkpoint)
-    calibration = load_ask_calibration(folder, folder / WEIGHTS_FILE)
-    value, source = resolve_ask_threshold(model_config.ask_threshold, calibration, config.ask_threshold)
+    value, source = resolve_ask_threshold(asking.model_config.ask_threshold, asking.calibration, override)
     out: dict[str, Any] = {"value": value, "source": source}
-    if calibration is not None:
-        out["calibration"] = calibration.to_dict()
+    if asking.calibration is not None:
+        out["calibration"] = asking.calibration.to_dict()
     return out
 
 
