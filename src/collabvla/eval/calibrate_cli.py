@@ -25,7 +25,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from collabvla.cli_args import add_quiet, add_task, fraction, miss_level, positive_int, usage_error
 
@@ -154,38 +154,37 @@ def run(args: argparse.Namespace) -> int:
     return _write(args, run_, report)
 
 
+class Scored(NamedTuple):
+    """What calibration reads: a score and a needs-help label per case, how many cases of each label (``samples``,
+    distinct ``cases``, ``episodes``), the calibration's ``source`` line, and the inputs for the JSON report."""
+
+    scores: Any
+    labels: Any
+    needing: dict[str, int]
+    other: dict[str, int]
+    source: str
+    inputs: dict[str, Any]
+
+
 def calibrate_checkpoint(model: Any, args: argparse.Namespace) -> tuple[CalibrationRun, dict[str, Any]]:
     """Score, split, calibrate and check (see the module docstring): the run and its JSON report."""
     from collabvla.calibration import calibrate_and_verify
 
-    if args.rollouts is not None:
-        scores, labels, needing, other, source, inputs = rollout_scores(args)
-    else:
-        from collabvla.eval.context_reflection import heldout_ask_scores
-
-        samples = args.samples or 400
-        scored = heldout_ask_scores(model, args.data, samples=samples, seed=args.seed, progress=not args.quiet)
-        scores, labels = scored.scores, scored.labels
-        needing, other = scored.distinct(True), scored.distinct(False)
-        source = (
-            f"held-out Context Reflection samples of {', '.join(str(d) for d in args.data)} (seed {args.seed}): "
-            f"{needing['samples']} need help, from {needing['cases']} frames of {needing['episodes']} episodes"
-        )
-        inputs = {"unit": "sample", "data": [str(d) for d in args.data]}
+    scored = rollout_scores(args) if args.rollouts is not None else heldout_scores(model, args)
     run_ = calibrate_and_verify(
-        scores,
-        labels,
+        scored.scores,
+        scored.labels,
         args.epsilon,
         heldout_fraction=args.heldout_fraction,
         seed=args.seed,
-        source=source,
+        source=scored.source,
     )
     report = {
         "checkpoint": str(args.checkpoint),
-        **inputs,
-        "samples": int(len(scores)),
-        "needing_help": needing,
-        "not_needing_help": other,
+        **scored.inputs,
+        "samples": int(len(scored.scores)),
+        "needing_help": scored.needing,
+        "not_needing_help": scored.other,
         "config_ask_threshold": model.config.ask_threshold,
         **run_.to_dict(),
         "all_ok": all(r.check.ok for r in run_.rows if r.check is not None),
@@ -193,7 +192,22 @@ def calibrate_checkpoint(model: Any, args: argparse.Namespace) -> tuple[Calibrat
     return run_, report
 
 
-def rollout_scores(args: argparse.Namespace) -> tuple[Any, Any, dict[str, int], dict[str, int], str, dict[str, Any]]:
+def heldout_scores(model: Any, args: argparse.Namespace) -> Scored:
+    """The ask head's scores of ``--samples`` held-out Context Reflection samples of ``--data``, with their labels."""
+    from collabvla.eval.context_reflection import heldout_ask_scores
+
+    samples = args.samples or 400
+    scored = heldout_ask_scores(model, args.data, samples=samples, seed=args.seed, progress=not args.quiet)
+    needing, other = scored.distinct(True), scored.distinct(False)
+    source = (
+        f"held-out Context Reflection samples of {', '.join(str(d) for d in args.data)} (seed {args.seed}): "
+        f"{needing['samples']} need help, from {needing['cases']} frames of {needing['episodes']} episodes"
+    )
+    inputs = {"unit": "sample", "data": [str(d) for d in args.data]}
+    return Scored(scored.scores, scored.labels, needing, other, source, inputs)
+
+
+def rollout_scores(args: argparse.Namespace) -> Scored:
     """Play ``--episodes`` ambiguous and basic episodes of each ``--rollouts`` family with nobody answering
     (``collabvla eval --human none``, written under ``--out``/calibration_rollouts/) and score each episode by
     its highest p(ask); an episode needs help when its hidden script is ambiguous."""
@@ -228,7 +242,7 @@ def rollout_scores(args: argparse.Namespace) -> tuple[Any, Any, dict[str, int], 
     )
     inputs = {"unit": "episode", "rollouts": list(args.rollouts), "episodes": episodes, "rollout_seed": seed,
               "rollout_folder": str(root)}
-    return scores, labels, needing, other, source, inputs
+    return Scored(scores, labels, needing, other, source, inputs)
 
 
 def _stored_calibration(args: argparse.Namespace, run_: CalibrationRun) -> AskCalibration | None:
