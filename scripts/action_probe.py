@@ -76,13 +76,25 @@ class Probe(nn.Module):
         )
 
     def forward(self, image: torch.Tensor, proprio: torch.Tensor, oracle: torch.Tensor) -> torch.Tensor:
-        parts = [proprio]
+        return self.predict(image, proprio, oracle)[0]
+
+    def predict(self, image, proprio, oracle) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The chunk, and the conv reader's keypoints (B, C, 2) (None for the other readers)."""
+        parts, points = [proprio], None
         if self.reader == "oracle":
             parts.append(oracle)
         if self.reader == "conv":
-            pixels = coordinate_channels(to_pixels(image))
-            parts.append(spatial_soft_argmax(self.trunk(pixels)).flatten(1))
-        return self.mlp(torch.cat(parts, -1)).view(-1, K, self.action_dim)
+            points = spatial_soft_argmax(self.trunk(coordinate_channels(to_pixels(image))))
+            parts.append(points.flatten(1))
+        return self.mlp(torch.cat(parts, -1)).view(-1, K, self.action_dim), points
+
+
+def localisation_loss(points: torch.Tensor, oracle: torch.Tensor, shift: tuple[float, float]) -> torch.Tensor:
+    """MSE of keypoints 0 and 1 to the subgoal's object and target centres (visible ones), after the shift."""
+    centres = torch.stack([oracle[:, 0:2], oracle[:, 3:5]], 1) + points.new_tensor(shift)
+    visible = torch.stack([oracle[:, 2], oracle[:, 5]], 1)
+    err = ((points[:, :2] - centres) ** 2).sum(-1) * visible
+    return err.sum() / visible.sum().clamp(min=1)
 
 
 class DiTProbe(nn.Module):
@@ -137,29 +149,47 @@ def heldout_l1(net: Probe, held: tuple[torch.Tensor, ...]) -> torch.Tensor:
     return (pred - held[3]).abs().mean((0, 1))
 
 
-def train(net: Probe, data: tuple[torch.Tensor, ...], held: tuple[torch.Tensor, ...], steps: int) -> None:
+def heldout_localisation(net: Probe, held: tuple[torch.Tensor, ...]) -> float:
+    """Mean distance (px of the frame) of keypoints 0 and 1 to the subgoal's object and target centres."""
+    net.eval()
+    with torch.no_grad():
+        points = torch.cat([net.predict(*(x[i : i + 256] for x in held[:3]))[1] for i in range(0, len(held[0]), 256)])
+    net.train()
+    oracle, size = held[2], held[0].shape[-1]
+    centres, visible = torch.stack([oracle[:, 0:2], oracle[:, 3:5]], 1), torch.stack([oracle[:, 2], oracle[:, 5]], 1)
+    dist = (points[:, :2] - centres).norm(dim=-1) * size / 2
+    return float((dist * visible).sum() / visible.sum().clamp(min=1))
+
+
+def train(net: Probe, data: tuple[torch.Tensor, ...], held: tuple[torch.Tensor, ...], steps: int,
+          aux: float = 0.0) -> None:
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
     gen = torch.Generator().manual_seed(0)
     t0 = time.time()
     for step in range(1, steps + 1):
         i = torch.randint(0, len(data[0]), (BATCH,), generator=gen)
-        image = data[0][i]
+        image, shift = data[0][i], (0.0, 0.0)
         if net.reader in ("conv", "dit"):  # a random shift of up to SHIFT px
             size = image.shape[-1]
             image = F.pad(image.float(), (SHIFT,) * 4, mode="replicate")
             dx, dy = torch.randint(0, 2 * SHIFT + 1, (2,), generator=gen).tolist()
             image = image[:, :, dy : dy + size, dx : dx + size]
+            shift = (2 * (SHIFT - dx) / size, 2 * (SHIFT - dy) / size)  # where a pixel moved, in [-1, 1] units
         if net.reader == "dit":
             loss = net.loss(image, data[1][i], data[3][i], gen)
         else:
-            loss = F.mse_loss(net(image, data[1][i], data[2][i]), data[3][i])
+            chunk, points = net.predict(image, data[1][i], data[2][i])
+            loss = F.mse_loss(chunk, data[3][i])
+            if aux:
+                loss = loss + aux * localisation_loss(points, data[2][i], shift)
         opt.zero_grad()
         loss.backward()
         opt.step()
         if step % 1000 == 0 or step == steps:
             per = heldout_l1(net, held)
-            print(f"{net.reader} step {step}: train MSE {loss.item():.4f}, held-out chunk L1 {per.mean():.3f} "
-                  f"(per dim {np.round(per.tolist(), 3).tolist()}) [{time.time() - t0:.0f}s]", flush=True)
+            where = f", keypoints 0-1 {heldout_localisation(net, held):.2f} px off" if aux else ""
+            print(f"{net.reader} step {step}: train loss {loss.item():.4f}, held-out chunk L1 {per.mean():.3f} "
+                  f"(per dim {np.round(per.tolist(), 3).tolist()}){where} [{time.time() - t0:.0f}s]", flush=True)
 
 
 def closed_loop(net: Probe, stats, task: str, episodes: int, execute: int, seed: int) -> float:
@@ -202,6 +232,9 @@ def main() -> int:
     parser.add_argument("--steps", type=non_negative_int, default=3000,
                         help="training steps (default 3000; with --load: more steps from those weights, 0: none)")
     parser.add_argument("--episodes", type=non_negative_int, default=0)
+    parser.add_argument("--aux-loc", type=float, default=0.0,
+                        help="conv: weight of a localisation loss that pins keypoints 0 and 1 to the subgoal's object "
+                             "and target centres (the recorded boxes; default 0: none)")
     parser.add_argument("--task", default=None, help="closed-loop family (default: the data's first family)")
     parser.add_argument("--execute-steps", type=positive_int, default=4)
     parser.add_argument("--seed", type=int, default=100000)
@@ -229,7 +262,7 @@ def main() -> int:
         net.load_state_dict(torch.load(args.load))
         print(f"loaded {args.load}; held-out chunk L1 {heldout_l1(net, held).mean():.3f}", flush=True)
     if args.steps:
-        train(net, data, held, args.steps)
+        train(net, data, held, args.steps, args.aux_loc)
     if args.save:
         torch.save(net.state_dict(), args.save)
     if not args.episodes:

@@ -141,6 +141,9 @@ class LossWeights:
     ``keep_act`` (our addition; 0 is eq. 7 as written): in stage 2 also L_diff on the manipulation rows, through
     the frozen DiT, so that the LoRA experts and the gate, which L_ref moves, keep producing the [ACT] latents
     and reflection embedding the DiT was trained on (docs/training.md, "Keeping the actions in stage 2").
+    ``keypoints`` (our addition; 0: off): in stage 1, lambda_kp of L_kp, which pulls the conv reader's keypoints
+    0 and 1 on the extra action frames to the subgoal's object and target (``data.keypoint_targets``,
+    ``observation_encoder.keypoint_loss``; needs ``data.action_frames`` and the conv observation encoder).
     """
 
     lang: float = 1.0
@@ -148,6 +151,7 @@ class LossWeights:
     ref: float = 1.0
     ask: float = 1.0
     keep_act: float = 0.0
+    keypoints: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -162,16 +166,21 @@ class PromptConfig:
 
 
 ABLATIONS = ("none", "no_tuning", "no_ref", "no_film", "no_ask", "no_moe", "no_mg")
-# The switch of each ablation (Sec. 4): its dotted path in the config, its value when on (the paper's model)
-# and when ablated. ``with_ablation`` sets them, ``ablations_switched_on`` reads them.
-ABLATION_SWITCHES: dict[str, tuple[str, Any, Any]] = {
-    "no_tuning": ("stage2", True, False),
-    "no_ref": ("reflection_data", True, False),
-    "no_film": ("action_expert.use_film", True, False),
-    "no_ask": ("use_ask", True, False),
-    "no_moe": ("lora.experts", "dual", "shared"),
-    "no_mg": ("multimodal_goals", True, False),
+# The switches of each ablation (Sec. 4): a dotted path in the config, its value when on (the paper's model)
+# and when ablated. ``with_ablation`` sets them, ``ablation_from_switches`` reads them back.
+NO_ASKING = ("use_ask", True, False)  # question triggering off: the row never asks, its Dream is blank
+# Table 2's note: No-Tuning, No-MoE and No-Ref "found self-reflection to be unreliable, so asking is disabled
+# (Dream is left blank)"; No-Ask never asks; No-FiLM and No-MG ask.
+ABLATION_SWITCHES: dict[str, tuple[tuple[str, Any, Any], ...]] = {
+    "no_tuning": (("stage2", True, False), NO_ASKING),
+    "no_ref": (("reflection_data", True, False), NO_ASKING),
+    "no_film": (("action_expert.use_film", True, False),),
+    "no_ask": (NO_ASKING,),
+    "no_moe": (("lora.experts", "dual", "shared"), NO_ASKING),
+    "no_mg": (("multimodal_goals", True, False),),
 }
+# every distinct switch, once
+_SWITCHES: tuple[tuple[str, Any, Any], ...] = tuple(dict.fromkeys(s for ss in ABLATION_SWITCHES.values() for s in ss))
 
 
 @dataclass(frozen=True)
@@ -221,20 +230,26 @@ class CollabVLAConfig:
                 f"config.lora.targets has unknown projections {sorted(bad)}; valid: {LORA_TARGETS}"
             )
 
-    def ablations_switched_on(self) -> tuple[str, ...]:
-        """The ablations whose switch is off in this config, read from the switches (not the label)."""
-        return tuple(name for name, (path, _, off) in ABLATION_SWITCHES.items() if _get_path(self, path) == off)
+    def switches_off(self) -> tuple[str, ...]:
+        """The paths of the ablation switches that are off (ablated) in this config."""
+        return tuple(path for path, _, off in _SWITCHES if _get_path(self, path) == off)
+
+    def ablation_from_switches(self) -> str | None:
+        """The ablation the switches spell, read from them (not the label): "none" when every switch is on, None
+        when the switches that are off are no ablation's set."""
+        off = set(self.switches_off())
+        if not off:
+            return "none"
+        return next((name for name, ss in ABLATION_SWITCHES.items() if {p for p, _, _ in ss} == off), None)
 
     def _check_ablation_label(self) -> None:
-        """``ablation`` must name exactly the one ablation whose switch is off ("none": every switch on)."""
-        found = self.ablations_switched_on()
-        expected = () if self.ablation == "none" else (self.ablation,)
-        if found == expected:
+        """``ablation`` must name the ablation whose switches are off, and only those ("none": every switch on)."""
+        if self.ablation_from_switches() == self.ablation:
             return
-        switches = ", ".join(f"{ABLATION_SWITCHES[a][0]} ({a})" for a in found) or "every switch on"
+        switches = ", ".join(self.switches_off()) or "every switch on"
         raise ConfigError(
-            f"config.ablation={self.ablation!r} does not match the ablation switches ({switches}); an ablation "
-            "is one switch and its label together, one at a time (Table 3): build it with "
+            f"config.ablation={self.ablation!r} does not match the ablation switches (off: {switches}); an "
+            "ablation is its switches and its label together, one at a time (Table 3): build it with "
             "config.with_ablation(name) (--ablation NAME) instead of setting the label or a switch alone"
         )
 
@@ -266,8 +281,10 @@ class CollabVLAConfig:
                 "(or call with_ablation('none') first)"
             )
         data = self.to_dict()  # every switch set at once: a config half-way through would not match its label
-        for name, (path, on, off) in ABLATION_SWITCHES.items():
-            assign_path(data, path.split("."), off if name == ablation else on)
+        for path, on, _ in _SWITCHES:
+            assign_path(data, path.split("."), on)
+        for path, _, off in ABLATION_SWITCHES.get(ablation, ()):  # switches are shared (use_ask): off last
+            assign_path(data, path.split("."), off)
         data["ablation"] = ablation
         return CollabVLAConfig.from_dict(data)
 

@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from collabvla.data.augment import random_shift
+from collabvla.data import mixture
+from collabvla.data.augment import random_shift, shifted
+from collabvla.data.keypoint_targets import subgoal_keypoints
 from collabvla.data.mixture import DataConfig, stage_dataset
-from tests.data.scenes import scene_config, shared_scene_dataset
+from tests.data.scenes import _rgb, scene_config, shared_scene_dataset
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +65,7 @@ def test_extra_action_frames_come_from_training_demos_of_stage_1_only(root):
     other stages have none."""
     cfg = scene_config()
     ds = stage_dataset(cfg, [root], 1, seed=0, data=DataConfig(action_frames=3))
-    images, proprio, chunks = ds[0].action_frames
+    images, proprio, chunks, _ = ds[0].action_frames
     assert images.shape == (3, cfg.image_size, cfg.image_size, 3) and images.dtype == np.uint8
     assert proprio.shape == (3, cfg.proprio_dim) and chunks.shape == (3, cfg.chunk_size, cfg.action_dim)
     frames = {(d, t): demo for d, demo in enumerate(ds.demos) for t in range(demo.length)}
@@ -78,3 +80,53 @@ def test_extra_action_frames_come_from_training_demos_of_stage_1_only(root):
     assert stage_dataset(cfg, [root], 1, seed=0)[0].action_frames is None
     with pytest.raises(ValueError, match="action_frames"):
         DataConfig(action_frames=-1)
+
+
+def _colour_centre(image: np.ndarray, rgb: np.ndarray) -> tuple[float, float] | None:
+    """The centre (x, y), in pixels, of the box of ``image``'s pixels of colour ``rgb`` (None: none)."""
+    ys, xs = np.nonzero((image == rgb).all(-1))
+    if not len(ys):
+        return None
+    return (xs.min() + xs.max() + 1) / 2, (ys.min() + ys.max() + 1) / 2
+
+
+def test_keypoint_targets_sit_on_the_subgoal_object_and_move_with_the_shift(root):
+    """subgoal_keypoints: rows [x, y, visible] at the centres of the frame's subgoal object and target, in the
+    soft-argmax's [-1, 1] coordinates; after a shift they still sit on the drawn objects of the shifted frame."""
+    cfg = scene_config()
+    demo = stage_dataset(cfg, [root], 1, seed=0).demos[0]
+    names = [o["colour"] for o in demo.objects]
+    colours = {o["name"]: _rgb(o["colour"]) for o in demo.objects if names.count(o["colour"]) == 1}
+    size, checked = demo.frames.shape[1], 0
+    for t in range(0, demo.length, 3):
+        subgoal = demo.subgoal(t)
+        for offset in ((0, 0), (4, 0), (1, 3)):
+            image = shifted([demo.frames[t]], offset, 2)[0]
+            rows = subgoal_keypoints(demo, t, (2 - offset[0], 2 - offset[1]))
+            for row, field in zip(rows, ("object", "target"), strict=True):
+                box = demo.boxes[t].get(subgoal.get(field)) if subgoal.get(field) else None
+                assert row[2] == (box is not None)
+                if box is None or colours.get(subgoal[field]) is None:
+                    continue
+                found = _colour_centre(image, colours[subgoal[field]])
+                if found is None:  # covered by the gripper
+                    continue
+                x, y = (row[:2] + 1) * size / 2
+                assert abs(x - found[0]) <= 1 and abs(y - found[1]) <= 1, (t, offset, field)
+                checked += 1
+    assert checked >= 4
+    blind = type(demo)(**{**demo.__dict__, "boxes": None})
+    assert not subgoal_keypoints(blind, 0).any()  # no recorded boxes: nothing visible
+
+
+def test_extra_action_frames_carry_the_keypoint_targets_of_their_shift(root, monkeypatch):
+    """Each extra action frame's keypoint targets are its demo frame's, moved by the frame's own shift."""
+    cfg = scene_config()
+    ds = stage_dataset(cfg, [root], 1, seed=0, data=DataConfig(action_frames=6, image_shift=2))
+    monkeypatch.setattr(mixture, "draw_shift", lambda max_shift: (0, 1))  # every pixel moves 2 down, 1 right
+    images, proprio, _, targets = ds[0].action_frames
+    assert targets.shape == (6, 2, 3) and targets[..., 2].any()
+    for image, state, rows in zip(images, proprio, targets, strict=True):
+        hits = [(d, t) for d, t in ds.frame_pool if np.array_equal(ds.demos[d].proprio[t], state)
+                and np.array_equal(image, shifted([ds.demos[d].frames[t]], (0, 1), 2)[0])]
+        assert hits and any(np.allclose(rows, subgoal_keypoints(ds.demos[d], t, (2, 1))) for d, t in hits)

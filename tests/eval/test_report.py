@@ -48,7 +48,8 @@ def _save(run_dir: Path, results: dict) -> Path:
 @pytest.fixture()
 def runs(tmp_path) -> list[Path]:
     collab = _save(tmp_path / "runs" / "collabvla", results_from_episodes("collabvla", _episodes(True), True))
-    no_ask = _save(tmp_path / "runs" / "no_ask", results_from_episodes("no_ask", _episodes(False), True))
+    # a row that does not ask is not collaborative: its Dream is blank (Table 2's note), as collabvla eval writes it
+    no_ask = _save(tmp_path / "runs" / "no_ask", results_from_episodes("no_ask", _episodes(False), False))
     return [collab, no_ask]
 
 
@@ -59,17 +60,17 @@ def test_table_values_and_renderings(runs):
     # Time: pick_item raw 13.0 vs 12.0 and stack_block 30 vs 40 -> collabvla 95 and 5, no_ask 5 and 95
     assert table.time_per_task["collabvla"] == {"pick_item": 95, "stack_block": 5}
     assert table.time == {"collabvla": 50.0, "no_ask": 50.0}
-    assert table.dream == {"collabvla": 1.5, "no_ask": 0.0}
+    assert table.dream == {"collabvla": 1.5, "no_ask": None}
 
     md = render_sim_markdown(table)
     assert "**Fetch Robot**: Pick Item" in md and "**WidowX Robot**: Stack Block" in md
     assert "| collabvla | **75.0** | **0.88** | 100.0 | 1.00 | 50/1.5 |" in md
-    assert "| no_ask | 25.0 | 0.62 | 100.0 | 1.00 | 50/**0.0** |" in md
+    assert "| no_ask | 25.0 | 0.62 | 100.0 | 1.00 | 50/– |" in md
     tex = render_sim_latex(table)
     assert r"\toprule" in tex and r"\midrule" in tex and r"\bottomrule" in tex
     assert r"\multicolumn{2}{c}{\textbf{Fetch Robot}}" in tex and r"\cmidrule(lr){2-3}" in tex
     assert r"collabvla & \textbf{75.0} & \textbf{0.88} & 100.0 & 1.00 & 50/1.5 \\" in tex
-    assert r"no\_ask & 25.0 & 0.62" in tex
+    assert r"no\_ask & 25.0 & 0.62 & 100.0 & 1.00 & 50/$-$ \\" in tex
 
 
 def test_cli_writes_markdown_latex_and_valid_pngs(runs, tmp_path, capsys):

@@ -119,22 +119,11 @@ def test_no_ensemble_reaches_the_eval_config():
     assert not EvalConfig(tasks=("stack_block",), ensemble=False).ensemble
 
 
-def test_time_covers_the_episode_not_the_env_creation(monkeypatch, tmp_path):
-    """Table 2's Time: an episode's clock starts at reset, so the first episode of a worker, which builds the
-    env, is not charged for it (a fake clock jumps 100 s while the env is made)."""
-    import time
+def _one_step_env(size: int):
+    """A fake env whose episodes succeed after one step."""
     from types import SimpleNamespace
 
     import numpy as np
-
-    import collabvla.sim as sim
-    from collabvla.eval.runner import EpisodeJob, EvalWorker, run_episode
-
-    offset = [0.0]
-    real = time.perf_counter
-    monkeypatch.setattr(time, "perf_counter", lambda: real() + offset[0])
-    config = CollabVLAConfig.preset("tiny", proprio_dim=12, max_reflection_tokens=2)
-    size = config.image_size
 
     class Env:
         unwrapped = SimpleNamespace(hidden_script=SimpleNamespace(ambiguity=None))
@@ -146,9 +135,25 @@ def test_time_covers_the_episode_not_the_env_creation(monkeypatch, tmp_path):
         def step(self, action):
             return self.obs, 0.0, True, False, {"success": True, "subgoal_fraction": 1.0, "elapsed_steps": 1}
 
+    return Env()
+
+
+def test_time_covers_the_episode_not_the_env_creation(monkeypatch, tmp_path):
+    """Table 2's Time: an episode's clock starts at reset, so the first episode of a worker, which builds the
+    env, is not charged for it (a fake clock jumps 100 s while the env is made)."""
+    import time
+
+    import collabvla.sim as sim
+    from collabvla.eval.runner import EpisodeJob, EvalWorker, run_episode
+
+    offset = [0.0]
+    real = time.perf_counter
+    monkeypatch.setattr(time, "perf_counter", lambda: real() + offset[0])
+    config = CollabVLAConfig.preset("tiny", proprio_dim=12, max_reflection_tokens=2)
+
     def slow_make(task, **kwargs):
         offset[0] += 100.0
-        return Env()
+        return _one_step_env(config.image_size)
 
     monkeypatch.setattr(sim, "make", slow_make)
     torch.manual_seed(0)
@@ -157,3 +162,23 @@ def test_time_covers_the_episode_not_the_env_creation(monkeypatch, tmp_path):
     first = run_episode(worker, EpisodeJob("open_close_drawer", 0, 100_000))
     assert first.error is None and first.success
     assert first.wall_time_s < 100.0  # the env's creation (100 s on the fake clock) is not in it
+
+
+@pytest.mark.parametrize("ablation", ["no_ref", "no_ask"])
+def test_rows_that_do_not_ask_have_a_blank_dream(monkeypatch, tmp_path, ablation):
+    """Table 2's note: No-Tuning, No-MoE, No-Ref and No-Ask never ask, and their Dream is blank (null) even on
+    successful episodes, while their reflections stay in the log."""
+    import collabvla.sim as sim
+    from collabvla.eval.metrics import results_from_episodes
+    from collabvla.eval.runner import EpisodeJob, EvalWorker, run_episode
+
+    config = CollabVLAConfig.preset("tiny", proprio_dim=12, max_reflection_tokens=2).with_ablation(ablation)
+    monkeypatch.setattr(sim, "make", lambda task, **kwargs: _one_step_env(config.image_size))
+    torch.manual_seed(0)
+    worker = EvalWorker(ablation, EvalConfig(tasks=("open_close_drawer",), variant="basic"), tmp_path,
+                        CollabVLA(config))
+    log = run_episode(worker, EpisodeJob("open_close_drawer", 0, 100_000))
+    assert log.error is None and log.success and log.num_asks == 0 and log.reflections
+    results = results_from_episodes(ablation, [log], collaborative=config.use_ask)
+    assert results["collaborative"] is False
+    assert results["tasks"]["open_close_drawer"]["dream"] is None and results["overall"]["dream"] is None

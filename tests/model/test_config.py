@@ -47,11 +47,11 @@ def test_json_round_trip_and_unknown_keys():
 def test_ablations_change_exactly_their_switch():
     base = CollabVLAConfig.preset("tiny")
     expected = {
-        "no_tuning": {"stage2": False},
-        "no_ref": {"reflection_data": False},
+        "no_tuning": {"stage2": False, "use_ask": False},  # Table 2's note: these three do not ask
+        "no_ref": {"reflection_data": False, "use_ask": False},
         "no_film": {"action_expert": dataclasses.replace(base.action_expert, use_film=False)},
         "no_ask": {"use_ask": False},
-        "no_moe": {"lora": dataclasses.replace(base.lora, experts="shared")},
+        "no_moe": {"lora": dataclasses.replace(base.lora, experts="shared"), "use_ask": False},
         "no_mg": {"multimodal_goals": False},
     }
     assert set(expected) == set(ABLATIONS) - {"none"}

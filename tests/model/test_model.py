@@ -273,6 +273,48 @@ def test_extra_action_frames_train_only_the_action_expert():
         model_patches(batch)
 
 
+def test_keypoint_loss_pins_the_readers_keypoints_and_reaches_only_the_reader():
+    """LossWeights.keypoints: L_kp is the mean squared distance of the conv reader's keypoints 0 and 1 to the extra
+    frames' visible targets; its gradient reaches the reader's trunk alone (never the DiT or the VLM), and it
+    is added to stage 1's total with its weight. With weight 0 it is 0, and a batch without targets is refused."""
+    import dataclasses
+
+    from collabvla.model.observation_encoder import keypoint_loss
+
+    cfg = conv_config(CollabVLAConfig.preset("tiny"))
+    cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, keypoints=2.0))
+    torch.manual_seed(0)
+    model = CollabVLA(cfg)
+    model.set_stage(1)
+    rng = np.random.default_rng(8)
+    samples = [make_sample(rng, cfg) for _ in range(2)]
+    for s in samples:
+        targets = np.zeros((2, 2, 3), np.float32)
+        targets[:, 0] = [0.5, -0.25, 1.0]  # the object visible, the target out of view
+        s.action_frames = (*random_action_frames(rng, cfg, 2), targets)
+    batch = model.processor.collate(samples)
+    assert batch["frame_keypoints"].shape == (4, 2, 3)
+    points = model.action_expert.locate(batch["frame_pixels"])
+    expected = ((points[:, 0] - torch.tensor([0.5, -0.25])) ** 2).sum(-1).mean()
+    torch.testing.assert_close(keypoint_loss(points, batch["frame_keypoints"]), expected)
+    model.eval()  # no dropout: the same noise for the same generator state
+    out = model(batch, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(out["keypoints"], expected.detach())
+    torch.testing.assert_close(
+        out["loss"], cfg.loss.lang * out["lang"] + cfg.loss.act * (out["diff"] + out["frames"]) + 2.0 * expected
+    )
+    model.zero_grad()
+    out["keypoints"].backward()
+    touched = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert touched and all(n.startswith("action_expert.keypoints.trunk.") for n in touched)
+    del batch["frame_keypoints"]
+    with pytest.raises(InputError, match="frame_keypoints"):
+        model(batch)
+    off = CollabVLA(conv_config(CollabVLAConfig.preset("tiny")))
+    off.set_stage(1)
+    assert float(off(model.processor.collate(samples))["keypoints"]) == 0.0
+
+
 def test_frames_only_skips_the_vlm_and_trains_only_the_action_expert(monkeypatch):
     """TrainConfig.action_warmup_steps: forward(frames_only=True) is λ_act·L_frames alone (the same L_frames on the
     same noise), never runs the VLM (its language model is not called), and its gradient reaches only the DiT."""
@@ -286,7 +328,7 @@ def test_frames_only_skips_the_vlm_and_trains_only_the_action_expert(monkeypatch
         s.action_frames = random_action_frames(rng, cfg, 2)
     batch = model.processor.collate(samples)
     model.eval()  # no dropout: the two losses below draw the same noise from the same generator state
-    expected = model._frames_loss(batch, torch.Generator().manual_seed(3))
+    expected = model._frames_loss(batch, torch.Generator().manual_seed(3))[0]
 
     def no_vlm(*args, **kwargs):
         raise AssertionError("the VLM ran")

@@ -12,12 +12,12 @@ from collabvla.train.stages import fresh_model, prepare_model
 from collabvla.train.trainer import train
 from tests.train.helpers import make_dataset, small_config, small_train_config
 
-EXPECTED_DIFF = {
-    "no_tuning": {"stage2": False},
-    "no_ref": {"reflection_data": False},
+EXPECTED_DIFF = {  # No-Tuning, No-Ref and No-MoE do not ask either (Table 2's note)
+    "no_tuning": {"stage2": False, "use_ask": False},
+    "no_ref": {"reflection_data": False, "use_ask": False},
     "no_film": {"action_expert.use_film": False},
     "no_ask": {"use_ask": False},
-    "no_moe": {"lora.experts": "shared"},
+    "no_moe": {"lora.experts": "shared", "use_ask": False},
     "no_mg": {"multimodal_goals": False},
 }
 

@@ -47,6 +47,8 @@ def test_bad_input_is_one_line_and_exit_2(capsys, tmp_path, scene_data):
     assert "unknown preset 'nope'" in _error_line(capsys)
     assert main([*base, "--stage", "1", "--steps", "4", "--set", "train.action_warmup_steps=2"]) == 2
     assert "set data.action_frames > 0" in _error_line(capsys)
+    assert main([*base, "--stage", "1", "--steps", "4", "--set", "model.loss.keypoints=1"]) == 2
+    assert "data.action_frames > 0" in _error_line(capsys)
 
 
 def test_two_stages_end_to_end(capsys, tmp_path, scene_data, config_file):

@@ -180,7 +180,7 @@ def test_an_ablation_label_that_does_not_match_its_switches_is_refused():
     base = CollabVLAConfig.preset("tiny")
     with pytest.raises(ConfigError, match="with_ablation"):
         CollabVLAConfig(ablation="no_ask")  # the label alone: use_ask stays True
-    with pytest.raises(ConfigError, match="use_ask \\(no_ask\\)"):
+    with pytest.raises(ConfigError, match="off: use_ask\\)"):
         dataclasses.replace(base, use_ask=False)  # the switch alone, labelled "none"
     with pytest.raises(ConfigError, match="does not match"):
         dataclasses.replace(base.with_ablation("no_film"), use_ask=False)  # two switches off
@@ -203,4 +203,19 @@ def test_consistent_ablations_pass_and_load(ablation):
     assert config.with_ablation(ablation) == config  # re-applying the same one
     assert config.with_ablation("none") == base  # "none" turns every switch back on
     assert CollabVLAConfig.from_json(config.to_json()) == config  # what save_pretrained writes still loads
-    assert config.ablations_switched_on() == (() if ablation == "none" else (ablation,))
+    assert config.ablation_from_switches() == ablation
+
+
+def test_which_ablations_ask_follows_table_2():
+    """Table 2's note: No-Tuning, No-MoE and No-Ref have asking disabled (Dream blank), No-Ask never asks; the
+    paper's model, No-FiLM and No-MG ask. Each ablation flips its own switch and, where it stops asking, use_ask."""
+    base = CollabVLAConfig.preset("tiny")
+    asks = {a: base.with_ablation(a).use_ask for a in ABLATIONS}
+    assert asks == {"none": True, "no_film": True, "no_mg": True,
+                    "no_tuning": False, "no_moe": False, "no_ref": False, "no_ask": False}
+    assert set(base.with_ablation("no_ref").switches_off()) == {"reflection_data", "use_ask"}
+    assert base.with_ablation("no_ask").switches_off() == ("use_ask",)
+    half = base.to_dict() | {"reflection_data": False}  # No-Ref's data switch alone, still asking: no ablation
+    for label in ("none", "no_ref"):
+        with pytest.raises(ConfigError, match="off: reflection_data\\)"):
+            CollabVLAConfig.from_dict(half | {"ablation": label})

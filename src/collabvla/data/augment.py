@@ -21,7 +21,19 @@ def random_shift(images: list[np.ndarray | None], max_shift: int) -> list[np.nda
     """
     if max_shift <= 0:
         return images
+    return shifted(images, draw_shift(max_shift), max_shift)
+
+
+def draw_shift(max_shift: int) -> tuple[int, int]:
+    """A crop offset (dy, dx), each in [0, 2 * max_shift], from torch's global generator. A pixel of the frame
+    moves by (max_shift - dy, max_shift - dx) pixels (down, right)."""
     dy, dx = (int(v) for v in torch.randint(0, 2 * max_shift + 1, (2,)))
+    return dy, dx
+
+
+def shifted(images: list[np.ndarray | None], offset: tuple[int, int], max_shift: int) -> list[np.ndarray | None]:
+    """``images`` shifted by the crop ``offset`` of ``draw_shift`` (None kept)."""
+    dy, dx = offset
     return [None if im is None else _shift(im, dy, dx, max_shift) for im in images]
 
 

@@ -33,9 +33,10 @@ import torch
 from collabvla.config import CollabVLAConfig
 from collabvla.data import goals as G
 from collabvla.data import reflection as R
-from collabvla.data.augment import random_shift
+from collabvla.data.augment import draw_shift, random_shift, shifted
 from collabvla.data.data_config import DataConfig
 from collabvla.data.demos import Context, Demo, Recipe, load_demos
+from collabvla.data.keypoint_targets import subgoal_keypoints
 from collabvla.data.llava import LlavaItem, load_llava_jsonl
 from collabvla.data.rationales import frame_rationale, hides_answer
 from collabvla.data.scene_labels import frame_objects, stage0_recipes
@@ -147,18 +148,27 @@ class StageDataset(torch.utils.data.Dataset):
             action_frames=frames,
         )
 
-    def extra_frames(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def extra_frames(self) -> tuple[np.ndarray, ...]:
         """``action_frames`` random demo frames (drawn from torch's global generator, like ``random_shift``):
-        images (M, S, S, 3) uint8, proprio (M, P) and action chunks (M, k, A), each image randomly shifted."""
+        images (M, S, S, 3) uint8, proprio (M, P), action chunks (M, k, A) and the keypoint targets (M, 2, 3) of
+        ``subgoal_keypoints``, each image randomly shifted (and its targets with it)."""
         picks = torch.randint(0, len(self.frame_pool), (self.action_frames,)).tolist()
-        images, proprio, chunks = [], [], []
+        images, proprio, chunks, keypoints = [], [], [], []
         for i in picks:
             d, t = self.frame_pool[i]
             demo = self.demos[d]
-            images.append(random_shift([demo.frames[t]], self.image_shift)[0])
+            moved = (0, 0)
+            if self.image_shift:
+                offset = draw_shift(self.image_shift)
+                images.append(shifted([demo.frames[t]], offset, self.image_shift)[0])
+                moved = (self.image_shift - offset[0], self.image_shift - offset[1])
+            else:
+                images.append(demo.frames[t])
             proprio.append(demo.proprio[t])
             chunks.append(demo.action_chunk(t, self.chunk_size))
-        return np.stack(images), np.stack(proprio).astype(np.float32), np.stack(chunks).astype(np.float32)
+            keypoints.append(subgoal_keypoints(demo, t, moved))
+        return (np.stack(images), np.stack(proprio).astype(np.float32), np.stack(chunks).astype(np.float32),
+                np.stack(keypoints))
 
 
 # ---------------------------------------------------------------------------------------------- recipes

@@ -152,7 +152,7 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
     variant = cfg.variant
     t0 = time.perf_counter()  # restarted at reset; kept from here only when the env cannot be built
     log = dict(reflections=[], questions=[], replies=[])
-    success, frac, asks, gens, max_ask = False, 0.0, 0, 0, 0.0
+    success, frac, asks, max_ask = False, 0.0, 0, 0.0
     video_path, candidates = None, None
     try:
         import collabvla.sim as sim
@@ -205,13 +205,12 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
                     done = True
                     break
         success, frac = bool(info["success"]), float(info["subgoal_fraction"])
-        asks, gens = policy.stats["asks"], policy.stats["reflections"]
+        asks = policy.stats["asks"]
         if cfg.video and frames:
             video_path = str(_write_video(worker.out_dir / "videos" / f"{job.task}_{job.seed}.mp4", frames))
         error = None
     except Exception as exc:  # a crashed episode is recorded as a failure, never dropped
         error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=3)}"
-    collaborative = worker.model.config.use_ask
     return EpisodeLog(
         task=job.task,
         variant=variant,
@@ -220,7 +219,9 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
         subgoal_fraction=frac,
         wall_time_s=time.perf_counter() - t0,
         num_asks=asks,
-        num_reasoning_generations=None if collaborative else gens,
+        # a CollabVLA row that does not ask has a blank Dream (Table 2's note: No-Tuning, No-MoE, No-Ref, No-Ask);
+        # its reflections per episode stay in the log (``reflections``)
+        num_reasoning_generations=None,
         reflections=log["reflections"],
         questions=log["questions"],
         replies=log["replies"],

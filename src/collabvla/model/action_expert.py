@@ -199,12 +199,14 @@ class ActionExpert(nn.Module):
         latent_actions: torch.Tensor,
         observation: torch.Tensor | None = None,
         proprio: torch.Tensor | None = None,
+        points: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The cross-attention memory (B, K [+ M], d): the projected [ACT] latents z, then the observation tokens.
 
         ``observation``: with the observation memory, the [NOW] frame's patch features (B, P, d_vision)
         (``"patches"``) or its pixels (B, 3, S, S) (``"conv"``, which also reads ``proprio`` (B, proprio_dim)
-        as one token when built with ``proprio_dim``); ignored when the memory is off."""
+        as one token when built with ``proprio_dim``); ignored when the memory is off. ``points``: ``"conv"``
+        only, the pixels' keypoints when already located (``locate``), which are then not read again."""
         latent = self.memory_in(latent_actions)
         if self.memory_gate is not None:
             latent = torch.tanh(self.memory_gate) * latent
@@ -212,9 +214,9 @@ class ActionExpert(nn.Module):
         if not self.num_observation_tokens:
             return memory
         if self.reads_pixels:
-            if observation is None:
+            if observation is None and points is None:
                 raise ValueError("observation: the observation memory needs (B, 3, S, S) pixels, got None")
-            obs = self.keypoints(observation.to(memory.dtype))
+            obs = self.keypoints(None if observation is None else observation.to(memory.dtype), points)
             if hasattr(self, "proprio_in"):
                 if proprio is None or proprio.shape != (obs.shape[0], self.proprio_in.in_features):
                     got = None if proprio is None else tuple(proprio.shape)
@@ -228,6 +230,12 @@ class ActionExpert(nn.Module):
                 raise ValueError(f"observation: the observation memory needs (B, {n}, dim) features, got {got}")
             obs = self.observation_in(observation.to(memory.dtype)) + self.observation_pos[None]
         return torch.cat([memory, obs], dim=1)
+
+    def locate(self, pixels: torch.Tensor) -> torch.Tensor:
+        """The conv reader's keypoints (B, C, 2) of [NOW] pixels (B, 3, S, S) (``KeypointEncoder.locate``)."""
+        if not self.reads_pixels:
+            raise ValueError("locate: needs action_expert.observation_encoder='conv' with the observation memory")
+        return self.keypoints.locate(pixels)
 
     def denoise(
         self,
@@ -290,6 +298,7 @@ class ActionExpert(nn.Module):
         timesteps: torch.Tensor | None = None,
         observation: torch.Tensor | None = None,
         proprio: torch.Tensor | None = None,
+        points: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """L_diff (eq. 6): x_s = alpha_s tau + sigma_s eps at a random s; MSE between eps and its prediction.
 
@@ -297,6 +306,7 @@ class ActionExpert(nn.Module):
         per forward of the VLM, which costs far more than the DiT. ``noise`` (B, R, k, action_dim) or, for
         R = 1, (B, k, action_dim), and ``timesteps`` (B, R) or (B,) may be given per sample (the trainer does,
         so that multi-process runs draw what one process would); otherwise they are drawn from ``generator``.
+        ``points``: as in ``memory``.
         """
         scheduler = self.training_scheduler()
         b, r = actions.shape[0], self.config.noise_samples
@@ -312,7 +322,7 @@ class ActionExpert(nn.Module):
         def rep(x: torch.Tensor | None) -> torch.Tensor | None:
             return None if x is None else x.repeat_interleave(r, dim=0)
 
-        memory = self.memory(latent_actions, observation, proprio)  # once per chunk, shared by its R noisy copies
+        memory = self.memory(latent_actions, observation, proprio, points)  # once per chunk, shared by its R copies
         if r > 1:
             actions, reflection = rep(actions), rep(reflection)
         noisy = scheduler.add_noise(actions, noise, t)

@@ -38,6 +38,7 @@ from collabvla.model.action_expert import ActionExpert
 from collabvla.model.backbone import TokenTable, build_backbone, patches_per_image, tokens_per_image
 from collabvla.model.experts import CONTROL, REFLECTION, SHARED, RoutingContext, inject_gated_lora, routing
 from collabvla.model.heads import LOCALISATION_CLASSES, ActQueries, AskHead, LocalisationHead, ProprioEncoder
+from collabvla.model.observation_encoder import keypoint_loss
 from collabvla.model.processor import IGNORE_INDEX, CollabProcessor, Sample
 from collabvla.model.tokenizer import add_special_tokens, build_offline_tokenizer, load_tokenizer
 
@@ -279,18 +280,20 @@ class CollabVLA(nn.Module):
     def forward(
         self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None, frames_only: bool = False
     ) -> dict[str, torch.Tensor]:
-        """Losses of the current stage: {"loss", "lang", "diff", "frames"} (stage 1; "frames" is 0 unless the batch
-        has extra action frames, ``_frames_loss``) or {"loss", "ref", "ask", "keep"} (stage
-        2; "keep" is 0 unless ``config.loss.keep_act``) or {"loss", "lang", "loc"} (stage 0).
+        """Losses of the current stage: {"loss", "lang", "diff", "frames", "keypoints"} (stage 1; "frames" and
+        "keypoints" are 0 unless the batch has extra action frames, ``_frames_loss``) or {"loss", "ref", "ask",
+        "keep"} (stage 2; "keep" is 0 unless ``config.loss.keep_act``) or {"loss", "lang", "loc"} (stage 0).
 
         ``frames_only`` (stage 1, ``TrainConfig.action_warmup_steps``): the loss is ``λ_act·L_frames`` alone and the
         VLM does not run, so only the DiT and its pixel reader get gradients; "lang" and "diff" are 0."""
         if frames_only:
             if self.stage != 1 or "frame_actions" not in batch:
                 raise InputError("frames_only: a stage-1 batch with extra action frames (data.action_frames > 0)")
-            frames = self._frames_loss(batch, generator)
+            frames, keypoints = self._frames_loss(batch, generator)
             zero = frames.new_zeros(())
-            return {"loss": self.config.loss.act * frames, "lang": zero, "diff": zero, "frames": frames}
+            w = self.config.loss
+            return {"loss": w.act * frames + w.keypoints * keypoints, "lang": zero, "diff": zero, "frames": frames,
+                    "keypoints": keypoints}
         dev = self.device
         hidden, ids, labels, observation, now = self._teacher_forced_hidden(batch)
         targets = labels[:, 1:]
@@ -317,9 +320,10 @@ class CollabVLA(nn.Module):
                 observation=observation,
                 proprio=batch["proprio"].to(dev),
             )
-            frames = self._frames_loss(batch, generator) if "frame_actions" in batch else diff.new_zeros(())
-            total = w.lang * token_loss + w.act * (diff + frames)
-            return {"loss": total, "lang": token_loss, "diff": diff, "frames": frames}
+            zero = diff.new_zeros(())
+            frames, keypoints = self._frames_loss(batch, generator) if "frame_actions" in batch else (zero, zero)
+            total = w.lang * token_loss + w.act * (diff + frames) + w.keypoints * keypoints
+            return {"loss": total, "lang": token_loss, "diff": diff, "frames": frames, "keypoints": keypoints}
         if "ask_label" not in batch:
             raise InputError("batch: stage 2 needs 'ask_label' (y in {0, 1} for L_ask)")
         ask = F.binary_cross_entropy_with_logits(self.ask_head(pooled).float(), batch["ask_label"].to(dev).float())
@@ -356,11 +360,16 @@ class CollabVLA(nn.Module):
             proprio=batch["proprio"].to(self.device)[rows],
         )
 
-    def _frames_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None) -> torch.Tensor:
+    def _frames_loss(
+        self, batch: dict[str, torch.Tensor], generator: torch.Generator | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """L_diff on the batch's extra action frames (``DataConfig.action_frames``, our addition): each frame's
         chunk from its pixels and proprioception alone, through the conv observation memory, with z and the
         reflection dropped (zeros, as classifier-free guidance drops its condition). These frames skip the VLM,
-        which costs ~20x the DiT and its reader, so the action path sees several times more frames per step."""
+        which costs ~20x the DiT and its reader, so the action path sees several times more frames per step.
+
+        Also L_kp (``LossWeights.keypoints``; 0 when that weight is 0): the reader's keypoints 0 and 1 against
+        the frames' subgoal object and target (``frame_keypoints``), on the same located keypoints."""
         if not self.action_expert.reads_pixels:
             raise InputError("batch: 'frame_actions' needs action_expert.observation_encoder='conv'")
         dev = self.device
@@ -368,10 +377,15 @@ class CollabVLA(nn.Module):
         n, k = actions.shape[0], self.config.num_act_queries
         null_latent = actions.new_zeros(n, k, self.hidden_size)
         null_reflection = actions.new_zeros(n, self.hidden_size) if self.config.action_expert.use_film else None
-        return self.action_expert.loss(
-            actions, null_latent, null_reflection, generator,
-            observation=batch["frame_pixels"].to(dev), proprio=batch["frame_proprio"].to(dev),
+        points = self.action_expert.locate(batch["frame_pixels"].to(dev))
+        diff = self.action_expert.loss(
+            actions, null_latent, null_reflection, generator, proprio=batch["frame_proprio"].to(dev), points=points,
         )
+        if not self.config.loss.keypoints:
+            return diff, diff.new_zeros(())
+        if "frame_keypoints" not in batch:
+            raise InputError("batch: loss.keypoints > 0 needs 'frame_keypoints' (the extra frames' keypoint targets)")
+        return diff, keypoint_loss(points, batch["frame_keypoints"].to(dev))
 
     def _teacher_forced_hidden(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
         """Final hidden states (B, L, d) of a collated batch, with its input ids and labels on the device, the

@@ -30,6 +30,16 @@ def spatial_soft_argmax(maps: torch.Tensor) -> torch.Tensor:
     return torch.stack([(prob.sum(2) * xs).sum(-1), (prob.sum(3) * ys).sum(-1)], dim=-1)
 
 
+def keypoint_loss(points: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """L_kp (our addition, ``LossWeights.keypoints``): the mean squared distance of the first keypoints of
+    ``points`` (B, C, 2) to ``targets`` (B, n, 3) rows ``[x, y, visible]`` (``data.keypoint_targets``: the
+    subgoal's object and target), over the visible rows; 0 when none is visible."""
+    n = targets.shape[1]
+    visible = targets[..., 2].to(points.dtype)
+    err = ((points[:, :n] - targets[..., :2].to(points.dtype)) ** 2).sum(-1) * visible
+    return err.sum() / visible.sum().clamp(min=1.0)
+
+
 def coordinate_channels(x: torch.Tensor) -> torch.Tensor:
     """(B, C, H, W) -> (B, C + 2, H, W): x and y in [-1, 1] appended as two channels (CoordConv)."""
     b, _, h, w = x.shape
@@ -64,11 +74,18 @@ class KeypointEncoder(nn.Module):
     def num_tokens(self) -> int:
         return self.keypoint_id.shape[0] + 1
 
-    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+    def locate(self, pixels: torch.Tensor) -> torch.Tensor:
+        """Pixels (B, 3, S, S) in [-1, 1] -> the keypoints (B, C, 2), (x, y) in [-1, 1]."""
         if pixels.ndim != 4 or pixels.shape[1] != 3:
             raise ValueError(f"observation: the conv observation encoder needs (B, 3, S, S) pixels, got "
                              f"{tuple(pixels.shape)}")
-        x = pixels.to(self.keypoint_id.dtype)
-        points = spatial_soft_argmax(self.trunk(coordinate_channels(x)))  # (B, C, 2)
+        return spatial_soft_argmax(self.trunk(coordinate_channels(pixels.to(self.keypoint_id.dtype))))
+
+    def forward(self, pixels: torch.Tensor | None = None, points: torch.Tensor | None = None) -> torch.Tensor:
+        """Memory tokens of ``pixels``, or of their keypoints ``points`` when already located (``locate``)."""
+        if points is None:
+            if pixels is None:
+                raise ValueError("observation: the conv observation encoder needs pixels or their keypoints")
+            points = self.locate(pixels)
         tokens = self.keypoint_in(points) + self.keypoint_id[None]
         return torch.cat([tokens, self.summary(points.flatten(1))[:, None]], dim=1)

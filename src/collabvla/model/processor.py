@@ -47,8 +47,9 @@ class Sample:
     # image, class a LocalisationHead slot), read from simulator state
     objects: np.ndarray | None = None
     # stage 1 with DataConfig.action_frames: extra demo frames for the DiT alone, (images (M, S, S, 3) uint8,
-    # proprio (M, P), action chunks (M, k, A)); collated into frame_pixels / frame_proprio / frame_actions
-    action_frames: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    # proprio (M, P), action chunks (M, k, A)[, keypoint targets (M, 2, 3)]); collated into frame_pixels /
+    # frame_proprio / frame_actions [/ frame_keypoints]
+    action_frames: tuple[np.ndarray, ...] | None = None
 
 
 def check_image(image: object, field: str, image_size: int | None = None) -> np.ndarray:
@@ -211,11 +212,12 @@ class CollabProcessor:
         if all(s.ask is not None for s in samples):
             out["ask_label"] = torch.tensor([float(s.ask) for s in samples])
         if all(s.action_frames is not None for s in samples):
-            parts = zip(*(s.action_frames for s in samples), strict=True)
-            images, proprio, chunks = (np.concatenate(p) for p in parts)
-            out["frame_pixels"] = self.pixels(list(images))
-            out["frame_proprio"] = torch.as_tensor(proprio)
-            out["frame_actions"] = torch.as_tensor(chunks)
+            parts = [np.concatenate(p) for p in zip(*(s.action_frames for s in samples), strict=True)]
+            out["frame_pixels"] = self.pixels(list(parts[0]))
+            out["frame_proprio"] = torch.as_tensor(parts[1])
+            out["frame_actions"] = torch.as_tensor(parts[2])
+            if len(parts) > 3:
+                out["frame_keypoints"] = torch.as_tensor(parts[3])
         if all(s.objects is not None for s in samples):
             rows_m = [np.asarray(s.objects, np.float32).reshape(-1, 5) for s in samples]
             m = max(1, max(len(r) for r in rows_m))

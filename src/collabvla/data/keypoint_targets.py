@@ -1,0 +1,35 @@
+"""Where the conv reader's first keypoints should land (our addition; ``LossWeights.keypoints``).
+
+The action expert's conv reader (``collabvla.model.observation_encoder``) turns the [NOW] frame into soft-argmax
+keypoints. Learnt from L_diff alone it needs ~200k frames to find the object it must grasp (docs/benchmark.md).
+With the object's position as a label it finds it in a few thousand steps: ``subgoal_keypoints`` gives, per
+demo frame, the image-plane centres of the frame's current subgoal's object and target (the boxes the
+collection recorded from simulator state), which keypoints 0 and 1 are pulled towards
+(``collabvla.model.observation_encoder.keypoint_loss``).
+These are the demo's own subgoal, the plan its actions carry out: the same information its action labels hold.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from collabvla.data.demos import Demo
+
+KEYPOINT_TARGETS = ("object", "target")  # the subgoal fields keypoints 0 and 1 locate
+
+
+def subgoal_keypoints(demo: Demo, t: int, shift: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """(2, 3) rows ``[x, y, visible]``: the centres of frame ``t``'s subgoal object and target in [-1, 1] image
+    coordinates (the soft-argmax's), moved by ``shift`` = (down, right) pixels; rows of an object that is not in
+    view, that the subgoal does not name, or of a demo without recorded boxes are zeros (``visible`` 0)."""
+    out = np.zeros((len(KEYPOINT_TARGETS), 3), np.float32)
+    subgoal, size = demo.subgoal(t) or {}, float(demo.frames.shape[1])
+    boxes = demo.boxes[t] if demo.boxes else {}
+    for row, field in enumerate(KEYPOINT_TARGETS):
+        box = boxes.get(subgoal.get(field)) if subgoal.get(field) else None
+        if box is None:
+            continue
+        x0, y0, x1, y1 = box
+        out[row] = [(x0 + x1 + 2 * shift[1]) / size - 1, (y0 + y1 + 2 * shift[0]) / size - 1, 1.0]
+    return out
+
