@@ -19,6 +19,24 @@ def test_the_budget_fixes_the_work():
     assert plan_sizes(150.0, demos=7, episodes=3)["demos"] == 7
     small = plan_sizes(0.1)
     assert small["demos"] >= 4 and min(small["steps"].values()) >= 10 and small["episodes"] >= 2
+    for minutes in (0.1, 1.0, 150.0):  # stage 1's DiT-only warm-up leaves it joint steps at every budget
+        sizes = plan_sizes(minutes)
+        assert 0 < sizes["warmup"] < sizes["steps"][1]
+
+
+def test_stage_1_runs_the_measured_recipe(tmp_path, capsys):
+    """The dry run prints stage 1 with the recipe docs/benchmark.md measured: conv reader, extra frames, the
+    DiT-only warm-up (its share of the steps), gates and the keypoint label; stage 0 and 2 keep batch 16."""
+    from collabvla.cli import main
+
+    assert main(["benchmark", "--dry-run", "--minutes", "150", "--task", "put_carrot_on_plate",
+                 "--out", str(tmp_path / "b")]) == 0
+    lines = {ln.split("]")[0].lstrip("["): ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("[")}
+    stage1 = lines["stage1"]
+    for setting in ("observation_encoder=conv", "condition_gate=true", "data.action_frames=8",
+                    "model.loss.keypoints=5", f"train.action_warmup_steps={plan_sizes(150.0)['warmup']}"):
+        assert f"--set model.action_expert.{setting}" in stage1 or f"--set {setting}" in stage1, setting
+    assert "--batch-size 8" in stage1 and "--batch-size 16" in lines["stage0"] and "--batch-size 16" in lines["stage2"]
 
 
 def test_a_finished_step_is_skipped_and_a_changed_one_runs_again(tmp_path, capsys):

@@ -38,7 +38,20 @@ EVAL_SEED = 100_000  # evaluation episodes play seeds from here; collection uses
 AMBIGUOUS_SEED = 50_000  # the ambiguous demos' seeds (the mix demos start at 0)
 # Work per nominal minute (rates measured on a quiet 2-core machine, see docs/benchmark.md).
 DEMOS_PER_MINUTE = 0.4  # demos per family and variant (60 at 150 minutes)
-STEPS = {0: 8.0, 1: 32.0, 2: 10.0}  # optimiser steps per nominal minute, per stage
+STEPS = {0: 8.0, 1: 28.0, 2: 10.0}  # optimiser steps per nominal minute, per stage
+# Stage 1's recipe for the random tiny backbone (docs/benchmark.md, "A keypoint label for the reader"): the DiT
+# reads the frame through the conv reader, sees 8 extra demo frames per sample (batch 8: 64 per step), trains
+# alone on them for the first WARMUP_FRACTION of its steps, with its condition gated shut at first and a keypoint
+# label from simulator state on those frames.
+STAGE1_BATCH_SIZE = "8"
+STAGE1_SETTINGS = (
+    "model.action_expert.observation_encoder=conv",
+    "model.action_expert.condition_gate=true",
+    "data.action_frames=8",
+    "data.image_shift=2",
+    "model.loss.keypoints=5",
+)
+WARMUP_FRACTION = 0.75
 EPISODES_PER_MINUTE = 0.067  # eval episodes per family and variant (10 at 150 minutes)
 LR, BATCH_SIZE = "1e-3", "16"
 SCHEDULER = "constant_with_warmup"
@@ -66,10 +79,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def plan_sizes(minutes: float, demos: int | None = None, episodes: int | None = None) -> dict[str, Any]:
-    """The work a nominal budget of ``minutes`` buys: demos, steps per stage, eval episodes."""
+    """The work a nominal budget of ``minutes`` buys: demos, steps per stage (``warmup``: stage 1's DiT-only
+    steps among them), eval episodes."""
+    steps = {stage: max(10, round(minutes * rate)) for stage, rate in STEPS.items()}
     return {
         "demos": demos or max(4, round(minutes * DEMOS_PER_MINUTE)),
-        "steps": {stage: max(10, round(minutes * rate)) for stage, rate in STEPS.items()},
+        "steps": steps,
+        "warmup": min(steps[1] - 1, round(steps[1] * WARMUP_FRACTION)),
         "episodes": episodes or max(2, round(minutes * EPISODES_PER_MINUTE)),
     }
 
@@ -172,7 +188,8 @@ def run(args: argparse.Namespace) -> int:
     start = time.monotonic()
     print(
         f"CollabVLA benchmark: {len(tasks)} families, {sizes['demos']} demos per family and variant (mix, ambiguous), "
-        f"steps {sizes['steps'][0]}/{sizes['steps'][1]}/{sizes['steps'][2]} (stages 0/1/2), {sizes['episodes']} eval "
+        f"steps {sizes['steps'][0]}/{sizes['steps'][1]}/{sizes['steps'][2]} (stages 0/1/2; the first "
+        f"{sizes['warmup']} of stage 1 train the DiT alone), {sizes['episodes']} eval "
         f"episodes per family and variant; a {args.minutes:g}-minute budget on a quiet 2-core machine"
     )
     data: dict[str, Path] = {"mix": out / "data" / "mix", "ambiguous": out / "data" / "ambiguous"}
@@ -186,9 +203,11 @@ def run(args: argparse.Namespace) -> int:
     common = ["--lr", LR, "--batch-size", BATCH_SIZE]
     steps.run("stage0", _train_cmd(exe, 0, out / "stage0", sizes["steps"][0], threads, args.seed,
                                    ["--data", *roots, "--preset", "tiny", *common]))
+    recipe = [a for s in (*STAGE1_SETTINGS, f"train.action_warmup_steps={sizes['warmup']}") for a in ("--set", s)]
     steps.run("stage1", _train_cmd(exe, 1, out / "stage1", sizes["steps"][1], threads, args.seed,
                                    ["--data", *roots, "--preset", "tiny", "--backbone",
-                                    str(out / "stage0" / "backbone"), *common]))
+                                    str(out / "stage0" / "backbone"), "--lr", LR,
+                                    "--batch-size", STAGE1_BATCH_SIZE, *recipe]))
     steps.run("stage2", _train_cmd(exe, 2, out / "stage2", sizes["steps"][2], threads, args.seed,
                                    ["--data", *roots, "--init", str(out / "stage1" / "model"),
                                     "--batch-size", BATCH_SIZE]))
