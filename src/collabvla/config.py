@@ -143,7 +143,8 @@ class LossWeights:
     and reflection embedding the DiT was trained on (docs/training.md, "Keeping the actions in stage 2").
     ``keypoints`` (our addition; 0: off): in stage 1, lambda_kp of L_kp, which pulls the conv reader's keypoints
     0 and 1 on the extra action frames to the subgoal's object and target (``data.keypoint_targets``,
-    ``observation_encoder.keypoint_loss``; needs ``data.action_frames`` and the conv observation encoder).
+    ``observation_encoder.keypoint_loss``; needs ``data.action_frames`` and the conv observation encoder; stage 2
+    keeps the weight in its config and does nothing with it, as the DiT and its reader are frozen there).
     """
 
     lang: float = 1.0

@@ -170,10 +170,11 @@ def _run(args: argparse.Namespace) -> int:
     stage = run_config.train.stage
     ckpt = resume_point(Path(args.out), args.resume)
     run_config = dataclasses.replace(run_config, model=_model_config(args, base, run_config, ckpt))
-    if run_config.model.loss.keypoints and not (run_config.data.action_frames and stage == 1):
+    if stage == 1 and run_config.model.loss.keypoints and not run_config.data.action_frames:
+        # (stages 0 and 2 have no extra frames: there the weight, carried in the stage-1 config, does nothing)
         raise ConfigError(
-            "model.loss.keypoints: pulls the conv reader's keypoints on stage 1's extra action frames; use it with "
-            "--stage 1 and data.action_frames > 0 (and model.action_expert.observation_encoder=conv)"
+            "model.loss.keypoints: pulls the conv reader's keypoints on stage 1's extra action frames; set "
+            "data.action_frames > 0 (and model.action_expert.observation_encoder=conv)"
         )
     dataset = _dataset(run_config)
     if ckpt is not None:  # a resumed run takes every weight from its checkpoint
