@@ -243,20 +243,26 @@ def test_conv_observation_memory_reads_the_now_frames_pixels():
     assert policy.step(obs).actions.shape == (cfg.chunk_size, cfg.action_dim)
 
 
+def _stage1_with_frames(cfg: CollabVLAConfig, seed: int, frames: int):
+    """A fresh stage-1 model of ``cfg`` and two samples carrying ``frames`` random extra action frames each."""
+    torch.manual_seed(0)
+    model = CollabVLA(cfg)
+    model.set_stage(1)
+    rng = np.random.default_rng(seed)
+    samples = [make_sample(rng, cfg) for _ in range(2)]
+    for s in samples:
+        s.action_frames = random_action_frames(rng, cfg, frames)
+    return model, rng, samples
+
+
 def test_extra_action_frames_train_only_the_action_expert():
     """Stage 1's extra action frames (DataConfig.action_frames) give the "frames" loss: L_diff of their chunks
     from pixels and proprio through the conv memory, with z and the reflection dropped. Its gradient reaches the
     DiT and its keypoint reader only, never the VLM; without the conv memory such a batch is refused."""
     tiny = CollabVLAConfig.preset("tiny")
     cfg = conv_config(tiny)
-    torch.manual_seed(0)
-    model = CollabVLA(cfg)
-    model.set_stage(1)
-    rng = np.random.default_rng(6)
     size, m = cfg.image_size, 3
-    samples = [make_sample(rng, cfg) for _ in range(2)]
-    for s in samples:
-        s.action_frames = random_action_frames(rng, cfg, m)
+    model, rng, samples = _stage1_with_frames(cfg, 6, m)
     batch = model.processor.collate(samples)
     assert batch["frame_pixels"].shape == (2 * m, 3, size, size) and batch["frame_actions"].shape[0] == 2 * m
     frames = model(batch)["frames"]
@@ -283,15 +289,11 @@ def test_keypoint_loss_pins_the_readers_keypoints_and_reaches_only_the_reader():
 
     cfg = conv_config(CollabVLAConfig.preset("tiny"))
     cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, keypoints=2.0))
-    torch.manual_seed(0)
-    model = CollabVLA(cfg)
-    model.set_stage(1)
-    rng = np.random.default_rng(8)
-    samples = [make_sample(rng, cfg) for _ in range(2)]
+    model, rng, samples = _stage1_with_frames(cfg, 8, 2)
+    targets = np.zeros((2, 2, 3), np.float32)
+    targets[:, 0] = [0.5, -0.25, 1.0]  # the object visible, the target out of view
     for s in samples:
-        targets = np.zeros((2, 2, 3), np.float32)
-        targets[:, 0] = [0.5, -0.25, 1.0]  # the object visible, the target out of view
-        s.action_frames = (*random_action_frames(rng, cfg, 2), targets)
+        s.action_frames = (*s.action_frames, targets)
     batch = model.processor.collate(samples)
     assert batch["frame_keypoints"].shape == (4, 2, 3)
     points = model.action_expert.locate(batch["frame_pixels"])
@@ -319,13 +321,7 @@ def test_frames_only_skips_the_vlm_and_trains_only_the_action_expert(monkeypatch
     """TrainConfig.action_warmup_steps: forward(frames_only=True) is λ_act·L_frames alone (the same L_frames on the
     same noise), never runs the VLM (its language model is not called), and its gradient reaches only the DiT."""
     cfg = conv_config(CollabVLAConfig.preset("tiny"))
-    torch.manual_seed(0)
-    model = CollabVLA(cfg)
-    model.set_stage(1)
-    rng = np.random.default_rng(7)
-    samples = [make_sample(rng, cfg) for _ in range(2)]
-    for s in samples:
-        s.action_frames = random_action_frames(rng, cfg, 2)
+    model, rng, samples = _stage1_with_frames(cfg, 7, 2)
     batch = model.processor.collate(samples)
     model.eval()  # no dropout: the two losses below draw the same noise from the same generator state
     expected = model._frames_loss(batch, torch.Generator().manual_seed(3))[0]
