@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from collabvla.data import mixture
-from collabvla.data.augment import random_shift, shifted
+from collabvla.data import augment
+from collabvla.data.augment import random_shift, random_shift_moved
 from collabvla.data.keypoint_targets import subgoal_keypoints
 from collabvla.data.mixture import DataConfig, stage_dataset
 from tests.data.scenes import _rgb, scene_config, shared_scene_dataset
@@ -90,7 +90,7 @@ def _colour_centre(image: np.ndarray, rgb: np.ndarray) -> tuple[float, float] | 
     return (xs.min() + xs.max() + 1) / 2, (ys.min() + ys.max() + 1) / 2
 
 
-def test_keypoint_targets_sit_on_the_subgoal_object_and_move_with_the_shift(root):
+def test_keypoint_targets_sit_on_the_subgoal_object_and_move_with_the_shift(root, monkeypatch):
     """subgoal_keypoints: rows [x, y, visible] at the centres of the frame's subgoal object and target, in the
     soft-argmax's [-1, 1] coordinates; after a shift they still sit on the drawn objects of the shifted frame."""
     cfg = scene_config()
@@ -101,8 +101,10 @@ def test_keypoint_targets_sit_on_the_subgoal_object_and_move_with_the_shift(root
     for t in range(0, demo.length, 3):
         subgoal = demo.subgoal(t)
         for offset in ((0, 0), (4, 0), (1, 3)):
-            image = shifted([demo.frames[t]], offset, 2)[0]
-            rows = subgoal_keypoints(demo, t, (2 - offset[0], 2 - offset[1]))
+            monkeypatch.setattr(augment, "draw_shift", lambda max_shift, o=offset: o)
+            (image,), moved = random_shift_moved([demo.frames[t]], 2)
+            assert moved == (2 - offset[0], 2 - offset[1])
+            rows = subgoal_keypoints(demo, t, moved)
             for row, field in zip(rows, ("object", "target"), strict=True):
                 box = demo.boxes[t].get(subgoal.get(field)) if subgoal.get(field) else None
                 assert row[2] == (box is not None)
@@ -123,10 +125,10 @@ def test_extra_action_frames_carry_the_keypoint_targets_of_their_shift(root, mon
     """Each extra action frame's keypoint targets are its demo frame's, moved by the frame's own shift."""
     cfg = scene_config()
     ds = stage_dataset(cfg, [root], 1, seed=0, data=DataConfig(action_frames=6, image_shift=2))
-    monkeypatch.setattr(mixture, "draw_shift", lambda max_shift: (0, 1))  # every pixel moves 2 down, 1 right
+    monkeypatch.setattr(augment, "draw_shift", lambda max_shift: (0, 1))  # every pixel moves 2 down, 1 right
     images, proprio, _, targets = ds[0].action_frames
     assert targets.shape == (6, 2, 3) and targets[..., 2].any()
     for image, state, rows in zip(images, proprio, targets, strict=True):
         hits = [(d, t) for d, t in ds.frame_pool if np.array_equal(ds.demos[d].proprio[t], state)
-                and np.array_equal(image, shifted([ds.demos[d].frames[t]], (0, 1), 2)[0])]
+                and np.array_equal(image, random_shift([ds.demos[d].frames[t]], 2)[0])]
         assert hits and any(np.allclose(rows, subgoal_keypoints(ds.demos[d], t, (2, 1))) for d, t in hits)

@@ -19,22 +19,23 @@ def random_shift(images: list[np.ndarray | None], max_shift: int) -> list[np.nda
 
     The offset is drawn from torch's global generator, so a seeded training run draws the same shifts.
     """
+    return random_shift_moved(images, max_shift)[0]
+
+
+def random_shift_moved(
+    images: list[np.ndarray | None], max_shift: int
+) -> tuple[list[np.ndarray | None], tuple[int, int]]:
+    """``random_shift``, and how far it moved the content: (down, right) pixels ((0, 0) when off)."""
     if max_shift <= 0:
-        return images
-    return shifted(images, draw_shift(max_shift), max_shift)
+        return images, (0, 0)
+    dy, dx = draw_shift(max_shift)
+    return [None if im is None else _shift(im, dy, dx, max_shift) for im in images], (max_shift - dy, max_shift - dx)
 
 
 def draw_shift(max_shift: int) -> tuple[int, int]:
-    """A crop offset (dy, dx), each in [0, 2 * max_shift], from torch's global generator. A pixel of the frame
-    moves by (max_shift - dy, max_shift - dx) pixels (down, right)."""
+    """A crop offset (dy, dx), each in [0, 2 * max_shift], from torch's global generator."""
     dy, dx = (int(v) for v in torch.randint(0, 2 * max_shift + 1, (2,)))
     return dy, dx
-
-
-def shifted(images: list[np.ndarray | None], offset: tuple[int, int], max_shift: int) -> list[np.ndarray | None]:
-    """``images`` shifted by the crop ``offset`` of ``draw_shift`` (None kept)."""
-    dy, dx = offset
-    return [None if im is None else _shift(im, dy, dx, max_shift) for im in images]
 
 
 def _shift(image: np.ndarray, dy: int, dx: int, pad: int) -> np.ndarray:

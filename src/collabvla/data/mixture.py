@@ -33,7 +33,7 @@ import torch
 from collabvla.config import CollabVLAConfig
 from collabvla.data import goals as G
 from collabvla.data import reflection as R
-from collabvla.data.augment import draw_shift, random_shift, shifted
+from collabvla.data.augment import random_shift, random_shift_moved
 from collabvla.data.data_config import DataConfig
 from collabvla.data.demos import Context, Demo, Recipe, load_demos
 from collabvla.data.keypoint_targets import subgoal_keypoints
@@ -157,13 +157,8 @@ class StageDataset(torch.utils.data.Dataset):
         for i in picks:
             d, t = self.frame_pool[i]
             demo = self.demos[d]
-            moved = (0, 0)
-            if self.image_shift:
-                offset = draw_shift(self.image_shift)
-                images.append(shifted([demo.frames[t]], offset, self.image_shift)[0])
-                moved = (self.image_shift - offset[0], self.image_shift - offset[1])
-            else:
-                images.append(demo.frames[t])
+            (image,), moved = random_shift_moved([demo.frames[t]], self.image_shift)
+            images.append(image)
             proprio.append(demo.proprio[t])
             chunks.append(demo.action_chunk(t, self.chunk_size))
             keypoints.append(subgoal_keypoints(demo, t, moved))
