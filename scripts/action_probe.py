@@ -38,7 +38,7 @@ from collabvla.data.demos import load_demos
 from collabvla.data.lerobot_reader import LeRobotEpisodes
 from collabvla.data.splits import split_indices
 from collabvla.model.action_expert import ActionExpert
-from collabvla.model.observation_encoder import coordinate_channels, spatial_soft_argmax
+from collabvla.model.observation_encoder import coordinate_channels, keypoint_loss, spatial_soft_argmax
 
 K, BATCH, SHIFT = 8, 64, 2
 
@@ -90,11 +90,11 @@ class Probe(nn.Module):
 
 
 def localisation_loss(points: torch.Tensor, oracle: torch.Tensor, shift: tuple[float, float]) -> torch.Tensor:
-    """MSE of keypoints 0 and 1 to the subgoal's object and target centres (visible ones), after the shift."""
-    centres = torch.stack([oracle[:, 0:2], oracle[:, 3:5]], 1) + points.new_tensor(shift)
-    visible = torch.stack([oracle[:, 2], oracle[:, 5]], 1)
-    err = ((points[:, :2] - centres) ** 2).sum(-1) * visible
-    return err.sum() / visible.sum().clamp(min=1)
+    """The model's L_kp (``keypoint_loss``) of keypoints 0 and 1 to the subgoal's object and target centres (the
+    oracle's rows [x, y, visible]), after the shift."""
+    rows = oracle.view(-1, 2, 3).clone()
+    rows[..., :2] += points.new_tensor(shift)
+    return keypoint_loss(points, rows)
 
 
 class DiTProbe(nn.Module):
