@@ -26,14 +26,15 @@ def test_the_budget_fixes_the_work():
 
 def test_stage_1_runs_the_measured_recipe(tmp_path, capsys):
     """The dry run prints stage 1 with the recipe docs/benchmark.md measured: conv reader, extra frames, the
-    DiT-only warm-up (its share of the steps), gates and the keypoint label; stage 0 and 2 keep batch 16."""
+    DiT-only warm-up (its share of the steps), gates, the keypoint label and the goal reader; stage 0 and 2 keep
+    batch 16."""
     from collabvla.cli import main
 
     assert main(["benchmark", "--dry-run", "--minutes", "150", "--task", "put_carrot_on_plate",
                  "--out", str(tmp_path / "b")]) == 0
     lines = {ln.split("]")[0].lstrip("["): ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("[")}
     stage1 = lines["stage1"]
-    for setting in ("observation_encoder=conv", "condition_gate=true", "data.action_frames=8",
+    for setting in ("observation_encoder=conv", "condition_gate=true", "data.action_frames=8", "goal_reader=true",
                     "model.loss.keypoints=5", f"train.action_warmup_steps={plan_sizes(150.0)['warmup']}"):
         assert f"--set model.action_expert.{setting}" in stage1 or f"--set {setting}" in stage1, setting
     assert "--batch-size 8" in stage1 and "--batch-size 16" in lines["stage0"] and "--batch-size 16" in lines["stage2"]

@@ -41,8 +41,9 @@ DEMOS_PER_MINUTE = 0.4  # demos per family and variant (60 at 150 minutes)
 STEPS = {0: 8.0, 1: 28.0, 2: 10.0}  # optimiser steps per nominal minute, per stage
 # Stage 1's recipe for the random tiny backbone (docs/benchmark.md, "A keypoint label for the reader"): the DiT
 # reads the frame through the conv reader, sees 8 extra demo frames per sample (batch 8: 64 per step), trains
-# alone on them for the first WARMUP_FRACTION of its steps, with its condition gated shut at first and a keypoint
-# label from simulator state on those frames.
+# alone on them for the first WARMUP_FRACTION of its steps, with its condition gated shut at first, a keypoint
+# label from simulator state on those frames, and the goal reader, through which the human's answer reaches the
+# reader ("A goal reader: the answer steers the arm").
 STAGE1_BATCH_SIZE = "8"
 STAGE1_SETTINGS = (
     "model.action_expert.observation_encoder=conv",
@@ -50,6 +51,7 @@ STAGE1_SETTINGS = (
     "data.action_frames=8",
     "data.image_shift=2",
     "model.loss.keypoints=5",
+    "model.action_expert.goal_reader=true",
 )
 WARMUP_FRACTION = 0.75
 EPISODES_PER_MINUTE = 0.067  # eval episodes per family and variant (10 at 150 minutes)

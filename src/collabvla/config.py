@@ -116,8 +116,19 @@ class ActionExpertConfig:
     # action_expert.py): the DiT starts unconditioned, as DataConfig.action_frames trains it, and takes the
     # condition in as far as the conditioned samples' L_diff opens the gates (Flamingo's gated cross-attention).
     condition_gate: bool = False
+    # FiLM the conv reader's trunk with a code of the goal text, instruction and the human's tips so far (our
+    # addition, off by default; observation_encoder.GoalEncoder): the reader can then find the object the goal
+    # names among several of its kind, as RT-1 FiLMs its image encoder with the instruction.
+    goal_reader: bool = False
+    goal_reader_dim: int = 64
 
     def __post_init__(self) -> None:
+        if self.goal_reader and (not self.observation_memory or self.observation_encoder != "conv"):
+            raise ConfigError("action_expert.goal_reader: needs the conv observation memory "
+                              "(action_expert.observation_memory=true, action_expert.observation_encoder=conv)")
+        if self.goal_reader_dim < 4 or self.goal_reader_dim % 4:
+            raise ConfigError(f"action_expert.goal_reader_dim: must be a positive multiple of 4, got "
+                              f"{self.goal_reader_dim}")
         if self.noise_samples < 1:
             raise ConfigError(f"action_expert.noise_samples: must be >= 1, got {self.noise_samples}")
         if self.observation_encoder not in OBSERVATION_ENCODERS:

@@ -21,6 +21,7 @@ IMG_END = "</img>"
 IMG_CONTEXT = "<IMG_CONTEXT>"  # InternVL's own image placeholder token
 PROPRIO = "<proprio>"
 GOAL_IMAGE_MARK = "<image>"  # where a goal image sits inside the goal text (Interleave-VLA style)
+MAX_READER_GOAL_TOKENS = 96  # the goal reader's text (reader_goal) is cut to this many tokens
 
 SPECIAL_TOKENS: tuple[str, ...] = (
     PAST,
@@ -33,3 +34,10 @@ SPECIAL_TOKENS: tuple[str, ...] = (
     IMG_CONTEXT,
     PROPRIO,
 )
+
+
+def reader_goal(goal_text: str, human_tip: str | None = None) -> str:
+    """What the action expert's goal reader reads (``ActionExpertConfig.goal_reader``): the goal text without its
+    image marks, then the human's tips so far, in one line ("put the carrot on the plate the red carrot")."""
+    text = " ".join(goal_text.replace(GOAL_IMAGE_MARK, " ").split())
+    return f"{text} {human_tip.strip()}".strip() if human_tip and human_tip.strip() else text

@@ -65,7 +65,7 @@ def test_extra_action_frames_come_from_training_demos_of_stage_1_only(root):
     other stages have none."""
     cfg = scene_config()
     ds = stage_dataset(cfg, [root], 1, seed=0, data=DataConfig(action_frames=3))
-    images, proprio, chunks, _ = ds[0].action_frames
+    images, proprio, chunks, _, _ = ds[0].action_frames
     assert images.shape == (3, cfg.image_size, cfg.image_size, 3) and images.dtype == np.uint8
     assert proprio.shape == (3, cfg.proprio_dim) and chunks.shape == (3, cfg.chunk_size, cfg.action_dim)
     frames = {(d, t): demo for d, demo in enumerate(ds.demos) for t in range(demo.length)}
@@ -126,9 +126,36 @@ def test_extra_action_frames_carry_the_keypoint_targets_of_their_shift(root, mon
     cfg = scene_config()
     ds = stage_dataset(cfg, [root], 1, seed=0, data=DataConfig(action_frames=6, image_shift=2))
     monkeypatch.setattr(augment, "draw_shift", lambda max_shift: (0, 1))  # every pixel moves 2 down, 1 right
-    images, proprio, _, targets = ds[0].action_frames
+    images, proprio, _, targets, _ = ds[0].action_frames
     assert targets.shape == (6, 2, 3) and targets[..., 2].any()
     for image, state, rows in zip(images, proprio, targets, strict=True):
         hits = [(d, t) for d, t in ds.frame_pool if np.array_equal(ds.demos[d].proprio[t], state)
                 and np.array_equal(image, random_shift([ds.demos[d].frames[t]], 2)[0])]
         assert hits and any(np.allclose(rows, subgoal_keypoints(ds.demos[d], t, (2, 1))) for d, t in hits)
+
+
+def test_keypoint_targets_hide_the_candidates_until_the_human_answers(root):
+    """Before an ambiguous demo's answer the frame cannot say which candidate the subgoal means: that row is not
+    a label; the row of what the instruction does name stays one, and after the answer both are labels."""
+    demos = stage_dataset(scene_config(), [root], 1, seed=0).demos
+    for kind, hidden_row in (("which", 0), ("where", 1)):
+        demo = next(d for d in demos if (d.ambiguity or {}).get("kind") == kind)
+        ask = demo.ask_frames[0]
+        before, after = subgoal_keypoints(demo, ask), subgoal_keypoints(demo, demo.length - 1)
+        assert before[hidden_row, 2] == 0 and before[1 - hidden_row, 2] == 1, kind
+        assert after[:, 2].all(), kind
+
+
+def test_extra_action_frames_carry_what_the_goal_reader_reads(root):
+    """Each extra frame's goal text is its demo's instruction and the answers given before the frame."""
+    from collabvla.data.reflection import tips_before
+    from collabvla.prompts import reader_goal
+
+    ds = stage_dataset(scene_config(), [root], 1, seed=0, data=DataConfig(action_frames=64))
+    torch.manual_seed(0)
+    _, proprio, _, _, goals = ds[0].action_frames
+    for state, goal in zip(proprio, goals, strict=True):
+        hits = [(d, t) for d, t in ds.frame_pool if np.array_equal(ds.demos[d].proprio[t], state)]
+        assert goal in {reader_goal(ds.demos[d].instruction, tips_before(ds.demos[d], t)) for d, t in hits}
+    answered = [g for g in goals if any(g.endswith(a) for d in ds.demos for a in d.answers if a)]
+    assert answered and len(answered) < len(goals)  # some frames come after an answer, some before or without

@@ -7,6 +7,9 @@ demo frame, the image-plane centres of the frame's current subgoal's object and 
 collection recorded from simulator state), which keypoints 0 and 1 are pulled towards
 (``collabvla.model.observation_encoder.keypoint_loss``).
 These are the demo's own subgoal, the plan its actions carry out: the same information its action labels hold.
+Until an ambiguous demo's human has answered, the frame cannot say which of the candidates the subgoal means, so
+the row of a candidate is not a label there (``visible`` 0); the goal reader (``ActionExpertConfig.goal_reader``)
+learns to find the named one from the frames after the answer.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from collabvla.data.demos import Demo
+from collabvla.data.rationales import hides_answer
 
 KEYPOINT_TARGETS = ("object", "target")  # the subgoal fields keypoints 0 and 1 locate
 
@@ -21,12 +25,15 @@ KEYPOINT_TARGETS = ("object", "target")  # the subgoal fields keypoints 0 and 1 
 def subgoal_keypoints(demo: Demo, t: int, shift: tuple[int, int] = (0, 0)) -> np.ndarray:
     """(2, 3) rows ``[x, y, visible]``: the centres of frame ``t``'s subgoal object and target in [-1, 1] image
     coordinates (the soft-argmax's), moved by ``shift`` = (down, right) pixels; rows of an object that is not in
-    view, that the subgoal does not name, or of a demo without recorded boxes are zeros (``visible`` 0)."""
+    view, that the subgoal does not name, of one of an ambiguity's candidates before the human's answer, or of a
+    demo without recorded boxes are zeros (``visible`` 0)."""
     out = np.zeros((len(KEYPOINT_TARGETS), 3), np.float32)
     subgoal, size = demo.subgoal(t) or {}, float(demo.frames.shape[1])
     boxes = demo.boxes[t] if demo.boxes else {}
+    unknown = set((demo.ambiguity or {}).get("candidates") or ()) if hides_answer(demo, t) else set()
     for row, field in enumerate(KEYPOINT_TARGETS):
-        box = boxes.get(subgoal.get(field)) if subgoal.get(field) else None
+        name = subgoal.get(field)
+        box = boxes.get(name) if name and name not in unknown else None
         if box is None:
             continue
         x0, y0, x1, y1 = box

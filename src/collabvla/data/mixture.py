@@ -43,6 +43,7 @@ from collabvla.data.scene_labels import frame_objects, stage0_recipes
 from collabvla.data.scene_qa import caption_recipes, scene_qa_recipes
 from collabvla.data.splits import split_indices
 from collabvla.model.processor import Sample
+from collabvla.prompts import reader_goal
 
 
 class StageDataset(torch.utils.data.Dataset):
@@ -150,10 +151,11 @@ class StageDataset(torch.utils.data.Dataset):
 
     def extra_frames(self) -> tuple[np.ndarray, ...]:
         """``action_frames`` random demo frames (drawn from torch's global generator, like ``random_shift``):
-        images (M, S, S, 3) uint8, proprio (M, P), action chunks (M, k, A) and the keypoint targets (M, 2, 3) of
-        ``subgoal_keypoints``, each image randomly shifted (and its targets with it)."""
+        images (M, S, S, 3) uint8, proprio (M, P), action chunks (M, k, A), the keypoint targets (M, 2, 3) of
+        ``subgoal_keypoints``, each image randomly shifted (and its targets with it), and what the goal reader
+        reads at each frame (M,) (``prompts.reader_goal``: the instruction and the answers given before it)."""
         picks = torch.randint(0, len(self.frame_pool), (self.action_frames,)).tolist()
-        images, proprio, chunks, keypoints = [], [], [], []
+        images, proprio, chunks, keypoints, goals = [], [], [], [], []
         for i in picks:
             d, t = self.frame_pool[i]
             demo = self.demos[d]
@@ -162,8 +164,9 @@ class StageDataset(torch.utils.data.Dataset):
             proprio.append(demo.proprio[t])
             chunks.append(demo.action_chunk(t, self.chunk_size))
             keypoints.append(subgoal_keypoints(demo, t, moved))
+            goals.append(reader_goal(demo.instruction, R.tips_before(demo, t)))
         return (np.stack(images), np.stack(proprio).astype(np.float32), np.stack(chunks).astype(np.float32),
-                np.stack(keypoints))
+                np.stack(keypoints), np.array(goals, dtype=object))
 
 
 # ---------------------------------------------------------------------------------------------- recipes

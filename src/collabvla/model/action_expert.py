@@ -41,7 +41,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
 
 from collabvla.config import ActionExpertConfig
-from collabvla.model.observation_encoder import KeypointEncoder
+from collabvla.model.observation_encoder import GoalEncoder, KeypointEncoder
 
 
 def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -171,7 +171,10 @@ class ActionExpert(nn.Module):
         self.memory_gate = nn.Parameter(torch.zeros(())) if config.condition_gate else None
         self.num_observation_tokens = 0
         if config.observation_memory and config.observation_encoder == "conv":
-            self.keypoints = KeypointEncoder(d, config.conv_channels, config.conv_keypoints)
+            goal_dim = config.goal_reader_dim if config.goal_reader else None
+            if goal_dim:  # reads the language model's token embeddings, which have the VLM's width (cond_dim)
+                self.goal_encoder = GoalEncoder(cond_dim, goal_dim)
+            self.keypoints = KeypointEncoder(d, config.conv_channels, config.conv_keypoints, goal_dim)
             self.num_observation_tokens = self.keypoints.num_tokens
             if proprio_dim:  # the robot state as one more token, as pi0's action expert reads it
                 self.proprio_in = nn.Linear(proprio_dim, d)
@@ -194,19 +197,32 @@ class ActionExpert(nn.Module):
         """Whether the observation memory reads the [NOW] frame's pixels (``"conv"``) rather than its patches."""
         return hasattr(self, "keypoints")
 
+    @property
+    def reads_goal(self) -> bool:
+        """Whether the conv reader is FiLMed by a goal code (``ActionExpertConfig.goal_reader``)."""
+        return hasattr(self, "goal_encoder")
+
+    def encode_goal(self, embeds: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The goal code (B, goal_reader_dim) of goal-token embeddings (B, L, cond_dim) and their mask (B, L)."""
+        if not self.reads_goal:
+            raise ValueError("encode_goal: needs action_expert.goal_reader=true")
+        return self.goal_encoder(embeds, mask)
+
     def memory(
         self,
         latent_actions: torch.Tensor,
         observation: torch.Tensor | None = None,
         proprio: torch.Tensor | None = None,
         points: torch.Tensor | None = None,
+        goal: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The cross-attention memory (B, K [+ M], d): the projected [ACT] latents z, then the observation tokens.
 
         ``observation``: with the observation memory, the [NOW] frame's patch features (B, P, d_vision)
         (``"patches"``) or its pixels (B, 3, S, S) (``"conv"``, which also reads ``proprio`` (B, proprio_dim)
         as one token when built with ``proprio_dim``); ignored when the memory is off. ``points``: ``"conv"``
-        only, the pixels' keypoints when already located (``locate``), which are then not read again."""
+        only, the pixels' keypoints when already located (``locate``), which are then not read again; ``goal``:
+        with the goal reader, the goal code (``encode_goal``) the pixels are read under."""
         latent = self.memory_in(latent_actions)
         if self.memory_gate is not None:
             latent = torch.tanh(self.memory_gate) * latent
@@ -216,7 +232,7 @@ class ActionExpert(nn.Module):
         if self.reads_pixels:
             if observation is None and points is None:
                 raise ValueError("observation: the observation memory needs (B, 3, S, S) pixels, got None")
-            obs = self.keypoints(None if observation is None else observation.to(memory.dtype), points)
+            obs = self.keypoints(None if observation is None else observation.to(memory.dtype), points, goal)
             if hasattr(self, "proprio_in"):
                 if proprio is None or proprio.shape != (obs.shape[0], self.proprio_in.in_features):
                     got = None if proprio is None else tuple(proprio.shape)
@@ -231,11 +247,12 @@ class ActionExpert(nn.Module):
             obs = self.observation_in(observation.to(memory.dtype)) + self.observation_pos[None]
         return torch.cat([memory, obs], dim=1)
 
-    def locate(self, pixels: torch.Tensor) -> torch.Tensor:
-        """The conv reader's keypoints (B, C, 2) of [NOW] pixels (B, 3, S, S) (``KeypointEncoder.locate``)."""
+    def locate(self, pixels: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
+        """The conv reader's keypoints (B, C, 2) of [NOW] pixels (B, 3, S, S) (``KeypointEncoder.locate``), under
+        the goal code ``goal`` with the goal reader."""
         if not self.reads_pixels:
             raise ValueError("locate: needs action_expert.observation_encoder='conv' with the observation memory")
-        return self.keypoints.locate(pixels)
+        return self.keypoints.locate(pixels, goal)
 
     def denoise(
         self,
@@ -299,6 +316,7 @@ class ActionExpert(nn.Module):
         observation: torch.Tensor | None = None,
         proprio: torch.Tensor | None = None,
         points: torch.Tensor | None = None,
+        goal: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """L_diff (eq. 6): x_s = alpha_s tau + sigma_s eps at a random s; MSE between eps and its prediction.
 
@@ -306,7 +324,7 @@ class ActionExpert(nn.Module):
         per forward of the VLM, which costs far more than the DiT. ``noise`` (B, R, k, action_dim) or, for
         R = 1, (B, k, action_dim), and ``timesteps`` (B, R) or (B,) may be given per sample (the trainer does,
         so that multi-process runs draw what one process would); otherwise they are drawn from ``generator``.
-        ``points``: as in ``memory``.
+        ``points``, ``goal``: as in ``memory``.
         """
         scheduler = self.training_scheduler()
         b, r = actions.shape[0], self.config.noise_samples
@@ -322,7 +340,7 @@ class ActionExpert(nn.Module):
         def rep(x: torch.Tensor | None) -> torch.Tensor | None:
             return None if x is None else x.repeat_interleave(r, dim=0)
 
-        memory = self.memory(latent_actions, observation, proprio, points)  # once per chunk, shared by its R copies
+        memory = self.memory(latent_actions, observation, proprio, points, goal)  # once per chunk, for its R copies
         if r > 1:
             actions, reflection = rep(actions), rep(reflection)
         noisy = scheduler.add_noise(actions, noise, t)
@@ -346,8 +364,10 @@ class ActionExpert(nn.Module):
         observation: torch.Tensor | None = None,
         proprio: torch.Tensor | None = None,
         noise_scale: float = 1.0,
+        goal: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """An action chunk (B, k, action_dim) in normalised units, from Gaussian noise by DDIM.
+        """An action chunk (B, k, action_dim) in normalised units, from Gaussian noise by DDIM (``goal``: as in
+        ``memory``).
 
         ``noise_scale`` multiplies the initial noise x_T (1: the sampler as trained; 0: every call starts from
         the same x_T = 0, so the chunk is a deterministic function of the conditioning, as a regressor's is)."""
@@ -358,7 +378,7 @@ class ActionExpert(nn.Module):
         dtype = self.action_in.weight.dtype
         x = torch.randn((b, self.chunk_size, self.action_dim), generator=generator, dtype=torch.float32)
         x = (x * noise_scale).to(device=latent_actions.device, dtype=dtype)
-        memory = self.memory(latent_actions, observation, proprio)  # once, reused by every denoising step
+        memory = self.memory(latent_actions, observation, proprio, goal=goal)  # once, reused by every denoising step
         for t in scheduler.timesteps:
             eps = self.denoise(x, t.expand(b).to(x.device), memory, reflection)
             x = scheduler.step(eps, t, x).prev_sample

@@ -41,6 +41,7 @@ from collabvla.model.heads import LOCALISATION_CLASSES, ActQueries, AskHead, Loc
 from collabvla.model.observation_encoder import keypoint_loss
 from collabvla.model.processor import IGNORE_INDEX, CollabProcessor, Sample
 from collabvla.model.tokenizer import add_special_tokens, build_offline_tokenizer, load_tokenizer
+from collabvla.prompts import reader_goal
 
 CONFIG_FILE, WEIGHTS_FILE, META_FILE, TOKENIZER_DIR = (
     "config.json",
@@ -319,6 +320,7 @@ class CollabVLA(nn.Module):
                 timesteps=batch.get("diffusion_timesteps"),
                 observation=observation,
                 proprio=batch["proprio"].to(dev),
+                goal=self._batch_goal(batch, "goal"),
             )
             zero = diff.new_zeros(())
             frames, keypoints = self._frames_loss(batch, generator) if "frame_actions" in batch else (zero, zero)
@@ -349,6 +351,7 @@ class CollabVLA(nn.Module):
         if not bool(rows.any()):
             return None
         noise, steps = batch.get("diffusion_noise"), batch.get("diffusion_timesteps")
+        goal = self._batch_goal(batch, "goal")
         return self.action_expert.loss(
             batch["actions"].to(self.device)[rows],
             self.latent_actions(hidden[rows], ids[rows]),
@@ -358,6 +361,7 @@ class CollabVLA(nn.Module):
             timesteps=None if steps is None else steps.to(self.device)[rows],
             observation=None if observation is None else observation[rows],
             proprio=batch["proprio"].to(self.device)[rows],
+            goal=None if goal is None else goal[rows],
         )
 
     def _frames_loss(
@@ -377,7 +381,7 @@ class CollabVLA(nn.Module):
         n, k = actions.shape[0], self.config.num_act_queries
         null_latent = actions.new_zeros(n, k, self.hidden_size)
         null_reflection = actions.new_zeros(n, self.hidden_size) if self.config.action_expert.use_film else None
-        points = self.action_expert.locate(batch["frame_pixels"].to(dev))
+        points = self.action_expert.locate(batch["frame_pixels"].to(dev), self._batch_goal(batch, "frame_goal"))
         diff = self.action_expert.loss(
             actions, null_latent, null_reflection, generator, proprio=batch["frame_proprio"].to(dev), points=points,
         )
@@ -386,6 +390,32 @@ class CollabVLA(nn.Module):
         if "frame_keypoints" not in batch:
             raise InputError("batch: loss.keypoints > 0 needs 'frame_keypoints' (the extra frames' keypoint targets)")
         return diff, keypoint_loss(points, batch["frame_keypoints"].to(dev))
+
+    def goal_code(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor | None:
+        """The goal reader's code (B, goal_reader_dim) of goal-reader token ids and mask (B, L)
+        (``processor.reader_goal_ids``), read through the language model's frozen token embeddings; None when
+        the action expert has no goal reader (``ActionExpertConfig.goal_reader``)."""
+        if not self.action_expert.reads_goal:
+            return None
+        ids, mask = ids.to(self.device), mask.to(self.device)
+        with torch.no_grad():  # the reader reads the embeddings and never trains them
+            embeds = self.tokens.embed(ids, self.language_model.embed_tokens)
+        return self.action_expert.encode_goal(embeds, mask)
+
+    def _batch_goal(self, batch: dict[str, torch.Tensor], prefix: str) -> torch.Tensor | None:
+        """``goal_code`` of the batch's ``{prefix}_ids`` / ``{prefix}_mask`` (None without a goal reader)."""
+        if not self.action_expert.reads_goal:
+            return None
+        if f"{prefix}_ids" not in batch:
+            raise InputError(f"batch: action_expert.goal_reader needs {prefix + '_ids'!r} (build batches with "
+                             "model.processor.collate; extra frames need their goal texts)")
+        return self.goal_code(batch[f"{prefix}_ids"], batch[f"{prefix}_mask"])
+
+    def reader_goal_code(self, goal_text: str) -> torch.Tensor | None:
+        """``goal_code`` (goal_reader_dim,) of one goal-reader text (``prompts.reader_goal``), or None."""
+        if not self.action_expert.reads_goal:
+            return None
+        return self.goal_code(*self.processor.reader_goal_ids([goal_text]))[0]
 
     def _teacher_forced_hidden(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
         """Final hidden states (B, L, d) of a collated batch, with its input ids and labels on the device, the
@@ -426,7 +456,7 @@ class CollabVLA(nn.Module):
         latent = self.latent_actions(hidden, ids)
         return self.action_expert.sample(
             latent, self._film(pooled), generator=generator, observation=observation,
-            proprio=batch["proprio"].to(self.device),
+            proprio=batch["proprio"].to(self.device), goal=self._batch_goal(batch, "goal"),
         )
 
     def _film(self, pooled: torch.Tensor) -> torch.Tensor | None:
@@ -569,17 +599,24 @@ class CollabVLA(nn.Module):
         observation: torch.Tensor | None = None,
         proprio: torch.Tensor | None = None,
         noise_scale: float = 1.0,
+        goal_text: str | None = None,
     ) -> torch.Tensor:
         """An action chunk (k, action_dim), normalised, from the DiT conditioned on z and the reflection.
         ``observation``: the current frame as the observation memory reads it (``observation_input``: its patch
         features (num_patches, d_vision) or its pixels (3, S, S)); ``proprio`` (proprio_dim,), normalised, which
-        the conv memory also reads; ``noise_scale``: the sampler's initial noise (``ActionExpert.sample``)."""
+        the conv memory also reads; ``noise_scale``: the sampler's initial noise (``ActionExpert.sample``);
+        ``goal_text``: what the goal reader reads (``prompts.reader_goal``), required when the model has one."""
+        goal = None
+        if self.action_expert.reads_goal:
+            if goal_text is None:
+                raise InputError("goal_text: this model's action expert reads the goal (action_expert.goal_reader)")
+            goal = self.reader_goal_code(goal_text)[None]
         film = self._film(pooled_reflection[None])
         obs = None if observation is None else observation[None]  # the DiT ignores it when its memory is off
         state = None if proprio is None else torch.as_tensor(proprio, dtype=torch.float32, device=self.device)[None]
         return self.action_expert.sample(
             latent[None], film, generator=generator, num_steps=num_steps, observation=obs, proprio=state,
-            noise_scale=noise_scale,
+            noise_scale=noise_scale, goal=goal,
         )[0]
 
     @torch.no_grad()
@@ -613,7 +650,8 @@ class CollabVLA(nn.Module):
         latent = self.act_latents(state)
         observation = self.observation_input(pixels[1:2], patches[1:2])
         now = None if observation is None else observation[0]
-        actions = self.sample_actions(latent, refl.pooled, generator, observation=now, proprio=sample.proprio)
+        actions = self.sample_actions(latent, refl.pooled, generator, observation=now, proprio=sample.proprio,
+                                      goal_text=reader_goal(sample.goal_text, sample.human_tip))
         return Prediction(refl.text, prob, actions, latent, refl.pooled)
 
     # ------------------------------------------------------------------ save / load

@@ -13,6 +13,12 @@ well as one given the true object positions, far better than ``tiny`` through it
 an image into coordinates finely enough, while convolutions with a soft-argmax do so by construction. The paper's
 expert reads the image through z only; this reader is off in the paper's preset and trained with the DiT (stages
 1 and 2 train the action expert; it never touches ``W0``).
+
+Goal reader (``ActionExpertConfig.goal_reader``, our addition): ``GoalEncoder`` turns the goal text (the
+instruction and the human's tips so far, ``prompts.reader_goal``) into a code that FiLMs the trunk's two hidden
+layers, ``h * (1 + gamma) + beta`` after each GroupNorm, as RT-1 FiLMs its image encoder with the instruction.
+Without it the keypoints cannot tell the red carrot from the green one, so an answer the human gives cannot steer
+where the arm goes unless z carries it, and a VLM trained from scratch does not route it there (docs/model.md).
 """
 
 from __future__ import annotations
@@ -51,10 +57,41 @@ def coordinate_channels(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([x, xs.expand(b, 1, h, w), ys.expand(b, 1, h, w)], dim=1)
 
 
-class KeypointEncoder(nn.Module):
-    """Pixels (B, 3, S, S) -> memory tokens (B, keypoints + 1, hidden): C soft-argmax keypoints and a summary."""
+class GoalEncoder(nn.Module):
+    """Goal-token embeddings (B, L, d_embed) with their mask (B, L) -> a goal code (B, dim): a linear map, learned
+    positions (so "the red carrot on the blue plate" differs from "the blue carrot on the red plate"), one
+    transformer layer and the mean over the goal's tokens. The embeddings are the language model's own (frozen
+    ``W0``), so the code reads the goal in the VLM's vocabulary."""
 
-    def __init__(self, hidden: int, channels: int = 32, keypoints: int = 64):
+    def __init__(self, embed_dim: int, dim: int = 64, max_tokens: int = 64):
+        super().__init__()
+        self.max_tokens = max_tokens
+        self.embed_in = nn.Linear(embed_dim, dim)
+        self.position = nn.Parameter(torch.randn(max_tokens, dim) * 0.02)
+        self.layer = nn.TransformerEncoderLayer(dim, 4, 2 * dim, dropout=0.0, batch_first=True, norm_first=True)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, embeds: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        if embeds.ndim != 3 or mask.shape != embeds.shape[:2]:
+            raise ValueError(f"goal: expected embeddings (B, L, d) and a mask (B, L), got {tuple(embeds.shape)} and "
+                             f"{tuple(mask.shape)}")
+        embeds, mask = embeds[:, : self.max_tokens], mask[:, : self.max_tokens].bool()
+        mask = mask | ~mask.any(1, keepdim=True)  # an empty goal reads its padding rather than nothing
+        x = self.embed_in(embeds.to(self.position.dtype)) + self.position[None, : embeds.shape[1]]
+        x = self.layer(x, src_key_padding_mask=~mask)
+        weights = mask[..., None].to(x.dtype)
+        return self.norm((x * weights).sum(1) / weights.sum(1))
+
+
+class KeypointEncoder(nn.Module):
+    """Pixels (B, 3, S, S) -> memory tokens (B, keypoints + 1, hidden): C soft-argmax keypoints and a summary.
+
+    ``goal_dim``: the trunk's hidden layers are FiLMed by a goal code (B, goal_dim) (``GoalEncoder``); its
+    projection starts at zero, so an untrained goal path leaves the reader as it is without one."""
+
+    FILM_AFTER = (1, 4)  # the trunk's two GroupNorms
+
+    def __init__(self, hidden: int, channels: int = 32, keypoints: int = 64, goal_dim: int | None = None):
         super().__init__()
         groups = 8 if channels % 8 == 0 else 1
         self.trunk = nn.Sequential(
@@ -69,23 +106,43 @@ class KeypointEncoder(nn.Module):
         self.keypoint_in = nn.Linear(2, hidden)
         self.keypoint_id = nn.Parameter(torch.randn(keypoints, hidden) * 0.02)
         self.summary = nn.Sequential(nn.Linear(2 * keypoints, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+        self.goal_film = None
+        if goal_dim:
+            self.goal_film = nn.Linear(goal_dim, 2 * channels * len(self.FILM_AFTER))
+            nn.init.zeros_(self.goal_film.weight)
+            nn.init.zeros_(self.goal_film.bias)
 
     @property
     def num_tokens(self) -> int:
         return self.keypoint_id.shape[0] + 1
 
-    def locate(self, pixels: torch.Tensor) -> torch.Tensor:
-        """Pixels (B, 3, S, S) in [-1, 1] -> the keypoints (B, C, 2), (x, y) in [-1, 1]."""
+    def locate(self, pixels: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
+        """Pixels (B, 3, S, S) in [-1, 1] -> the keypoints (B, C, 2), (x, y) in [-1, 1]. ``goal``: the goal code
+        (B, goal_dim), required when built with ``goal_dim`` and refused otherwise."""
         if pixels.ndim != 4 or pixels.shape[1] != 3:
             raise ValueError(f"observation: the conv observation encoder needs (B, 3, S, S) pixels, got "
                              f"{tuple(pixels.shape)}")
-        return spatial_soft_argmax(self.trunk(coordinate_channels(pixels.to(self.keypoint_id.dtype))))
+        if (goal is None) != (self.goal_film is None):
+            raise ValueError("goal: the goal reader needs a goal code (B, goal_dim)" if goal is None else
+                             "goal: this reader was built without a goal reader (action_expert.goal_reader)")
+        x = coordinate_channels(pixels.to(self.keypoint_id.dtype))
+        films = () if goal is None else self.goal_film(goal.to(x.dtype))[..., None, None].chunk(
+            2 * len(self.FILM_AFTER), dim=1)
+        for i, layer in enumerate(self.trunk):
+            x = layer(x)
+            if films and i in self.FILM_AFTER:
+                j = 2 * self.FILM_AFTER.index(i)
+                x = x * (1 + films[j]) + films[j + 1]
+        return spatial_soft_argmax(x)
 
-    def forward(self, pixels: torch.Tensor | None = None, points: torch.Tensor | None = None) -> torch.Tensor:
-        """Memory tokens of ``pixels``, or of their keypoints ``points`` when already located (``locate``)."""
+    def forward(
+        self, pixels: torch.Tensor | None = None, points: torch.Tensor | None = None, goal: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Memory tokens of ``pixels`` (read under the goal code ``goal``, see ``locate``), or of their keypoints
+        ``points`` when already located."""
         if points is None:
             if pixels is None:
                 raise ValueError("observation: the conv observation encoder needs pixels or their keypoints")
-            points = self.locate(pixels)
+            points = self.locate(pixels, goal)
         tokens = self.keypoint_in(points) + self.keypoint_id[None]
         return torch.cat([tokens, self.summary(points.flatten(1))[:, None]], dim=1)

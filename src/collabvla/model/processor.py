@@ -47,8 +47,8 @@ class Sample:
     # image, class a LocalisationHead slot), read from simulator state
     objects: np.ndarray | None = None
     # stage 1 with DataConfig.action_frames: extra demo frames for the DiT alone, (images (M, S, S, 3) uint8,
-    # proprio (M, P), action chunks (M, k, A)[, keypoint targets (M, 2, 3)]); collated into frame_pixels /
-    # frame_proprio / frame_actions [/ frame_keypoints]
+    # proprio (M, P), action chunks (M, k, A)[, keypoint targets (M, 2, 3)[, goal-reader texts (M,) str]]);
+    # collated into frame_pixels / frame_proprio / frame_actions [/ frame_keypoints [/ frame_goal_ids, _mask]]
     action_frames: tuple[np.ndarray, ...] | None = None
 
 
@@ -140,6 +140,18 @@ class CollabProcessor:
         ids += self._text(p.chat_assistant_start) + self._text(p.reflection_prefix)
         return ids
 
+    def reader_goal_ids(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Token ids (B, L) and mask (B, L) of the goal reader's texts (``prompts.reader_goal``), right-padded,
+        each cut to ``prompts.MAX_READER_GOAL_TOKENS``."""
+        rows = [self._text(t, user=True)[: prompts.MAX_READER_GOAL_TOKENS] for t in texts]
+        length = max([1, *(len(r) for r in rows)])
+        ids = torch.full((len(rows), length), self.pad_id, dtype=torch.long)
+        mask = torch.zeros(len(rows), length, dtype=torch.bool)
+        for b, r in enumerate(rows):
+            ids[b, : len(r)] = torch.tensor(r, dtype=torch.long)
+            mask[b, : len(r)] = True
+        return ids, mask
+
     def reflection_ids(self, reflection: str) -> list[int]:
         """Target reflection tokens, truncated to ``max_reflection_tokens``."""
         return self._text(reflection, user=True)[: self.config.max_reflection_tokens]
@@ -170,8 +182,9 @@ class CollabProcessor:
 
         Keys: ``input_ids``, ``attention_mask``, ``labels`` (reflection tokens and the first ``[ACT]``, which
         teaches the model where to stop), ``context_mask`` (the prompt tokens the expert gate pools over),
-        ``pixel_values`` (all images in order of appearance), ``proprio``, and when every sample has them,
-        ``actions`` and ``ask_label``, and ``objects`` (B, M, 5) with ``objects_mask`` (B, M) (stage 0).
+        ``pixel_values`` (all images in order of appearance), ``proprio``, ``goal_ids`` / ``goal_mask`` (what the
+        goal reader reads, ``reader_goal_ids``), and when every sample has them, ``actions`` and ``ask_label``,
+        ``objects`` (B, M, 5) with ``objects_mask`` (B, M) (stage 0), and the extra action frames' ``frame_*``.
         """
         if not samples:
             raise InputError("batch: no samples")
@@ -206,6 +219,8 @@ class CollabProcessor:
             "pixel_values": self.pixels(images),
             "proprio": torch.as_tensor(np.stack([np.asarray(s.proprio, np.float32) for s in samples])),
         }
+        out["goal_ids"], out["goal_mask"] = self.reader_goal_ids(
+            [prompts.reader_goal(s.goal_text, s.human_tip) for s in samples])
         if all(s.actions is not None for s in samples):
             out["actions"] = torch.as_tensor(np.stack([np.asarray(s.actions, np.float32) for s in samples]))
             out["action_mask"] = torch.tensor([bool(s.imitate) for s in samples])
@@ -218,6 +233,8 @@ class CollabProcessor:
             out["frame_actions"] = torch.as_tensor(parts[2])
             if len(parts) > 3:
                 out["frame_keypoints"] = torch.as_tensor(parts[3])
+            if len(parts) > 4:
+                out["frame_goal_ids"], out["frame_goal_mask"] = self.reader_goal_ids([str(t) for t in parts[4]])
         if all(s.objects is not None for s in samples):
             rows_m = [np.asarray(s.objects, np.float32).reshape(-1, 5) for s in samples]
             m = max(1, max(len(r) for r in rows_m))

@@ -36,6 +36,7 @@ from collabvla.policy.config import PolicyConfig
 from collabvla.policy.ensemble import ActionEnsemble
 from collabvla.policy.human import CUE_ONLY_TIP, HumanReply
 from collabvla.policy.types import Human, Observation, StepResult
+from collabvla.prompts import reader_goal
 
 MAX_REPLY_CHARS = 300
 FALLBACK_QUESTION = "I am not sure what to do next. Can you help?"
@@ -152,6 +153,7 @@ class CollabPolicy:
         actions = self.model.sample_actions(
             st.latent, st.pooled, self._generator, cfg.diffusion_steps,
             None if observation is None else observation[0], proprio, noise_scale=cfg.noise_scale,
+            goal_text=reader_goal(st.instruction, " ".join(st.tips) or None),
         )
         actions = actions.float().cpu().numpy()
         timing["dit"] = time.perf_counter() - t

@@ -1,0 +1,142 @@
+"""The goal reader (``ActionExpertConfig.goal_reader``): a goal code FiLMs the conv reader's trunk."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from collabvla.config import CollabVLAConfig
+from collabvla.errors import ConfigError, InputError
+from collabvla.model.collabvla import CollabVLA
+from collabvla.model.observation_encoder import GoalEncoder, KeypointEncoder
+from collabvla.prompts import reader_goal
+from tests.conftest import conv_config, make_sample, random_action_frames
+
+
+def goal_config() -> CollabVLAConfig:
+    cfg = conv_config(CollabVLAConfig.preset("tiny"))
+    return dataclasses.replace(cfg, action_expert=dataclasses.replace(cfg.action_expert, goal_reader=True))
+
+
+@pytest.fixture(scope="module")
+def model() -> CollabVLA:
+    torch.manual_seed(0)
+    m = CollabVLA(goal_config())
+    m.set_stage(1)
+    return m
+
+
+def open_goal_film(m: CollabVLA) -> None:
+    """Give the reader's zero-initialised goal FiLM random weights, as training would move them."""
+    with torch.no_grad():
+        m.action_expert.keypoints.goal_film.weight.normal_(std=0.5)
+
+
+def test_the_goal_reader_needs_the_conv_memory():
+    expert = CollabVLAConfig.preset("tiny").action_expert
+    with pytest.raises(ConfigError, match="goal_reader"):
+        dataclasses.replace(expert, observation_encoder="patches", goal_reader=True)
+    with pytest.raises(ConfigError, match="goal_reader_dim"):
+        dataclasses.replace(expert, observation_encoder="conv", goal_reader=True, goal_reader_dim=6)
+
+
+def test_reader_goal_is_the_goal_text_and_the_tips():
+    assert reader_goal("put the carrot <image> on the plate", None) == "put the carrot on the plate"
+    assert reader_goal("put the carrot on the plate", "the red carrot") == "put the carrot on the plate the red carrot"
+    assert reader_goal("put the carrot on the plate", "  ") == "put the carrot on the plate"
+
+
+def test_goal_code_reads_word_order_and_ignores_padding():
+    torch.manual_seed(0)
+    enc = GoalEncoder(embed_dim=16, dim=32)
+    words = torch.randn(3, 16)
+    red_blue = words[None, [0, 1, 2]]
+    blue_red = words[None, [2, 1, 0]]
+    mask = torch.ones(1, 3, dtype=torch.bool)
+    assert (enc(red_blue, mask) - enc(blue_red, mask)).abs().max() > 1e-3  # same words, another order
+    padded = torch.cat([red_blue, torch.randn(1, 2, 16)], dim=1)
+    pad_mask = torch.tensor([[True, True, True, False, False]])
+    torch.testing.assert_close(enc(padded, pad_mask), enc(red_blue, mask))
+
+
+def test_goal_film_starts_as_the_plain_reader_and_then_moves_the_keypoints():
+    torch.manual_seed(0)
+    plain = KeypointEncoder(hidden=32, channels=16, keypoints=8)
+    goal = KeypointEncoder(hidden=32, channels=16, keypoints=8, goal_dim=12)
+    goal.load_state_dict(plain.state_dict(), strict=False)
+    pixels, codes = torch.rand(2, 3, 32, 32) * 2 - 1, torch.randn(2, 12)
+    torch.testing.assert_close(goal.locate(pixels, codes), plain.locate(pixels))  # zero-initialised FiLM
+    with torch.no_grad():
+        goal.goal_film.weight.normal_(std=0.5)
+    same = pixels[:1].expand(2, -1, -1, -1)
+    points = goal.locate(same, codes)
+    assert (points[0] - points[1]).abs().max() > 1e-3  # one frame, two goals: two readings
+    with pytest.raises(ValueError, match="goal code"):
+        goal.locate(pixels)
+    with pytest.raises(ValueError, match="without a goal reader"):
+        plain.locate(pixels, codes)
+
+
+def test_goal_reader_trains_from_l_diff_and_leaves_the_embeddings_alone(model):
+    rng = np.random.default_rng(0)
+    samples = [make_sample(rng, model.config, tip="the red cube") for _ in range(2)]
+    for s in samples:
+        frames = random_action_frames(rng, model.config, 3)
+        s.action_frames = (*frames, np.zeros((3, 2, 3), np.float32),
+                           np.array(["pick up the cube", "pick up the cube the red cube", "stack it"], dtype=object))
+    batch = model.processor.collate(samples)
+    assert batch["frame_goal_ids"].shape[0] == 6 and batch["goal_ids"].shape[0] == 2
+    expected, _ = model.processor.reader_goal_ids(["pick up the red cube the red cube"])
+    torch.testing.assert_close(batch["goal_ids"][0, : expected.shape[1]], expected[0])
+    open_goal_film(model)
+    model.zero_grad()
+    model(batch)["loss"].backward()  # the main rows' and the frames' L_diff
+    encoder = model.action_expert.goal_encoder
+    assert encoder.embed_in.weight.grad.abs().sum() > 0 and encoder.position.grad.abs().sum() > 0
+    model.zero_grad()
+    model(batch, frames_only=True)["loss"].backward()  # the VLM does not run: what reaches W0 is the reader's
+    assert encoder.embed_in.weight.grad.abs().sum() > 0
+    embeddings = model.language_model.embed_tokens.weight
+    assert embeddings.grad is None or not embeddings.grad.any()
+    del batch["frame_goal_ids"]
+    with pytest.raises(InputError, match="frame_goal_ids"):
+        model(batch)
+
+
+def test_the_human_tip_steers_the_sampled_actions(model):
+    open_goal_film(model)
+    rng = np.random.default_rng(1)
+    sample = make_sample(rng, model.config)
+    chunks = {}
+    for tip in (None, "the red cube on your left"):
+        sample.human_tip = tip
+        chunks[tip] = model.predict_step(sample, generator=torch.Generator().manual_seed(0)).actions
+    assert (chunks[None] - chunks["the red cube on your left"]).abs().max() > 1e-3
+    latent = torch.zeros(model.config.num_act_queries, model.hidden_size)
+    with pytest.raises(InputError, match="goal_text"):
+        model.sample_actions(latent, torch.zeros(model.hidden_size), observation=torch.zeros(3, 64, 64),
+                             proprio=torch.zeros(model.config.proprio_dim))
+
+
+def test_the_policy_reads_the_instruction_and_the_answer_into_the_goal_reader(model, monkeypatch):
+    from collabvla import CollabPolicy, Observation
+
+    with torch.no_grad():
+        model.ask_head.net[-1].bias.fill_(20.0)  # always ask
+
+    class Human:
+        def answer(self, question, image):
+            return "the red cube"
+
+    read = []
+    real = model.sample_actions
+    monkeypatch.setattr(model, "sample_actions", lambda *a, **k: read.append(k["goal_text"]) or real(*a, **k))
+    policy = CollabPolicy(model, human=Human())
+    policy.reset("pick up the cube")
+    size = model.config.image_size
+    obs = Observation(image=np.zeros((size, size, 3), np.uint8), proprio=np.zeros(model.config.proprio_dim, np.float32))
+    assert policy.step(obs).asked
+    assert read == ["pick up the cube the red cube"]
