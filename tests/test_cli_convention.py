@@ -71,7 +71,7 @@ def test_shared_options_take_their_choices_from_the_name_modules(options):
 
 def test_eval_and_run_offer_the_same_humans(options):
     assert options["eval"]["--human"].choices == options["run"]["--human"].choices == HUMANS
-    assert {"scripted", "misleading", "llm", "terminal", "none"} == set(HUMANS)
+    assert {"scripted", "paraphrase", "name", "misleading", "llm", "terminal", "none"} == set(HUMANS)
 
 
 def test_every_human_choice_can_be_built(tmp_path):

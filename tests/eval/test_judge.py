@@ -2,54 +2,19 @@
 
 from __future__ import annotations
 
-import json
 import socket
-import threading
 from collections.abc import Iterator
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 
 from collabvla.eval.judge import JudgeConfig, JudgeUnavailableError, LLMJudge
-
-
-class _ChatHandler(BaseHTTPRequestHandler):
-    replies: list[str] = []
-    requests: list[dict] = []
-    status = 200
-
-    def do_POST(self) -> None:  # noqa: N802 (http.server's naming)
-        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
-        type(self).requests.append(
-            {"path": self.path, "auth": self.headers.get("Authorization"), "body": body}
-        )
-        if type(self).status != 200:
-            self.send_error(type(self).status, "server trouble")
-            return
-        content = type(self).replies.pop(0)
-        payload = json.dumps({"choices": [{"message": {"role": "assistant", "content": content}}]}).encode()
-        self.send_response(200)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(payload)))
-        self.end_headers()
-        self.wfile.write(payload)
-
-    def log_message(self, *args: object) -> None:  # keep pytest output quiet
-        pass
+from tests.llm_stub import ChatHandler, chat_server
 
 
 @pytest.fixture()
-def server() -> Iterator[tuple[str, type[_ChatHandler]]]:
-    handler = type("Handler", (_ChatHandler,), {"replies": [], "requests": [], "status": 200})
-    httpd = ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{httpd.server_address[1]}/v1", handler
-    finally:
-        httpd.shutdown()
-        httpd.server_close()
-        thread.join(timeout=5)
+def server() -> Iterator[tuple[str, type[ChatHandler]]]:
+    with chat_server() as served:
+        yield served
 
 
 def test_judge_scores_and_sends_an_openai_chat_request(server):

@@ -6,7 +6,9 @@ autonomously). Three come with the package:
 * ``TerminalHuman`` — a person at a terminal: prints the question and where the current frame was saved,
   reads one line; a timeout means "proceed autonomously".
 * ``ScriptedHuman`` — the simulated human of Collab-Sim: answers from an episode's hidden script (the object,
-  order or place the question is about), "I don't know" when the script is silent; counts queries.
+  order or place the question is about), "I don't know" when the script is silent; counts queries. With
+  ``wording`` it words its answer to the ambiguity as the training data does ("train"), in held-out free-form
+  words ("heldout") or by the object's name alone ("name") (``collabvla.sim.paraphrase``).
 * ``LLMHuman`` — an LLM given the question and the hidden script, as the paper's evaluation does; any
   OpenAI-compatible chat endpoint, off unless configured.
 
@@ -38,12 +40,16 @@ CUE_ONLY_TIP = "look at the marked spot"  # the tip a visual cue that comes with
 
 # Who answers a Collab-Sim episode's questions: ``--human`` of ``collabvla eval`` and ``collabvla run``.
 # "misleading": the scripted human answering for another candidate (``sim.scripts.decoy_script``): does the hint
-# steer the actions? "terminal": a person at this terminal (one episode at a time).
-HUMANS: tuple[str, ...] = ("scripted", "misleading", "llm", "terminal", "none")
+# steer the actions? "paraphrase" / "name": the scripted human in held-out free-form words, or saying the name
+# alone (``sim.paraphrase``). "terminal": a person at this terminal (one episode at a time).
+HUMANS: tuple[str, ...] = ("scripted", "paraphrase", "name", "misleading", "llm", "terminal", "none")
 HUMAN_HELP = (
-    "who answers questions: scripted (the hidden script), misleading (the script's words for another candidate), "
-    "llm (an LLM given the script; --llm-url, --llm-model), terminal (you, at this terminal), none (nobody)"
+    "who answers questions: scripted (the hidden script, in the training data's words), paraphrase (the same "
+    "facts in held-out free-form words), name (the meant object's name alone), misleading (the script's words "
+    "for another candidate), llm (an LLM given the script; --llm-url, --llm-model), terminal (you, at this "
+    "terminal), none (nobody)"
 )
+PARAPHRASE_SEED = 0x9A7A  # mixed with the episode's seed: the paraphrasing human's draws
 
 
 @dataclass(frozen=True)
@@ -113,10 +119,15 @@ class TerminalHuman:
 class ScriptedHuman:
     """Answers from a hidden script (``collabvla.sim.scripts.HiddenScript``); counts the questions."""
 
-    def __init__(self, script: Any):
+    def __init__(self, script: Any, wording: str = "train"):
         from collabvla.sim.human import SimulatedHuman  # task side: knows how scripts are written
+        from collabvla.sim.paraphrase import WORDINGS
 
+        if wording not in WORDINGS:
+            raise ValueError(f"wording: expected one of {WORDINGS}, got {wording!r}")
         self._human = SimulatedHuman(script)
+        self.script, self.wording = script, wording
+        self._rng = np.random.default_rng([int(getattr(script, "seed", 0)), PARAPHRASE_SEED])
         self.questions: list[str] = []
 
     @property
@@ -124,8 +135,11 @@ class ScriptedHuman:
         return len(self.questions)
 
     def answer(self, question: str, image: np.ndarray | None = None) -> str:
+        from collabvla.sim.paraphrase import paraphrase
+
         self.questions.append(question)
-        return self._human.answer(question, image) or DONT_KNOW
+        reply = self._human.answer(question, image)
+        return paraphrase(self.script, reply, self.wording, self._rng) if reply else DONT_KNOW
 
 
 LLM_HUMAN_PROMPT = (
@@ -164,8 +178,8 @@ def make_human(
     """The human ``kind`` names (one of ``HUMANS``) for an episode with hidden ``script``; None for "none"."""
     if kind not in HUMANS:
         raise ValueError(f"human: expected one of {HUMANS}, got {kind!r}")
-    if kind == "scripted":
-        return ScriptedHuman(script)
+    if kind in ("scripted", "paraphrase", "name"):
+        return ScriptedHuman(script, {"scripted": "train", "paraphrase": "heldout"}.get(kind, kind))
     if kind == "misleading":
         from collabvla.sim.scripts import decoy_script
 
