@@ -10,13 +10,14 @@ PIP     := $(BIN)/pip install --disable-pip-version-check -q -c constraints.txt
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml requirements.lock constraints.txt scripts/setup_vulkan.sh
+$(STAMP): pyproject.toml requirements.lock constraints.txt scripts/setup_vulkan.sh scripts/setup_browser.sh
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --disable-pip-version-check -q "torch==2.13.0"
 	$(PIP) -r requirements.lock
 	$(PIP) "pytest==9.2.0" "ruff==0.17.7"
 	$(PIP) --no-deps -e .
 	bash scripts/setup_vulkan.sh
+	bash scripts/setup_browser.sh
 	@$(BIN)/python -c "import torch; assert torch.__version__.startswith('2.13.0'), torch.__version__"
 	@touch $(STAMP)
 
