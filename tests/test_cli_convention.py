@@ -71,7 +71,7 @@ def test_shared_options_take_their_choices_from_the_name_modules(options):
 
 def test_eval_and_run_offer_the_same_humans(options):
     assert options["eval"]["--human"].choices == options["run"]["--human"].choices == HUMANS
-    assert {"scripted", "paraphrase", "name", "misleading", "llm", "terminal", "none"} == set(HUMANS)
+    assert {"scripted", "paraphrase", "name", "misleading", "llm", "terminal", "web", "none"} == set(HUMANS)
 
 
 def test_every_human_choice_can_be_built(tmp_path):
@@ -80,6 +80,8 @@ def test_every_human_choice_can_be_built(tmp_path):
     terminal = make_human("terminal", None, timeout_s=5.0, frame_dir=tmp_path)
     assert isinstance(terminal, TerminalHuman) and terminal.timeout_s == 5.0 and terminal.frame_dir == tmp_path
     assert make_human("none", None) is None
+    with pytest.raises(ValueError, match="operator console"):
+        make_human("web", None)
     with pytest.raises(ValueError, match="llm_url"):
         make_human("llm", {})
     with pytest.raises(ValueError, match="expected one of"):

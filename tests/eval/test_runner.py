@@ -38,6 +38,8 @@ def test_bad_eval_configs():
         EvalConfig(tasks=("stack_block",), human="terminal", workers=2)
     with pytest.raises(ValueError, match="human_timeout_s"):
         EvalConfig(tasks=("stack_block",), human="terminal", human_timeout_s=0)
+    with pytest.raises(ValueError, match="collabvla run --human web"):
+        EvalConfig(tasks=("stack_block",), human="web")
 
 
 # One Fetch and one Panda family in the default run; all eight (about 8 minutes of env building) under -m slow.

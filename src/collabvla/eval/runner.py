@@ -68,6 +68,8 @@ class EvalConfig:
             raise ValueError(f"human: expected one of {HUMANS}, got {self.human!r}")
         if self.human == "llm" and not (self.llm_url and self.llm_model):
             raise ValueError("human=llm needs llm_url and llm_model (an OpenAI-compatible chat endpoint)")
+        if self.human == "web":
+            raise ValueError("human=web: the operator console answers one episode: use collabvla run --human web")
         if self.human == "terminal" and self.workers != 1:
             raise ValueError("human=terminal: one person answers one episode at a time (workers must be 1)")
         for name in ("episodes", "workers", "execute_steps", "reflect_every", "threads"):
@@ -138,15 +140,18 @@ def _make_human(worker: EvalWorker, script: Any):
     )
 
 
-def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step: Any = None) -> EpisodeLog:
+def run_episode(
+    worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step: Any = None, on_frame: Any = None
+) -> EpisodeLog:
     """One closed-loop episode; never raises (a crash is a failed episode with its error).
 
     ``human`` overrides the config's human (any object with ``answer(question, image)``); ``on_step(step_index,
-    result)`` is called after every policy step (``collabvla run`` prints with it).
+    result)`` is called after every policy step (``collabvla run`` prints with it); ``on_frame(instruction,
+    image)``, before every policy step, may return a ``HumanReply`` (a tip volunteered unasked), which the step
+    gets as its ``human_tip`` and, for a cue, the marked frame as a goal image (the operator console).
     """
     from collabvla.policy.config import PolicyConfig
     from collabvla.policy.policy import CollabPolicy
-    from collabvla.policy.types import Observation
 
     cfg = worker.config
     variant = cfg.variant
@@ -184,11 +189,13 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
                 ask_threshold=cfg.ask_threshold if job.ask_threshold is None else job.ask_threshold,
             ),
         )
-        policy.reset(obs["instruction"])
+        instruction = obs["instruction"]
+        policy.reset(instruction)
         frames: list[np.ndarray] = []
         done = False
         while not done:
-            res = policy.step(Observation(image=obs["image"], proprio=obs["proprio"]))
+            tip = on_frame(instruction, obs["image"]) if on_frame is not None else None
+            res = policy.step(_observation(obs, tip))
             max_ask = max(max_ask, float(res.ask_probability))
             if on_step is not None:
                 on_step(policy.stats["steps"], res)
@@ -229,6 +236,22 @@ def run_episode(worker: EvalWorker, job: EpisodeJob, human: Any = None, on_step:
         video=video_path,
         num_candidates=candidates,
         max_ask_probability=max_ask,
+    )
+
+
+def _observation(obs: dict, tip: Any):
+    """The policy's observation of an env observation, with a volunteered ``HumanReply`` tip if any."""
+    from collabvla.policy.human import CUE_ONLY_TIP
+    from collabvla.policy.types import Observation
+
+    if tip is None:
+        return Observation(image=obs["image"], proprio=obs["proprio"])
+    marked = tip.draw(obs["image"])
+    return Observation(
+        image=obs["image"],
+        proprio=obs["proprio"],
+        goal_images=() if marked is None else (marked,),
+        human_tip=tip.text or CUE_ONLY_TIP,
     )
 
 

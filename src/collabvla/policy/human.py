@@ -41,13 +41,15 @@ CUE_ONLY_TIP = "look at the marked spot"  # the tip a visual cue that comes with
 # Who answers a Collab-Sim episode's questions: ``--human`` of ``collabvla eval`` and ``collabvla run``.
 # "misleading": the scripted human answering for another candidate (``sim.scripts.decoy_script``): does the hint
 # steer the actions? "paraphrase" / "name": the scripted human in held-out free-form words, or saying the name
-# alone (``sim.paraphrase``). "terminal": a person at this terminal (one episode at a time).
-HUMANS: tuple[str, ...] = ("scripted", "paraphrase", "name", "misleading", "llm", "terminal", "none")
+# alone (``sim.paraphrase``). "terminal": a person at this terminal (one episode at a time). "web": a person at the
+# operator console's web page (``serving.console``; ``collabvla run --human web``).
+HUMANS: tuple[str, ...] = ("scripted", "paraphrase", "name", "misleading", "llm", "terminal", "web", "none")
 HUMAN_HELP = (
     "who answers questions: scripted (the hidden script, in the training data's words), paraphrase (the same "
     "facts in held-out free-form words), name (the meant object's name alone), misleading (the script's words "
     "for another candidate), llm (an LLM given the script; --llm-url, --llm-model), terminal (you, at this "
-    "terminal), none (nobody)"
+    "terminal), web (you, on the operator console's web page: text, a click or a box on the frame; collabvla run), "
+    "none (nobody)"
 )
 PARAPHRASE_SEED = 0x9A7A  # mixed with the episode's seed: the paraphrasing human's draws
 
@@ -174,8 +176,11 @@ def make_human(
     llm_model: str | None = None,
     timeout_s: float = 60.0,
     frame_dir: str | Path = "runs/questions",
+    console: Any = None,
 ) -> Any:
-    """The human ``kind`` names (one of ``HUMANS``) for an episode with hidden ``script``; None for "none"."""
+    """The human ``kind`` names (one of ``HUMANS``) for an episode with hidden ``script``; None for "none".
+
+    "web" answers on ``console`` (a ``collabvla.serving.console.Console``), which the caller serves."""
     if kind not in HUMANS:
         raise ValueError(f"human: expected one of {HUMANS}, got {kind!r}")
     if kind in ("scripted", "paraphrase", "name"):
@@ -190,4 +195,10 @@ def make_human(
         return LLMHuman(ChatEndpoint(llm_url, llm_model), script)
     if kind == "terminal":
         return TerminalHuman(timeout_s=timeout_s, frame_dir=frame_dir)
+    if kind == "web":
+        if console is None:
+            raise ValueError("human=web needs the operator console (collabvla run --human web serves one)")
+        from collabvla.serving.console import WebHuman
+
+        return WebHuman(console, timeout_s=timeout_s)
     return None

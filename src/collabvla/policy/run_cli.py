@@ -17,6 +17,7 @@ from collabvla.cli_args import (
     add_task,
     add_variant,
     add_video,
+    port,
     positive_int,
     probability,
     usage_error,
@@ -32,6 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=100_000, help="the episode's seed (default 100000)")
     add_human(parser, "terminal")
     add_human_timeout(parser, 60.0)
+    parser.add_argument(
+        "--console-port",
+        type=port,
+        default=8001,
+        help="--human web: the operator console's port on loopback (default 8001; 0 picks a free one)",
+    )
     parser.add_argument("--out", default="runs/run", help="folder for the mp4 (videos/) and the question frames")
     add_video(parser)
     parser.add_argument("--execute-steps", type=positive_int, default=4, help="actions executed per chunk (4)")
@@ -56,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
             tasks=(args.task,),
             episodes=1,
             variant=args.variant,
-            human=args.human,
+            human="none" if args.human == "web" else args.human,  # the web human is built here, with its page
             human_timeout_s=args.timeout,
             execute_steps=args.execute_steps,
             video=args.video,
@@ -67,11 +74,33 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         return usage_error(PROG, str(exc))
+    page = human = None
+    if args.human == "web":  # the operator console: a page on loopback, the dialogue logged under --out
+        from collabvla.serving.console import Console, WebHuman
+        from collabvla.serving.console_http import ConsoleServer
+
+        console = Console(Path(args.out) / "dialogue", timeout_s=args.timeout)
+        try:
+            page = ConsoleServer(console, "127.0.0.1", args.console_port).start()
+        except OSError as exc:
+            return usage_error(PROG, f"--console-port {args.console_port}: {exc}")
+        human = WebHuman(console, label=f"{args.task} seed {args.seed}")
+        print(f"operator console: {page.url}", flush=True)
     worker = load_worker(args.checkpoint, config, args.out)
     try:
-        log = run_episode(worker, EpisodeJob(args.task, 0, args.seed), on_step=_show)
+        log = run_episode(
+            worker,
+            EpisodeJob(args.task, 0, args.seed),
+            human=human,
+            on_step=_show if human is None else _shown_on(human),
+            on_frame=None if human is None else human.before_step,
+        )
     finally:
         close_worker(worker)
+        if page is not None:
+            human.close()
+            page.stop()
+            print(f"dialogue log: {Path(args.out) / 'dialogue'}")
     print(
         f"success: {log.success}  subgoals: {log.subgoal_fraction:.2f}  asks: {log.num_asks}  "
         f"time: {log.wall_time_s:.1f}s" + (f"\nvideo: {log.video}" if log.video else "")
@@ -80,6 +109,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {log.error}", file=sys.stderr)
         return 1
     return 0
+
+
+def _shown_on(human):
+    """``on_step`` for the web human: the step on the console's page, then on the terminal."""
+
+    def on_step(step: int, res) -> None:
+        human.after_step(step, res)
+        _show(step, res)
+
+    return on_step
 
 
 def _show(step: int, res) -> None:

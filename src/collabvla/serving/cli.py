@@ -43,6 +43,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="seconds to let requests in flight finish on SIGINT/SIGTERM (default 30)",
     )
     parser.add_argument(
+        "--console-port",
+        type=port,
+        default=None,
+        help="also serve the operator console (a web page: watch and answer the robots) on this port of --host; "
+        "0 picks a free one (default: no console)",
+    )
+    parser.add_argument(
+        "--console-log",
+        default="runs/console",
+        help="folder of the console's dialogue logs, per session and episode (default runs/console)",
+    )
+    parser.add_argument(
+        "--console-timeout",
+        type=positive_float,
+        default=30.0,
+        help="seconds a question waits for the operator before the policy goes on (default 30)",
+    )
+    parser.add_argument(
         "--log-level",
         default="INFO",
         choices=["DEBUG", "INFO", "WARNING", "ERROR"],
@@ -58,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
     logging.getLogger("collabvla").setLevel(args.log_level)
     api_key = args.api_key or os.environ.get(API_KEY_ENV) or None
     if args.host not in ("127.0.0.1", "localhost", "::1") and api_key is None:
+        if args.console_port is not None:
+            return _fail(f"--console-port on --host {args.host} (not loopback) needs --api-key or ${API_KEY_ENV}")
         logging.getLogger("collabvla.serving").warning("binding %s without an API key", args.host)
 
     import torch
@@ -79,8 +99,23 @@ def run(args: argparse.Namespace) -> int:
         max_message_bytes=int(args.max_message_mb * 2**20),
         drain_timeout_s=args.drain_timeout,
     )
-    server = PolicyServer.for_model(model, config)
-    asyncio.run(server.serve())
+    if args.console_port is None:
+        asyncio.run(PolicyServer.for_model(model, config).serve())
+        return 0
+    from collabvla.serving.console import Console
+    from collabvla.serving.console_http import ConsoleServer
+
+    console = Console(args.console_log, timeout_s=args.console_timeout)
+    try:
+        page = ConsoleServer(console, args.host, args.console_port, api_key).start()
+    except OSError as exc:
+        return _fail(f"--console-port {args.console_port}: {exc}")
+    print(f"operator console: {page.url}" + ("?token=<your API key>" if api_key else ""), flush=True)
+    try:
+        asyncio.run(PolicyServer.for_model(model, config, console).serve())
+    finally:
+        console.shutdown()
+        page.stop()
     return 0
 
 

@@ -5,6 +5,12 @@ torch code, so it runs in a small thread pool off the event loop; the loop keeps
 ``/healthz`` and error replies meanwhile. An error reply (JSON in a text frame) never closes the connection.
 SIGINT/SIGTERM drain: new connections get HTTP 503, new requests a ``shutting_down`` error, requests in
 flight finish and are answered, then connections close with 1001 (going away).
+
+With an operator console (``serving.console``), every connection is a session on the operator's page: each
+step is shown there; a question the client does not answer itself waits for the operator (off the policy
+threads, up to the console's timeout), whose reply runs the policy's second pass exactly as a
+``human_tip`` / ``tip_point`` / ``tip_box`` answer request would; a tip the operator volunteers joins the
+session's next observation as its ``human_tip`` / cue.
 """
 
 from __future__ import annotations
@@ -18,16 +24,21 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import websockets
 from websockets.asyncio.server import Server, ServerConnection
 from websockets.http11 import Request as HttpRequest
 from websockets.http11 import Response
 
 from collabvla.serving import msgpack_numpy
-from collabvla.serving.protocol import ObservationSpec, ProtocolError, decode_request, metadata
+from collabvla.serving.protocol import ObservationSpec, ProtocolError, Request, VisualCue, decode_request, metadata
 from collabvla.serving.session import PolicyLike, Session
+
+if TYPE_CHECKING:  # pragma: no cover
+    from collabvla.policy.human import HumanReply
+    from collabvla.serving.console import Console
 
 log = logging.getLogger("collabvla.serving")
 
@@ -55,8 +66,10 @@ class PolicyServer:
         spec: ObservationSpec,
         model_config: Any,
         config: ServerConfig | None = None,
+        console: Console | None = None,
     ) -> None:
         self.config = config or ServerConfig()
+        self.console = console
         self.spec = spec
         self._policy_factory = policy_factory
         self._metadata = metadata(spec, model_config, self.config.max_message_bytes)
@@ -69,7 +82,7 @@ class PolicyServer:
         self.ready = asyncio.Event()  # set once listening; ``port`` is then the bound port
 
     @classmethod
-    def for_model(cls, model: Any, config: ServerConfig | None = None) -> PolicyServer:
+    def for_model(cls, model: Any, config: ServerConfig | None = None, console: Console | None = None) -> PolicyServer:
         """Serve a ``CollabVLA``: every connection gets its own ``CollabPolicy`` around the shared model."""
         from collabvla.policy.policy import CollabPolicy
 
@@ -78,6 +91,7 @@ class PolicyServer:
             ObservationSpec.from_config(model.config),
             model.config,
             config,
+            console,
         )
 
     @property
@@ -134,6 +148,8 @@ class PolicyServer:
         if self._draining or self._server is None:
             return
         self._draining = True
+        if self.console is not None:  # questions waiting for the operator get no answer: the policy goes on
+            self.console.shutdown()
         try:
             await asyncio.wait_for(self._idle.wait(), self.config.drain_timeout_s)
         except asyncio.TimeoutError:
@@ -156,6 +172,8 @@ class PolicyServer:
 
     async def _handle(self, ws: ServerConnection) -> None:
         session = Session(self._policy_factory())
+        if self.console is not None:
+            session.console_id = self.console.open(label=_peer(ws))
         self.sessions.add(session)
         packer = msgpack_numpy.Packer()
         prev_total_ms: float | None = None
@@ -170,6 +188,8 @@ class PolicyServer:
             pass
         finally:
             self.sessions.discard(session)  # the policy, its caches and its dialogue go with it
+            if self.console is not None and session.console_id is not None:
+                self.console.close(session.console_id)
 
     async def _serve_one(
         self, session: Session, message: bytes | str, received: float, prev_total_ms: float | None
@@ -184,9 +204,7 @@ class PolicyServer:
             decoded = time.perf_counter()
             self._enter()
             try:
-                started, body, infer_s = await asyncio.get_running_loop().run_in_executor(
-                    self._pool, _timed_handle, session, req
-                )
+                started, body, infer_s, human_s = await self._run(session, req)
             finally:
                 self._leave()
         except ProtocolError as exc:
@@ -202,9 +220,39 @@ class PolicyServer:
             "queue_ms": (started - decoded) * 1000.0,
             "total_ms": (time.perf_counter() - received) * 1000.0,
         }
+        if human_s is not None:
+            timing["human_ms"] = human_s * 1000.0
         if prev_total_ms is not None:
             timing["prev_total_ms"] = prev_total_ms
         return {**body, "request_id": request_id, "server_timing": timing}
+
+    async def _run(self, session: Session, req: Request) -> tuple[float, dict[str, Any], float, float | None]:
+        """Serve ``req`` on the policy threads; with a console, show the step and let the operator answer."""
+        loop = asyncio.get_running_loop()
+        console, sid = self.console, session.console_id
+        if console is None or sid is None:
+            return (*await loop.run_in_executor(self._pool, _timed_handle, session, req), None)
+        if req.kind == "step" and req.human_tip is None and req.cue is None:
+            tip = console.take_tip(sid)  # a tip the operator volunteered joins this observation
+            if tip is not None:
+                req.human_tip, req.cue = tip.text or None, _cue(tip, req.image)
+        started, body, infer_s = await loop.run_in_executor(self._pool, _timed_handle, session, req)
+        _show(console, sid, session, body)
+        if not body["asked"] or req.kind == "answer":
+            return started, body, infer_s, None
+        t = time.perf_counter()
+        image = session.last_frame.image
+        reply = await loop.run_in_executor(
+            None, console.ask, sid, body["question"] or "", image, body["reflection"], body["ask_probability"]
+        )
+        human_s = time.perf_counter() - t
+        if reply is None:  # no answer in time: the policy goes on, as with no human
+            return started, body, infer_s, human_s
+        answer = Request(human_tip=reply.text or None, cue=_cue(reply, image), request_id=req.request_id)
+        _, second, infer2_s = await loop.run_in_executor(self._pool, _timed_handle, session, answer)
+        _show(console, sid, session, second)
+        merged = {**second, "asked": True, "question": body["question"], "ask_probability": body["ask_probability"]}
+        return started, merged, infer_s + infer2_s, human_s
 
     def _enter(self) -> None:
         self._in_flight += 1
@@ -222,6 +270,43 @@ def _timed_handle(session: Session, req: Any) -> tuple[float, dict[str, Any], fl
     log.debug("request %r in flight (%s)", req.request_id, req.kind)
     body, infer_s = session.handle(req)
     return started, body, infer_s
+
+
+def _cue(reply: HumanReply, image: np.ndarray | None) -> VisualCue | None:
+    """The reply's cue as the wire carries it (dropped when it does not fit the frame it is for)."""
+    kind, xy = ("point", reply.point) if reply.point is not None else ("box", reply.box)
+    if xy is None:
+        return None
+    if image is not None:
+        h, w = image.shape[:2]
+        if not all(0 <= x < w for x in xy[0::2]) or not all(0 <= y < h for y in xy[1::2]):
+            log.warning("operator's %s %s lies outside the %dx%d frame: sent as text only", kind, list(xy), w, h)
+            return None
+    return VisualCue(kind, tuple(float(v) for v in xy))
+
+
+def _show(console: Console, sid: str, session: Session, body: dict[str, Any]) -> None:
+    if session.last_frame is None:
+        return
+    console.observe(
+        sid,
+        instruction=session.instruction,
+        episode=session.episode,
+        step=body["step"],
+        image=session.last_frame.image,
+        reflection=body["reflection"],
+        ask_probability=body["ask_probability"],
+        asked=body["asked"],
+        question=body["question"],
+    )
+
+
+def _peer(ws: ServerConnection) -> str:
+    try:
+        host, port = ws.remote_address[:2]
+        return f"robot {host}:{port}"
+    except (TypeError, ValueError):
+        return "robot"
 
 
 def serve_in_thread(server: PolicyServer) -> tuple[Callable[[], None], Any]:

@@ -48,6 +48,7 @@ class Session:
         self.episode = 0
         self.step_index = 0
         self.last_frame: _Frame | None = None
+        self.console_id: str | None = None  # its session on the operator console, if one is attached
 
     def handle(self, req: Request) -> tuple[dict[str, Any], float]:
         """Serve one request; returns the reply body and the seconds spent in ``policy.step``."""
