@@ -202,3 +202,13 @@ def test_the_web_human_in_a_local_episode(tmp_path) -> None:
     turns = read_turns(tmp_path)
     assert [t.kind for t in turns] == ["question", "tip"]
     assert turns[0].after_reflection == "OK, the blue one" and turns[1].after_frame is None
+
+
+def test_serve_refuses_a_console_off_loopback_without_an_api_key(tmp_path, capsys, monkeypatch) -> None:
+    from collabvla.cli import main
+
+    monkeypatch.delenv("COLLABVLA_API_KEY", raising=False)
+    argv = ["serve", "--checkpoint", str(tmp_path), "--host", "0.0.0.0", "--console-port", "0"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "needs --api-key" in err and len(err.splitlines()) == 1

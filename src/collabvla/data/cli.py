@@ -4,6 +4,10 @@ Prints the number of samples per source of stage 1 and stage 2 (and of the held-
 and writes a PNG contact sheet: per sample its [PAST] and [NOW] frames, goal images and its text (source,
 goal, tip, reflection, ask). The config's sizes are read off the dataset (action / proprio dims); the image
 size and chunk length come from the preset.
+
+``collabvla data dialogue DIR [DIR ...]``: the operator console's dialogue logs (``collabvla.data.dialogue``)
+read back as Context Reflection samples: the turns, the answer latencies, the samples per source and their
+contact sheet.
 """
 
 from __future__ import annotations
@@ -44,6 +48,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+    d = sub.add_parser(
+        "dialogue",
+        help="read the operator console's dialogue logs back as training samples",
+        description="Read dialogue logs (collabvla serve --console-port, collabvla run --human web) back as "
+        "Context Reflection samples: print the turns and samples per source, write a PNG contact sheet.",
+    )
+    d.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="dialogue log folders (or dialogue.jsonl files)")
+    d.add_argument("--preset", default="tiny", choices=_presets(), help="model preset for the sizes (default tiny)")
+    d.add_argument("--samples", type=positive_int, default=12, metavar="N", help="samples on the sheet (default 12)")
+    d.add_argument(
+        "--out",
+        type=Path,
+        default=Path("collabvla_dialogue.png"),
+        metavar="PNG",
+        help="contact sheet path (default ./collabvla_dialogue.png)",
+    )
+
+
 def _presets() -> tuple[str, ...]:
     from collabvla.config import CollabVLAConfig
 
@@ -75,22 +97,26 @@ def pick_samples(dataset, n: int) -> list[int]:
 
 def contact_sheet(dataset, indices: list[int], path: Path) -> Path:
     """Write the PNG contact sheet of ``indices`` (atomic: temp file, then rename)."""
+    return sample_sheet([(dataset.recipes[i].source, dataset[i]) for i in indices], path)
+
+
+def sample_sheet(samples: list, path: Path) -> Path:
+    """Write the PNG contact sheet of ``(source, Sample)`` pairs (atomic: temp file, then rename)."""
     from PIL import Image, ImageDraw
 
     from collabvla.io import atomic_write
 
-    samples = [(dataset.recipes[i], dataset[i]) for i in indices]
     columns = 2 + max((len(s.goal_images) for _, s in samples), default=0)
     width = columns * SHEET_CELL + TEXT_WIDTH
     sheet = Image.new("RGB", (width, max(1, len(samples)) * SHEET_CELL), "white")
     draw = ImageDraw.Draw(sheet)
-    for row, (recipe, s) in enumerate(samples):
+    for row, (source, s) in enumerate(samples):
         y = row * SHEET_CELL
         past = s.past_image if s.past_image is not None else s.image
         for col, image in enumerate([past, s.image, *s.goal_images]):
             tile = Image.fromarray(image).resize((SHEET_CELL - 4, SHEET_CELL - 4), Image.NEAREST)
             sheet.paste(tile, (col * SHEET_CELL + 2, y + 2))
-        lines = [f"{recipe.source}  (ask {int(s.ask or 0)})", f"goal: {s.goal_text}"]
+        lines = [f"{source}  (ask {int(s.ask or 0)})", f"goal: {s.goal_text}"]
         if s.human_tip:
             lines.append(f"tip: {s.human_tip}")
         lines.append(f"reflect: {s.reflection}")
@@ -126,9 +152,46 @@ def _inspect(args: argparse.Namespace) -> int:
     return 0
 
 
-def run(args: argparse.Namespace) -> int:  # argparse allows only ACTION "inspect" and checks its flags
+def _dialogue(args: argparse.Namespace) -> int:
+    from collections import Counter
+
+    from collabvla.config import CollabVLAConfig
+    from collabvla.data.dialogue import dialogue_samples, read_turns
+
+    config = CollabVLAConfig.preset(args.preset)
+    turns = [t for root in args.dirs for t in read_turns(root)]
+    questions = [t for t in turns if t.kind == "question"]
+    answered = [t for t in questions if t.answered]
+    latencies = sorted(t.latency_s for t in answered if t.latency_s is not None)
+    line = (
+        f"dialogue logs: {len({t.log for t in turns})} episode(s), {len(turns)} turn(s): {len(questions)} "
+        f"question(s) ({len(answered)} answered, {sum(t.timed_out for t in questions)} timed out), "
+        f"{len(turns) - len(questions)} tip(s) volunteered"
+    )
+    if latencies:
+        line += f"; answer latency median {latencies[len(latencies) // 2]:.1f} s, max {latencies[-1]:.1f} s"
+    print(line)
+    samples = dialogue_samples(turns, config.proprio_dim, config.chunk_size, config.action_dim)
+    asks = sum(int(s.ask or 0) for _, s in samples)
+    print(f"Context Reflection samples: {len(samples)}, ask=1: {asks}")
+    for source, count in sorted(Counter(source for source, _ in samples).items()):
+        print(f"  {source:<34} {count:>7}")
+    if samples:
+        by_source: dict[str, list] = {}
+        for pair in samples:
+            by_source.setdefault(pair[0], []).append(pair)
+        shown = []
+        while len(shown) < args.samples and any(by_source.values()):  # round-robin: every source shows
+            for source in sorted(by_source):
+                if by_source[source] and len(shown) < args.samples:
+                    shown.append(by_source[source].pop(0))
+        print(f"contact sheet: {sample_sheet(shown, args.out)}")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:  # argparse allows only the ACTIONs above and checks their flags
     try:
-        return _inspect(args)
+        return _dialogue(args) if args.action == "dialogue" else _inspect(args)
     except (ValueError, FileNotFoundError) as exc:  # ValueError: ConfigError and every collabvla error
-        sys.stderr.write(f"collabvla data inspect: {exc}\n")
+        sys.stderr.write(f"collabvla data {args.action}: {exc}\n")
         return 2
