@@ -20,6 +20,7 @@ from __future__ import annotations
 import hmac
 import json
 import logging
+import socket
 import threading
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -66,7 +67,8 @@ class ConsoleServer:
     def __init__(self, console: Console, host: str = "127.0.0.1", port: int = 8001, api_key: str | None = None):
         check_binding(host, api_key)
         self.console, self.host, self.api_key = console, host, api_key or None
-        self._httpd = ThreadingHTTPServer((host, port), _handler(self))
+        server_class = _IPv6Server if ":" in host else ThreadingHTTPServer
+        self._httpd = server_class((host, port), _handler(self))
         self._httpd.daemon_threads = True
         self._thread: threading.Thread | None = None
 
@@ -96,6 +98,10 @@ class ConsoleServer:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+class _IPv6Server(ThreadingHTTPServer):
+    address_family = socket.AF_INET6
 
 
 def _handler(server: ConsoleServer) -> type[BaseHTTPRequestHandler]:

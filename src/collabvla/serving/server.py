@@ -74,6 +74,8 @@ class PolicyServer:
         self._policy_factory = policy_factory
         self._metadata = metadata(spec, model_config, self.config.max_message_bytes)
         self._pool = ThreadPoolExecutor(max_workers=self.config.workers, thread_name_prefix="policy")
+        # threads that wait for the operator's answers (one per question open), never the policy's
+        self._waits = ThreadPoolExecutor(max_workers=64, thread_name_prefix="operator") if console else None
         self.sessions: set[Session] = set()
         self._in_flight = 0
         self._idle = asyncio.Event()
@@ -137,6 +139,8 @@ class PolicyServer:
             for sig in signals:
                 loop.remove_signal_handler(sig)
             self._pool.shutdown(wait=True)
+            if self._waits is not None:
+                self._waits.shutdown(wait=True)
 
     def _on_signal(self, sig: signal.Signals) -> None:
         log.info("%s: draining %d request(s) in flight", sig.name, self._in_flight)
@@ -243,7 +247,7 @@ class PolicyServer:
         t = time.perf_counter()
         image = session.last_frame.image
         reply = await loop.run_in_executor(
-            None, console.ask, sid, body["question"] or "", image, body["reflection"], body["ask_probability"]
+            self._waits, console.ask, sid, body["question"] or "", image, body["reflection"], body["ask_probability"]
         )
         human_s = time.perf_counter() - t
         if reply is None:  # no answer in time: the policy goes on, as with no human
