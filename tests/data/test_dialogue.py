@@ -106,3 +106,22 @@ def test_collabvla_data_dialogue_prints_and_draws(logs, tmp_path, capsys):
     assert main(["data", "dialogue", str(tmp_path / "nowhere"), "--out", str(tmp_path / "s.png")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("collabvla data dialogue:") and len(err.splitlines()) == 1
+
+
+def test_dialogue_logs_join_the_stage2_mixture_once_each(logs, tmp_path_factory):
+    from collabvla.data.mixture import DataConfig, stage_dataset
+    from tests.data.scenes import scene_config, shared_scene_dataset
+
+    root = shared_scene_dataset(tmp_path_factory)
+    plain = stage_dataset(scene_config(), [root], 2)
+    ds = stage_dataset(scene_config(), [root], 2, data=DataConfig(dialogue_logs=(str(logs),)))
+    assert ds.source_counts["dialogue/ask"] == 3 and ds.source_counts["dialogue/tip"] == 3
+    assert len(ds) == len(plain) + 6
+    for i, r in enumerate(ds.recipes):
+        if r.source.startswith("dialogue/"):
+            s = ds[i]
+            assert s.image.shape == (32, 32, 3) and all(g.shape == (32, 32, 3) for g in s.goal_images)
+            assert s.ask == r.ask and s.reflection == r.reflection and not s.imitate
+            assert s.proprio.shape == (4,) and s.actions.shape == (ds.chunk_size, 4)
+    stage1 = stage_dataset(scene_config(), [root], 1, data=DataConfig(dialogue_logs=(str(logs),)))
+    assert not any(src.startswith("dialogue/") for src in stage1.source_counts)  # stage 2 only

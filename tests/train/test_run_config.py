@@ -40,6 +40,7 @@ def test_dotted_overrides_set_nested_fields_with_their_types():
             "train.progress=false",
             "data.goal_ratios=text_goal:1,goal_image:0",
             "data.llava_files=a.jsonl,b.jsonl",
+            "data.dialogue_logs=runs/console",
             'data_dirs=["/d1", "/d2"]',
             "split=heldout",
             "init=null",
@@ -51,6 +52,7 @@ def test_dotted_overrides_set_nested_fields_with_their_types():
     assert run.train.lr == 1e-3 and run.train.max_grad_norm is None and run.train.progress is False
     assert run.data.goal_ratios == (("text_goal", 1.0), ("goal_image", 0.0))
     assert run.data.llava_files == ("a.jsonl", "b.jsonl")
+    assert run.data.dialogue_logs == ("runs/console",)
     assert run.data_dirs == ("/d1", "/d2") and run.split == "heldout" and run.init is None
     # overrides that are only valid together are applied together
     joint = _run_config().with_overrides(["train.steps=none", "train.minutes=2", "train.scheduler=constant"])

@@ -44,6 +44,8 @@ class DataConfig:
     failure_tail: the last frames of a failed episode that get failure reflections.
     heldout_fraction / heldout_min_episodes / heldout_samples: the held-out split (``splits``, ``heldout``).
     llava_files: LLaVA-style JSONL files for the general mixture (images relative to each file).
+    dialogue_logs: the operator console's dialogue logs (``data.dialogue``): every sample of theirs joins stage 2
+        once, on top of the mixture (``dialogue/ask``, ``dialogue/tip``).
     camera: the camera feature to read (None: the dataset's first).
     image_shift: random shift of the imitation rows' training frames, in pixels (``augment``; 0: off).
     action_frames: extra demo frames per stage-1 sample whose chunks train only the DiT through its conv observation
@@ -66,6 +68,7 @@ class DataConfig:
     heldout_min_episodes: int = 1
     heldout_samples: int = 200
     llava_files: tuple[str, ...] = ()
+    dialogue_logs: tuple[str, ...] = ()
     camera: str | None = None
     image_shift: int = 0
     action_frames: int = 0

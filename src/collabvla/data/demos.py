@@ -140,7 +140,8 @@ class Recipe:
     ``past``: the [PAST] frame (None: the episode's first frame, o^t is used). ``actions``: ``"chunk"`` the
     demo's next ``chunk_size`` actions; ``"perturbed"`` that chunk perturbed (a failure's action trace, seeded
     by ``noise_seed``); ``"zeros"`` none recorded (LLaVA data). ``llava``: index of a LLaVA item, whose image
-    then replaces the frame. ``info``: provenance for tests and ``collabvla data inspect``.
+    then replaces the frame; ``dialogue``: index of a ready-made dialogue-log sample. ``info``: provenance for
+    tests and ``collabvla data inspect``.
     """
 
     source: str
@@ -156,6 +157,7 @@ class Recipe:
     noise_seed: int = 0
     paste: Paste | None = None
     llava: int | None = None
+    dialogue: int | None = None  # index of a dialogue-log sample (``data.dialogue``), which is then the sample
     info: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
 
 

@@ -183,9 +183,10 @@ def read_turns(root: str | Path) -> list[Turn]:
 
 
 def dialogue_samples(
-    turns: Iterable[Turn], proprio_dim: int, chunk_size: int, action_dim: int
+    turns: Iterable[Turn], proprio_dim: int, chunk_size: int, action_dim: int, image_size: int | None = None
 ) -> list[tuple[str, Sample]]:
-    """``(source, Sample)`` pairs of the turns (see the module docstring)."""
+    """``(source, Sample)`` pairs of the turns (see the module docstring); with ``image_size`` every image is
+    resized to that square (after a cue is drawn at the logged frame's own scale), as the training data is."""
     from collabvla.model.processor import Sample
     from collabvla.policy.human import CUE_ONLY_TIP, HumanReply
 
@@ -230,4 +231,19 @@ def dialogue_samples(
                     ),
                 )
             )
+    if image_size is not None:
+        out = [(src, _resized(s, image_size)) for src, s in out]
     return out
+
+
+def _resized(s: Sample, size: int) -> Sample:
+    import dataclasses
+
+    def fit(image: np.ndarray | None) -> np.ndarray | None:
+        if image is None or image.shape[:2] == (size, size):
+            return image
+        return np.asarray(Image.fromarray(image).resize((size, size), Image.BILINEAR))
+
+    return dataclasses.replace(
+        s, image=fit(s.image), past_image=fit(s.past_image), goal_images=tuple(fit(g) for g in s.goal_images)
+    )

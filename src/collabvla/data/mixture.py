@@ -36,6 +36,7 @@ from collabvla.data import reflection as R
 from collabvla.data.augment import random_shift, random_shift_moved
 from collabvla.data.data_config import DataConfig
 from collabvla.data.demos import Context, Demo, Recipe, load_demos
+from collabvla.data.dialogue import dialogue_samples, read_turns
 from collabvla.data.keypoint_targets import subgoal_keypoints
 from collabvla.data.llava import LlavaItem, load_llava_jsonl
 from collabvla.data.rationales import frame_rationale, hides_answer
@@ -66,6 +67,7 @@ class StageDataset(torch.utils.data.Dataset):
         config: CollabVLAConfig,
         image_shift: int = 0,
         action_frames: int = 0,
+        dialogue_samples: list[Sample] | None = None,
     ) -> None:
         self.stage, self.split = stage, split
         self.image_shift = image_shift if split == "train" else 0
@@ -75,6 +77,7 @@ class StageDataset(torch.utils.data.Dataset):
             (d, t) for d, demo in enumerate(demos) if demo.success for t in range(demo.length) if not demo.ask[t]
         ] if self.action_frames else []
         self.demos, self.recipes, self.llava_items = demos, recipes, llava_items
+        self.dialogue_samples = dialogue_samples or []
         self.norm_stats = norm_stats
         self.source_counts: dict[str, int] = dict(sorted(Counter(r.source for r in recipes).items()))
         self.chunk_size, self.image_size = config.chunk_size, config.image_size
@@ -93,6 +96,8 @@ class StageDataset(torch.utils.data.Dataset):
 
     def build(self, r: Recipe) -> Sample:
         """The ``Sample`` a recipe describes."""
+        if r.dialogue is not None:
+            return self.dialogue_samples[r.dialogue]
         if r.llava is not None:
             item = self.llava_items[r.llava]
             return Sample(
@@ -337,6 +342,22 @@ def build_dataset(
         frames = sum(d.length for d in demos)
         n = data.heldout_samples if only_reflection else max(1, int(round(data.stage2_scale * frames)))
         recipes = stage2_recipes(ctx, config, items, rng, n, only_reflection)
+    dialogue: list[Sample] = []
+    if stage == 2 and not only_reflection and data.dialogue_logs:
+        pairs = [
+            pair
+            for root in data.dialogue_logs
+            for pair in dialogue_samples(
+                read_turns(root), config.proprio_dim, config.chunk_size, config.action_dim, config.image_size
+            )
+        ]
+        dialogue = [s for _, s in pairs]
+        recipes = recipes + [
+            Recipe(src, -1, 0, s.goal_text, s.reflection, int(s.ask), human_tip=s.human_tip, actions="zeros",
+                   dialogue=j)
+            for j, (src, s) in enumerate(pairs)
+        ]
+        recipes = [recipes[int(j)] for j in rng.permutation(len(recipes))]
     norm = {"action": stats["action"].to_dict(), "proprio": stats["proprio"].to_dict()}
     return StageDataset(
         stage=stage,
@@ -348,6 +369,7 @@ def build_dataset(
         config=config,
         image_shift=data.image_shift,
         action_frames=data.action_frames,
+        dialogue_samples=dialogue,
     )
 
 

@@ -275,7 +275,11 @@ def _absolute_paths(run_config: RunConfig) -> RunConfig:
     def absolute(path: str) -> str:
         return str(Path(path).resolve())
 
-    data = dataclasses.replace(run_config.data, llava_files=tuple(map(absolute, run_config.data.llava_files)))
+    data = dataclasses.replace(
+        run_config.data,
+        llava_files=tuple(map(absolute, run_config.data.llava_files)),
+        dialogue_logs=tuple(map(absolute, run_config.data.dialogue_logs)),
+    )
     return dataclasses.replace(
         run_config,
         data=data,
