@@ -42,8 +42,9 @@ def logs(tmp_path):
     one.write(answered, _frame(20), _frame(21))
     one.write(_turn("tip", box=[2, 2, 10, 12], after="Going to the marked plate"), _frame(30), _frame(31))
     two = DialogueWriter(tmp_path / "s2" / "episode_0001")
-    two.write(_turn("question", "Which plate?", point=[4, 5], latency=1.0, after="The marked plate"),
-              _frame(40), _frame(41))
+    two.write(
+        _turn("question", "Which plate?", point=[4, 5], latency=1.0, after="The marked plate"), _frame(40), _frame(41)
+    )
     return tmp_path
 
 
@@ -53,8 +54,14 @@ def test_turns_become_ask_and_tip_samples_as_the_policy_saw_them(logs):
     assert turns[0].timed_out and not turns[0].answered and turns[0].after_frame is None
     assert turns[1].latency_s == 3.5 and turns[2].box == (2.0, 2.0, 10.0, 12.0)
     samples = dialogue_samples(turns, proprio_dim=6, chunk_size=4, action_dim=3)
-    assert [src for src, _ in samples] == ["dialogue/ask", "dialogue/ask", "dialogue/tip", "dialogue/tip",
-                                           "dialogue/ask", "dialogue/tip"]
+    assert [src for src, _ in samples] == [
+        "dialogue/ask",
+        "dialogue/ask",
+        "dialogue/tip",
+        "dialogue/tip",
+        "dialogue/ask",
+        "dialogue/tip",
+    ]
     (_, timed_out), (_, asked), (_, tip), (_, cue_tip), (_, other_ask), (_, other_tip) = samples
     assert timed_out.ask == 1.0 and timed_out.reflection == "Which cup?" and timed_out.human_tip is None
     assert int(timed_out.image[0, 0, 0]) == 10 and timed_out.goal_text == "put the cup on the plate"

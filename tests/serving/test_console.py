@@ -36,8 +36,9 @@ def console(tmp_path):
 def _http(page, path, body=None, headers=None, method=None):
     data = None if body is None else json.dumps(body).encode()
     hdrs = {"Content-Type": "application/json"} if body is not None else {}
-    req = urllib.request.Request(page.url.rstrip("/") + path, data=data, headers={**hdrs, **(headers or {})},
-                                 method=method)
+    req = urllib.request.Request(
+        page.url.rstrip("/") + path, data=data, headers={**hdrs, **(headers or {})}, method=method
+    )
     try:
         with urllib.request.urlopen(req, timeout=10) as res:
             return res.status, res.headers, res.read()
@@ -55,8 +56,9 @@ def _answer_when_asked(console, page, **reply) -> threading.Thread:
     def operator() -> None:
         assert console.wait_for(lambda s: any(x["question"] for x in s["sessions"]), 10)
         session = next(x for x in _state(page)["sessions"] if x["question"])
-        status, _, body = _http(page, f"/api/sessions/{session['id']}/answer",
-                                {**reply, "question": session["question"]["id"]})
+        status, _, body = _http(
+            page, f"/api/sessions/{session['id']}/answer", {**reply, "question": session["question"]["id"]}
+        )
         assert status == 200 and json.loads(body) == {"delivered": "answer"}, body
 
     thread = threading.Thread(target=operator, daemon=True)
@@ -82,7 +84,10 @@ def test_the_operator_answers_a_served_robot_with_text_and_a_point(serve, consol
     assert state["step"] == 3 and not state["connected"] and state["frame_size"] == [32, 32]
     (turn,) = state["dialogue"]
     assert (turn["kind"], turn["question"], turn["answer"], turn["point"]) == (
-        "question", "Which cube do you mean?", "the red one", [5.0, 7.0]
+        "question",
+        "Which cube do you mean?",
+        "the red one",
+        [5.0, 7.0],
     )
     assert turn["latency_s"] > 0 and not turn["timed_out"] and "tip the red one" in turn["after_reflection"]
 
@@ -157,16 +162,18 @@ def test_safe_by_default(tmp_path) -> None:
         assert _http(page, "/api/state", headers={"Authorization": "Api-Key s3cret"})[0] == 200
         status, headers, body = _http(page, "/?token=s3cret")
         assert status == 200 and b"console.js" in body
-        assert "script-src 'self'" in headers["Content-Security-Policy"] and "inline" not in headers[
-            "Content-Security-Policy"
-        ]
+        assert (
+            "script-src 'self'" in headers["Content-Security-Policy"]
+            and "inline" not in headers["Content-Security-Policy"]
+        )
         assert headers["X-Content-Type-Options"] == "nosniff"
     with ConsoleServer(console, "127.0.0.1", 0) as page:
         assert _http(page, "/", headers={"Host": "evil.example:80"})[0] == 403  # DNS rebinding
         sid = console.open("robot")
         console.observe(sid, instruction="x", episode=1, step=1, image=frame(), reflection="r", ask_probability=0.2)
-        plain = urllib.request.Request(page.url + f"api/sessions/{sid}/answer", data=b'{"text": "hi"}',
-                                       headers={"Content-Type": "text/plain"})
+        plain = urllib.request.Request(
+            page.url + f"api/sessions/{sid}/answer", data=b'{"text": "hi"}', headers={"Content-Type": "text/plain"}
+        )
         with pytest.raises(urllib.error.HTTPError) as err:  # a cross-site form cannot post JSON
             urllib.request.urlopen(plain, timeout=5)
         assert err.value.code == 415

@@ -47,7 +47,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="contact sheet path (default ./collabvla_inspect.png)",
     )
 
-
     d = sub.add_parser(
         "dialogue",
         help="read the operator console's dialogue logs back as training samples",

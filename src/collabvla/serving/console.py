@@ -187,8 +187,13 @@ class Console:
             s.frame_version += 1
             s.reflection, s.ask_probability = reflection or "", float(ask_probability)
             s.reflections.append(
-                {"step": step, "reflection": reflection or "", "ask_probability": float(ask_probability),
-                 "asked": bool(asked), "question": question}
+                {
+                    "step": step,
+                    "reflection": reflection or "",
+                    "ask_probability": float(ask_probability),
+                    "asked": bool(asked),
+                    "question": question,
+                }
             )
             self._cond.notify_all()
 
@@ -222,9 +227,14 @@ class Console:
             if s is None or not s.connected or self.closed:
                 return None
             q = _Question(
-                next(self._question_ids), question, np.array(image), reflection if reflection is not None else question,
-                float(s.ask_probability if ask_probability is None else ask_probability), s.step,
-                time.monotonic(), timeout,
+                next(self._question_ids),
+                question,
+                np.array(image),
+                reflection if reflection is not None else question,
+                float(s.ask_probability if ask_probability is None else ask_probability),
+                s.step,
+                time.monotonic(),
+                timeout,
             )
             s.question = q
             self._cond.notify_all()
@@ -315,7 +325,9 @@ class Console:
                         "frame_size": None if s.frame is None else [s.frame.shape[1], s.frame.shape[0]],
                         "ask_probability": s.ask_probability,
                         "reflections": list(s.reflections)[-50:],
-                        "question": None if q is None else {
+                        "question": None
+                        if q is None
+                        else {
                             "id": q.id,
                             "text": q.text,
                             "remaining_s": max(0.0, q.timeout_s - (now - q.asked_at)),
@@ -380,8 +392,9 @@ class Console:
     def _write(self, s, turn: dict, frame: np.ndarray, after: np.ndarray | None, after_reflection: str | None):
         if s.writer is None:
             s.writer = DialogueWriter(self._episode_dir(s, s.episode))
-        line = s.writer.write({**turn, "after_reflection": after_reflection if after is not None else None},
-                              frame, after)
+        line = s.writer.write(
+            {**turn, "after_reflection": after_reflection if after is not None else None}, frame, after
+        )
         s.dialogue.append(line)
 
 
