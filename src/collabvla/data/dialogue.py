@@ -26,6 +26,9 @@ As Context Reflection samples (:func:`dialogue_samples`, source ``dialogue/<kind
   way the policy sees a reply; the reflection target is the policy's own reflection with the answer
   (``after_reflection``).
 
+Within one log (one episode) answers and marks add up, as the policy keeps them: a later sample's
+``<HumanTip>`` holds every earlier answer and its goal images every earlier marked frame.
+
 A log has no robot state or expert actions: proprio and actions are zeros (the normalised mid-range) and the
 samples never train the action expert (``imitate`` False), as with the other Context Reflection kinds.
 """
