@@ -96,7 +96,7 @@ def test_bad_logs_are_named(tmp_path):
     with pytest.raises(ValueError, match=r"dialogue.jsonl:1: field 'frame': cannot read"):
         read_turns(tmp_path)
     (tmp_path / "dialogue.jsonl").write_text("{not json\n")
-    with pytest.raises(ValueError, match="dialogue.jsonl:1: not JSON"):
+    with pytest.raises(ValueError, match="dialogue.jsonl:1: not valid JSON"):
         read_turns(tmp_path)
     with pytest.raises(ValueError, match="kind"):
         DialogueWriter(tmp_path / "x").write({"kind": "chat"}, _frame(1))

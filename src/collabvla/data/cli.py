@@ -35,17 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="LeRobot v3 dataset folders")
     p.add_argument("--stage", type=int, choices=(1, 2), default=None, help="only this stage (default: both)")
     p.add_argument("--split", choices=("train", "heldout"), default="train", help="episode split (default train)")
-    p.add_argument("--preset", default="tiny", choices=_presets(), help="model preset for the sizes (default tiny)")
     add_ablation(p, "none")
     p.add_argument("--seed", type=int, default=0, help="mixture seed (default 0)")
-    p.add_argument("--samples", type=positive_int, default=12, metavar="N", help="samples on the sheet (default 12)")
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=Path("collabvla_inspect.png"),
-        metavar="PNG",
-        help="contact sheet path (default ./collabvla_inspect.png)",
-    )
+    _add_sheet_arguments(p, "collabvla_inspect.png")
 
     d = sub.add_parser(
         "dialogue",
@@ -54,15 +46,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "Context Reflection samples: print the turns and samples per source, write a PNG contact sheet.",
     )
     d.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="dialogue log folders (or dialogue.jsonl files)")
-    d.add_argument("--preset", default="tiny", choices=_presets(), help="model preset for the sizes (default tiny)")
-    d.add_argument("--samples", type=positive_int, default=12, metavar="N", help="samples on the sheet (default 12)")
-    d.add_argument(
-        "--out",
-        type=Path,
-        default=Path("collabvla_dialogue.png"),
-        metavar="PNG",
-        help="contact sheet path (default ./collabvla_dialogue.png)",
-    )
+    _add_sheet_arguments(d, "collabvla_dialogue.png")
+
+
+def _add_sheet_arguments(p: argparse.ArgumentParser, default_png: str) -> None:
+    """--preset (the sizes), --samples and --out of a contact sheet."""
+    p.add_argument("--preset", default="tiny", choices=_presets(), help="model preset for the sizes (default tiny)")
+    p.add_argument("--samples", type=positive_int, default=12, metavar="N", help="samples on the sheet (default 12)")
+    p.add_argument("--out", type=Path, default=Path(default_png), metavar="PNG",
+                   help=f"contact sheet path (default ./{default_png})")
 
 
 def _presets() -> tuple[str, ...]:

@@ -45,6 +45,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from PIL import Image
 
+from collabvla.data.jsonl import jsonl_objects
+
 if TYPE_CHECKING:  # pragma: no cover
     from collabvla.model.processor import Sample
 
@@ -151,15 +153,8 @@ def read_turns(root: str | Path) -> list[Turn]:
     """The turns of every log under ``root``, in file and line order; a bad line raises ``ValueError``."""
     turns: list[Turn] = []
     for path in log_files(root):
-        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-            if not line.strip():
-                continue
-            where = f"{path}:{n}"
-            try:
-                raw = json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"{where}: not JSON ({exc})") from exc
-            if not isinstance(raw, dict) or raw.get("kind") not in KINDS:
+        for where, raw in jsonl_objects(path):
+            if raw.get("kind") not in KINDS:
                 raise ValueError(f"{where}: field 'kind': expected one of {KINDS}")
             after = raw.get("after_frame")
             turns.append(

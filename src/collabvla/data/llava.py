@@ -14,13 +14,13 @@ have no robot state: proprio and actions are zeros (the normalised mid-range) an
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+from collabvla.data.jsonl import jsonl_objects
 from collabvla.prompts import GOAL_IMAGE_MARK
 
 HUMAN_ROLES = ("human", "user")
@@ -55,16 +55,7 @@ def load_llava_jsonl(path: str | Path, image_size: int, image_folder: str | Path
     folder = Path(image_folder) if image_folder is not None else path.parent
     items: list[LlavaItem] = []
     images: dict[Path, np.ndarray] = {}
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        where = f"{path}:{n}"
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{where}: not valid JSON: {exc}") from exc
-        if not isinstance(record, dict):
-            raise ValueError(f"{where}: expected a JSON object, got {type(record).__name__}")
+    for where, record in jsonl_objects(path):
         if not isinstance(record.get("image"), str):
             raise ValueError(f"{where}: field 'image': expected an image path string")
         turns = record.get("conversations")

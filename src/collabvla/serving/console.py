@@ -178,13 +178,7 @@ class Console:
             s = self._sessions.get(sid)
             if s is None:
                 return
-            if episode != s.episode or s.writer is None:
-                self._new_episode(s, episode)
-            else:
-                self._flush(s, image, reflection)
-            s.instruction, s.episode, s.step = instruction, episode, step
-            s.frame, s.frame_png = np.array(image), png
-            s.frame_version += 1
+            self._show(s, instruction, episode, step, image, png, reflection)
             s.reflection, s.ask_probability = reflection or "", float(ask_probability)
             s.reflections.append(
                 {
@@ -204,12 +198,20 @@ class Console:
             s = self._sessions.get(sid)
             if s is None:
                 return
-            if episode != s.episode or s.writer is None:
-                self._new_episode(s, episode)
-            s.instruction, s.episode, s.step = instruction, episode, step
-            s.frame, s.frame_png = np.array(image), png
-            s.frame_version += 1
+            self._show(s, instruction, episode, step, image, png)
             self._cond.notify_all()
+
+    def _show(self, s: ConsoleSession, instruction: str | None, episode: int, step: int, image: np.ndarray,
+              png: bytes, reflection: str | None = None) -> None:
+        """Session ``s`` is at ``step`` of ``episode`` with ``image`` (a new episode opens its log; with the step's
+        ``reflection``, the turn answered at the previous step is written with this frame). Holds the lock."""
+        if episode != s.episode or s.writer is None:
+            self._new_episode(s, episode)
+        elif reflection is not None:
+            self._flush(s, image, reflection)
+        s.instruction, s.episode, s.step = instruction, episode, step
+        s.frame, s.frame_png = np.array(image), png
+        s.frame_version += 1
 
     def ask(
         self,
