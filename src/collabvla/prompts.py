@@ -21,7 +21,7 @@ IMG_END = "</img>"
 IMG_CONTEXT = "<IMG_CONTEXT>"  # InternVL's own image placeholder token
 PROPRIO = "<proprio>"
 GOAL_IMAGE_MARK = "<image>"  # where a goal image sits inside the goal text (Interleave-VLA style)
-MAX_READER_GOAL_TOKENS = 96  # the goal reader's text (reader_goal) is cut to this many tokens
+MAX_READER_GOAL_TOKENS = 64  # the goal reader's text (reader_goal) is cut to this many tokens
 
 SPECIAL_TOKENS: tuple[str, ...] = (
     PAST,

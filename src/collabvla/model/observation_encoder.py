@@ -26,6 +26,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from collabvla.prompts import MAX_READER_GOAL_TOKENS
+
 
 def spatial_soft_argmax(maps: torch.Tensor) -> torch.Tensor:
     """(B, C, H, W) feature maps -> (B, C, 2) expected (x, y) in [-1, 1] under each map's spatial softmax."""
@@ -63,7 +65,7 @@ class GoalEncoder(nn.Module):
     transformer layer and the mean over the goal's tokens. The embeddings are the language model's own (frozen
     ``W0``), so the code reads the goal in the VLM's vocabulary."""
 
-    def __init__(self, embed_dim: int, dim: int = 64, max_tokens: int = 64):
+    def __init__(self, embed_dim: int, dim: int = 64, max_tokens: int = MAX_READER_GOAL_TOKENS):
         super().__init__()
         self.max_tokens = max_tokens
         self.embed_in = nn.Linear(embed_dim, dim)

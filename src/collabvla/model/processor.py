@@ -182,8 +182,9 @@ class CollabProcessor:
 
         Keys: ``input_ids``, ``attention_mask``, ``labels`` (reflection tokens and the first ``[ACT]``, which
         teaches the model where to stop), ``context_mask`` (the prompt tokens the expert gate pools over),
-        ``pixel_values`` (all images in order of appearance), ``proprio``, ``goal_ids`` / ``goal_mask`` (what the
-        goal reader reads, ``reader_goal_ids``), and when every sample has them, ``actions`` and ``ask_label``,
+        ``pixel_values`` (all images in order of appearance), ``proprio``, with a goal reader
+        (``action_expert.goal_reader``) ``goal_ids`` / ``goal_mask`` (what it reads, ``reader_goal_ids``), and when
+        every sample has them, ``actions`` and ``ask_label``,
         ``objects`` (B, M, 5) with ``objects_mask`` (B, M) (stage 0), and the extra action frames' ``frame_*``.
         """
         if not samples:
@@ -219,8 +220,10 @@ class CollabProcessor:
             "pixel_values": self.pixels(images),
             "proprio": torch.as_tensor(np.stack([np.asarray(s.proprio, np.float32) for s in samples])),
         }
-        out["goal_ids"], out["goal_mask"] = self.reader_goal_ids(
-            [prompts.reader_goal(s.goal_text, s.human_tip) for s in samples])
+        reads_goal = self.config.action_expert.goal_reader
+        if reads_goal:
+            out["goal_ids"], out["goal_mask"] = self.reader_goal_ids(
+                [prompts.reader_goal(s.goal_text, s.human_tip) for s in samples])
         if all(s.actions is not None for s in samples):
             out["actions"] = torch.as_tensor(np.stack([np.asarray(s.actions, np.float32) for s in samples]))
             out["action_mask"] = torch.tensor([bool(s.imitate) for s in samples])
@@ -233,7 +236,7 @@ class CollabProcessor:
             out["frame_actions"] = torch.as_tensor(parts[2])
             if len(parts) > 3:
                 out["frame_keypoints"] = torch.as_tensor(parts[3])
-            if len(parts) > 4:
+            if len(parts) > 4 and reads_goal:
                 out["frame_goal_ids"], out["frame_goal_mask"] = self.reader_goal_ids([str(t) for t in parts[4]])
         if all(s.objects is not None for s in samples):
             rows_m = [np.asarray(s.objects, np.float32).reshape(-1, 5) for s in samples]
