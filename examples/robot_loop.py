@@ -5,7 +5,8 @@ Start a server (``collabvla serve --checkpoint CKPT``), then run one of:
     python examples/robot_loop.py --prompt "pick the red cube"                 # a fake robot (no simulator)
     python examples/robot_loop.py --task TASK --variant ambiguous              # a Collab-Sim env as the robot
 
-Each reply carries an action chunk (chunk_size x action_dim); the robot executes it step by step, then
+Each reply carries an action chunk (chunk_size x action_dim); the robot executes its first ``execute_steps``
+(the server metadata: the [PAST] gap the model was trained on) step by step, then
 sends its next observation. When the reply says ``asked``, the question is printed and the terminal's answer
 goes back to the server, which runs the second pass on the same frame; the new chunk is executed instead.
 Answers: free text; ``point X Y`` or ``box X0 Y0 X1 Y1`` (pixels of the current image, optionally followed
@@ -98,7 +99,8 @@ def run_episode(
                 break  # no answer: the policy goes on by itself with the chunk it already gave
             reply = client.answer(answer["tip"], point=answer.get("point"), box=answer.get("box"))
             print(f"  second pass: {reply['reflection']!r}")
-        for action in reply["actions"]:
+        # the server's execute_steps: its model's [PAST] frame is that many steps before [NOW]
+        for action in reply["actions"][: client.metadata.get("execute_steps", len(reply["actions"]))]:
             if robot.execute(action):
                 return chunk_index + 1
     return max_chunks

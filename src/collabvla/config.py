@@ -207,6 +207,10 @@ class CollabVLAConfig:
     num_act_queries: int = 4  # K: learnable [ACT] queries
     max_reflection_tokens: int = 32
     ask_threshold: float = 0.5
+    # Actions the runtime executes from each chunk before its next reflect-ask/act step, and so how many env steps
+    # back the [PAST] frame o^{t-1} (eq. 1: the policy's previous step) is: the training samples pair [NOW] with
+    # the frame this many steps earlier, and `collabvla eval` / `run` / `serve` execute this many by default.
+    execute_steps: int = 4
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     lora: LoRAConfig = field(default_factory=LoRAConfig)
     action_expert: ActionExpertConfig = field(default_factory=ActionExpertConfig)
@@ -220,10 +224,15 @@ class CollabVLAConfig:
     multimodal_goals: bool = True  # False: No-MG (text goals only)
 
     def __post_init__(self) -> None:
-        for name in ("image_size", "proprio_dim", "action_dim", "chunk_size", "num_act_queries"):
+        for name in ("image_size", "proprio_dim", "action_dim", "chunk_size", "num_act_queries", "execute_steps"):
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0:
                 raise ConfigError(f"config.{name} must be a positive int, got {value!r}")
+        if self.execute_steps > self.chunk_size:
+            raise ConfigError(
+                f"config.execute_steps={self.execute_steps} must be <= chunk_size={self.chunk_size}: a step executes "
+                "actions of the chunk it predicted"
+            )
         patch = self.backbone.vision.patch_size
         grid = self.image_size // patch
         if self.image_size % patch or grid % round(1 / self.backbone.downsample_ratio):

@@ -107,7 +107,8 @@ def test_ambiguity_asks_which_of_the_candidates(corpus):
 
 
 def test_tip_partner_shares_the_scene_and_uses_the_answer(corpus):
-    ctx = Context(corpus.demos, corpus.chunk_size, corpus.image_size, DataConfig(), seed=0)
+    gap = scene_config().execute_steps
+    ctx = Context(corpus.demos, corpus.chunk_size, corpus.image_size, DataConfig(), gap, seed=0)
     rng = np.random.default_rng(0)
     for d, t in R.KINDS["ambiguity"].candidates(ctx)[:40]:
         ask = R.KINDS["ambiguity"].make(ctx, d, t, rng)

@@ -84,6 +84,7 @@ def test_round_trip_with_our_client(served) -> None:
         meta = client.metadata
         assert (meta["action_dim"], meta["chunk_size"], meta["proprio_dim"]) == (4, 8, 8)
         assert meta["image_shape"] == [64, 64, 3] and meta["model_config"]["name"] == "tiny"
+        assert meta["execute_steps"] == meta["model_config"]["execute_steps"] == 4  # the [PAST] gap it trained on
         reply = step(client, "pick the red cube", 0)  # a 128x128 frame: the processor resizes it
         assert reply["actions"].shape == (8, 4) and np.isfinite(reply["actions"]).all()
         assert isinstance(reply["reflection"], str) and isinstance(reply["asked"], bool)

@@ -42,7 +42,7 @@ def test_labels_come_from_simulator_state_never_from_the_script_answers(stage0):
                             script={**d.script, "ambiguity": None, "facts": {}})
         for d in stage0.demos
     ]
-    ctx = Context(blind, stage0.chunk_size, stage0.image_size, DataConfig(), seed=0)
+    ctx = Context(blind, stage0.chunk_size, stage0.image_size, DataConfig(), scene_config().execute_steps, seed=0)
     again = stage0_recipes(ctx, np.random.default_rng([0, 0, 0]))
     assert [(r.goal_text, r.reflection) for r in again] == [(r.goal_text, r.reflection) for r in stage0.recipes]
     for r in stage0.recipes:

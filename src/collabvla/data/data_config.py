@@ -38,7 +38,6 @@ class DataConfig:
     reflection_weights: (kind, weight) within the Context Reflection corpus, per ask label group.
     ask_fraction: the share of ask = 1 samples in the Context Reflection corpus (balanced: 0.5).
     stage2_scale: stage-2 samples per training frame.
-    past_offset: how many steps back the [PAST] frame is (the policy's previous step: 1).
     shuffle_min_gap: a shuffled [PAST] frame is at least this many steps *after* [NOW].
     backwards_gap: the steps the robot "moved back" in a perturbed-action sample.
     failure_tail: the last frames of a failed episode that get failure reflections.
@@ -60,7 +59,6 @@ class DataConfig:
     reflection_weights: tuple[tuple[str, float], ...] = DEFAULT_REFLECTION_WEIGHTS
     ask_fraction: float = 0.5
     stage2_scale: float = 1.0
-    past_offset: int = 1
     shuffle_min_gap: int = 8
     backwards_gap: int = 3
     failure_tail: int = 10
@@ -91,7 +89,7 @@ class DataConfig:
         for name in ("interleave_mention_prob", "goal_image_final_prob", "ask_fraction", "heldout_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"DataConfig.{name}: expected a value in [0, 1], got {getattr(self, name)}")
-        for name in ("past_offset", "shuffle_min_gap", "backwards_gap", "failure_tail", "heldout_samples"):
+        for name in ("shuffle_min_gap", "backwards_gap", "failure_tail", "heldout_samples"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"DataConfig.{name}: expected a positive int, got {getattr(self, name)!r}")
         if self.stage2_scale <= 0:

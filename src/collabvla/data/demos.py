@@ -169,6 +169,7 @@ class Context:
     chunk_size: int
     image_size: int
     data: DataConfig
+    past_gap: int  # env steps from [PAST] to [NOW]: the model config's execute_steps (what the runtime executes)
     seed: int = 0
 
     def rng(self, *salt: int) -> np.random.Generator:
@@ -176,8 +177,9 @@ class Context:
         return np.random.default_rng([int(self.seed), *(int(s) for s in salt)])
 
     def past(self, d: int, t: int) -> ImageRef | None:
-        """The usual [PAST] frame of frame ``t``: ``data.past_offset`` steps back (None at the start)."""
-        u = t - self.data.past_offset
+        """The usual [PAST] frame of frame ``t``: ``past_gap`` steps back, the runtime's previous step (None at the
+        start)."""
+        u = t - self.past_gap
         return ImageRef(d, u) if u >= 0 else None
 
 

@@ -323,7 +323,7 @@ def build_dataset(
             f"split {split!r}: no episodes in {[str(r) for r in roots]} "
             f"({len(all_demos)} episodes in all; the held-out split needs at least two)"
         )
-    ctx = Context(demos, config.chunk_size, config.image_size, data, seed)
+    ctx = Context(demos, config.chunk_size, config.image_size, data, config.execute_steps, seed)
     rng = np.random.default_rng([int(seed), stage, 0 if split == "train" else 1])
     items: list[LlavaItem] = []
     if stage == 2 and not only_reflection:

@@ -37,7 +37,7 @@ CLOSED_LOOP: dict[str, object] = {
     "human": "scripted",
     "timeout": 60.0,
     "workers": 1,
-    "execute_steps": 4,
+    "execute_steps": None,  # None: the checkpoint's config.execute_steps (its [PAST] gap)
     "reflect_every": 1,
     "noise_scale": 1.0,
     "no_ensemble": False,
@@ -77,7 +77,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_human(loop, None, shown=str(CLOSED_LOOP["human"]))
     add_human_timeout(loop, None)
     loop.add_argument("--workers", type=positive_int, help="parallel worker processes (default 1)")
-    loop.add_argument("--execute-steps", type=positive_int, help="actions executed open-loop per chunk (default 4)")
+    loop.add_argument(
+        "--execute-steps",
+        type=positive_int,
+        help="actions executed open-loop per chunk (default: the checkpoint's config.execute_steps, the [PAST] gap "
+        "it was trained on; tiny: 4)",
+    )
     loop.add_argument("--reflect-every", type=positive_int, help="decode a new reflection every N steps (default 1)")
     loop.add_argument("--noise-scale", type=non_negative_float,
                       help="scale of the DiT sampler's initial noise (default 1; 0: deterministic chunks)")

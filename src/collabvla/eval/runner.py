@@ -2,7 +2,8 @@
 
 Each (task, episode index) gets a fixed seed, ``base_seed + index``, so two checkpoints evaluated with the same
 settings see exactly the same episodes. An episode runs ``CollabPolicy.step`` on the env's observation, executes
-``execute_steps`` actions of each chunk open-loop, and stops on success or when the script's step budget runs
+``execute_steps`` actions of each chunk open-loop (by default the checkpoint's ``config.execute_steps``, the
+``[PAST]`` gap it was trained on), and stops on success or when the script's step budget runs
 out. Success and the subgoal fraction come from simulator state, never from the policy's words. An episode
 that crashes is recorded as a failure with its error, never dropped.
 
@@ -30,6 +31,7 @@ import numpy as np
 from collabvla.config import CollabVLAConfig
 from collabvla.eval.metrics import EpisodeLog, results_from_episodes
 from collabvla.io import atomic_write_json
+from collabvla.policy.config import resolve_execute_steps
 from collabvla.policy.human import HUMANS, make_human
 
 
@@ -43,7 +45,7 @@ class EvalConfig:
     human: str = "scripted"
     base_seed: int = 100_000  # far from the seeds demos are collected with (0, 1, ...)
     workers: int = 1
-    execute_steps: int = 4
+    execute_steps: int | None = None  # actions per chunk; None: the checkpoint's config.execute_steps
     reflect_every: int = 1
     noise_scale: float = 1.0  # the DiT sampler's initial noise (PolicyConfig.noise_scale; 0: deterministic)
     ensemble: bool = True  # the similarity-weighted chunk ensemble (eq. 9; PolicyConfig.ensemble); False: raw chunks
@@ -73,7 +75,7 @@ class EvalConfig:
         if self.human == "terminal" and self.workers != 1:
             raise ValueError("human=terminal: one person answers one episode at a time (workers must be 1)")
         for name in ("episodes", "workers", "execute_steps", "reflect_every", "threads"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
         if not self.noise_scale >= 0:
             raise ValueError(f"noise_scale: expected >= 0, got {self.noise_scale}")
@@ -204,7 +206,7 @@ def run_episode(
             if res.asked:
                 log["questions"].append(res.question or "")
                 log["replies"].append(res.human_reply)
-            for action in res.actions[: cfg.execute_steps]:
+            for action in res.actions[: policy.execute_steps]:
                 obs, _, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
                 if cfg.video:
                     frames.append(_caption(env.render(), res.reflection, res.question, res.human_reply))
@@ -358,6 +360,8 @@ def _run(
     ``episodes.jsonl`` (streamed) and ``results.json``. Returns each folder's results and its episodes."""
     from tqdm import tqdm
 
+    # the number the checkpoint was trained for unless asked otherwise; results.json records the one played
+    config = replace(config, execute_steps=resolve_execute_steps(asking.model_config, config.execute_steps))
     folder_of = {threshold: folder for folder, threshold in groups.items()}
     todo = [replace(job, ask_threshold=t) for t in folder_of for job in jobs(config)]
     logs: dict[Path, list[EpisodeLog]] = {folder: [] for folder in groups}

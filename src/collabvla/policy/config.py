@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from collabvla.config import CollabVLAConfig
 
 
 @dataclass(frozen=True)
@@ -12,7 +17,9 @@ class PolicyConfig:
     cache_past_frame: bool = True  # the [PAST] features are the previous step's [NOW] (off: re-encode)
     reflect_every: int = 1  # decode a new reflection every N steps; in between reuse it
     refresh_act_states: bool = True  # between re-reflections re-run [ACT] on the new frame (off: reuse them)
-    execute_steps: int = 1  # actions the caller executes open-loop from each chunk (advances the ensemble clock)
+    # Actions the caller executes open-loop from each chunk (the ensemble's clock). None: the checkpoint's
+    # config.execute_steps, the [PAST] gap its training samples had (resolve_execute_steps).
+    execute_steps: int | None = None
     ensemble: bool = True  # similarity-weighted action ensemble (eq. 9)
     ensemble_window: int = 4  # K: cached predictions blended per timestep
     ensemble_alpha: float = 0.1
@@ -25,7 +32,7 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         if self.reflect_every < 1:
             raise ValueError(f"reflect_every must be >= 1, got {self.reflect_every}")
-        if self.execute_steps < 1:
+        if self.execute_steps is not None and self.execute_steps < 1:
             raise ValueError(f"execute_steps must be >= 1, got {self.execute_steps}")
         if self.noise_scale < 0:
             raise ValueError(f"noise_scale must be >= 0, got {self.noise_scale}")
@@ -33,3 +40,22 @@ class PolicyConfig:
             raise ValueError(f"ask_threshold must be in [0, 1] or None, got {self.ask_threshold}")
         if self.ensemble_window < 0:
             raise ValueError(f"ensemble_window must be >= 0, got {self.ensemble_window}")
+
+
+def resolve_execute_steps(model_config: CollabVLAConfig, requested: int | None) -> int:
+    """The actions executed per step: ``requested``, else the checkpoint's ``execute_steps``.
+
+    ``execute_steps`` also sets how far back the ``[PAST]`` frame of the model's training samples was; running with
+    another number shows the model a ``[PAST]`` gap it never saw, which this warns about (it stays allowed: e.g.
+    to measure re-planning rates).
+    """
+    trained = model_config.execute_steps
+    if requested is None:
+        return trained
+    if requested != trained:
+        warnings.warn(
+            f"execute_steps={requested}, but this checkpoint was trained with [PAST] {trained} env steps before "
+            f"[NOW] (config.execute_steps={trained}): its [PAST] frame now means something else",
+            stacklevel=2,
+        )
+    return requested

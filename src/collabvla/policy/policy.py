@@ -32,7 +32,7 @@ from collabvla.calibration import resolve_ask_threshold
 from collabvla.data.norm_stats import NormStats
 from collabvla.model.collabvla import CollabVLA
 from collabvla.model.processor import check_image, check_vector
-from collabvla.policy.config import PolicyConfig
+from collabvla.policy.config import PolicyConfig, resolve_execute_steps
 from collabvla.policy.ensemble import ActionEnsemble
 from collabvla.policy.human import CUE_ONLY_TIP, HumanReply
 from collabvla.policy.types import Human, Observation, StepResult
@@ -79,6 +79,8 @@ class CollabPolicy:
         self.ask_threshold, self.ask_threshold_source = resolve_ask_threshold(
             model.config.ask_threshold, model.ask_calibration, self.config.ask_threshold
         )
+        # the env steps between two calls: the ensemble's clock, and the [PAST] gap the model was trained on
+        self.execute_steps = resolve_execute_steps(model.config, self.config.execute_steps)
 
     # ------------------------------------------------------------------ episode
     def reset(self, instruction: str, goal_images: tuple[np.ndarray, ...] | list[np.ndarray] = ()) -> None:
@@ -163,7 +165,7 @@ class CollabPolicy:
         timing["ensemble"] = time.perf_counter() - t
         st.past_features, st.past_image = now, obs.image
         st.step += 1
-        st.time += cfg.execute_steps
+        st.time += self.execute_steps
         timing["total"] = time.perf_counter() - t0
         return StepResult(
             actions=self._unnormalise(actions),

@@ -41,7 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", default="runs/run", help="folder for the mp4 (videos/) and the question frames")
     add_video(parser)
-    parser.add_argument("--execute-steps", type=positive_int, default=4, help="actions executed per chunk (4)")
+    parser.add_argument(
+        "--execute-steps",
+        type=positive_int,
+        default=None,
+        help="actions executed per chunk (default: the checkpoint's config.execute_steps, its [PAST] gap)",
+    )
     parser.add_argument("--max-steps", type=positive_int, default=None, help="cap on control steps (default: none)")
     parser.add_argument(
         "--ask-threshold",

@@ -225,6 +225,8 @@ def metadata(spec: ObservationSpec, model_config: Any, max_message_bytes: int) -
         "action_dim": spec.action_dim,
         "chunk_size": spec.chunk_size,
         "action_horizon": spec.chunk_size,
+        # actions to execute from each chunk before the next request: the [PAST] gap the model was trained on
+        "execute_steps": getattr(model_config, "execute_steps", spec.chunk_size),
         "proprio_dim": spec.proprio_dim,
         "image_shape": list(spec.image_shape),  # the model's input; other sizes are resized
         "image_side_range": [spec.min_image_side, spec.max_image_side],

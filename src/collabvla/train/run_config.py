@@ -82,6 +82,11 @@ class RunConfig:
         missing = {"model", "train"} - set(data)
         if missing:
             raise ConfigError(f"run config: missing {sorted(missing)}")
+        if isinstance(data.get("data"), dict) and "past_offset" in data["data"]:
+            raise ConfigError(
+                "data.past_offset: replaced by the model config's execute_steps, the one setting for the [PAST] gap "
+                "of training samples and of the runtime; drop it (and set model.execute_steps if it was not 4)"
+            )
         try:
             data_config = dataclass_from_dict(DataConfig, data.get("data", {}), "data")
         except ValueError as exc:  # DataConfig's own checks raise ValueError
