@@ -8,6 +8,7 @@ The convention (the table in docs/architecture.md, "The `collabvla` command"):
   ``collabvla.policy.human.HUMANS`` (the same list for ``eval`` and ``run``); ``--ablation``: one of
   ``collabvla.config.ABLATIONS``.
 * ``--quiet``: no progress bars; ``--video``: save an mp4 per episode (off unless given).
+* ``--fault``: the kind of injected fault, one of ``collabvla.sim.names.FAULTS``.
 * Counts are validated while parsing (``positive_int`` and friends), so a bad value is argparse's one line.
 
 A usage error is one line on stderr and exit code 2 (``ArgumentParser.error``, ``usage_error``). Importing this
@@ -247,3 +248,10 @@ def add_ablation(parser: argparse.ArgumentParser, default: str | None) -> None:
     from collabvla.config import ABLATIONS
 
     parser.add_argument("--ablation", default=default, choices=ABLATIONS, help="one of the paper's Sec. 4 ablations")
+
+
+def add_fault(parser: argparse.ArgumentParser, default: str | None, help: str) -> None:
+    """``--fault KIND``: an injected fault, one of ``collabvla.sim.names.FAULTS`` (``collabvla.sim.faults``)."""
+    from collabvla.sim.names import FAULTS
+
+    parser.add_argument("--fault", default=default, choices=FAULTS, help=help)

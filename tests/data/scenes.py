@@ -32,8 +32,15 @@ def _box(cx: int, cy: int, wh: tuple[int, int]) -> tuple[int, int, int, int]:
 
 
 def make_scene_record(
-    seed: int, variant: str = "basic", size: int = SIZE, family: str = "put_carrot_on_plate", success: bool = True
+    seed: int,
+    variant: str = "basic",
+    size: int = SIZE,
+    family: str = "put_carrot_on_plate",
+    success: bool = True,
+    drops: int = 0,
 ) -> EpisodeRecord:
+    """One drawn episode; ``drops``: the item falls that many times on the way to the target, each time the
+    gripper opens above where it fell and picks it up again (what ``run_expert(..., fault="drop2")`` records)."""
     rng = np.random.default_rng(seed)
     item_colours = ["yellow", "red", "orange", "purple"]
     plate_colours = ["pink", "white", "cyan", "yellow"]
@@ -80,30 +87,40 @@ def make_scene_record(
         facts,
         ambiguity,
     )
-    # trajectory: (gripper xy, closed, plan, ask)
+    # trajectory: (gripper xy, closed, plan, ask, failures of the subgoal so far, item xy)
     pick_plan, place_plan = f"pick up the {item}", goal
     start, at_item, at_target = np.array([16, 16]) * s, np.array(centres[item]), np.array(centres[target])
-    path: list[tuple[np.ndarray, bool, str, bool]] = []
+    path: list[tuple[np.ndarray, bool, str, bool, int, np.ndarray]] = []
     if variant == "which":
-        path.append((start, False, "ask which carrot to pick up", True))
-    for a in np.linspace(0, 1, 6):
-        path.append((start + a * (at_item - start), False, pick_plan, False))
-    path += [(at_item, True, pick_plan, False)] * 2
-    if variant == "where":
-        path.append((at_item, True, "ask which plate to put the carrot on", True))
-    for a in np.linspace(0, 1, 7):
-        path.append((at_item + a * (at_target - at_item), True, place_plan, False))
-    path += [(at_target, False, place_plan, False)] * 2
+        path.append((start, False, "ask which carrot to pick up", True, 0, at_item))
+    here, rest = start, at_item
+    for attempt in range(drops + 1):
+        for a in np.linspace(0, 1, 6):
+            path.append((here + a * (rest - here), False, pick_plan, False, attempt, rest))
+        path += [(rest, True, pick_plan, False, attempt, rest)] * 2
+        if variant == "where" and attempt == 0:
+            path.append((rest, True, "ask which plate to put the carrot on", True, attempt, rest))
+        if attempt < drops:  # carried part of the way, then it falls; the robot notices and opens above it
+            here = rest + 0.4 * (at_target - rest)
+            path += [(rest + a * (here - rest), True, place_plan, False, attempt, rest + a * (here - rest))
+                     for a in (0.5, 1.0)]
+            rest = here + np.array([0.0, 3.0 * s])
+            path.append((here, False, pick_plan, False, attempt + 1, rest))
+            continue
+        for a in np.linspace(0, 1, 7):
+            at = rest + a * (at_target - rest)
+            path.append((at, True, place_plan, False, attempt, at))
+    path += [(at_target, False, place_plan, False, drops, at_target)] * 2
     table = np.full((size, size, 3), 120, np.uint8)
     table[:, :, 2] = 100
     steps = []
-    for k, (g, closed, plan, ask) in enumerate(path):
+    for k, (g, closed, plan, ask, failures, item_at) in enumerate(path):
         image = table.copy()
         boxes = {}
         for o in objects:
             c = np.asarray(centres[o.name])
-            if o.name == item and (closed and k > 0 and path[k - 1][1] or (not closed and np.allclose(g, at_target))):
-                c = g.astype(int)
+            if o.name == item:
+                c = np.asarray(item_at).astype(int)
             b = _box(int(c[0]), int(c[1]), PLATE if o.category == "plate" else ITEM)
             image[max(0, b[1]) : b[3], max(0, b[0]) : b[2]] = _rgb(o.colour)
             boxes[o.name] = b
@@ -124,8 +141,10 @@ def make_scene_record(
                 question=ambiguity.question if ask else None,
                 answer=ambiguity.answer if ask else None,
                 object_boxes=boxes,
+                failures=failures,
             )
         )
+    onsets = [k for k in range(1, len(path)) if path[k][4] > path[k - 1][4]]
     return EpisodeRecord(
         task=family,
         variant=variant if variant == "basic" else "ambiguous",
@@ -135,6 +154,8 @@ def make_scene_record(
         steps=steps,
         success=success,
         subgoal_fraction=1.0 if success else 0.0,
+        fault="drop2" if drops else None,
+        failures=[{"subgoal_index": 0, "attempt": n + 1, "object": item, "step": k} for n, k in enumerate(onsets)],
     )
 
 
@@ -154,6 +175,9 @@ def write_scene_dataset(
 
 SPECS: list[tuple[int, str]] = [(seed, v) for seed in range(6) for v in ("basic", "where", "which")]
 FAILED_SEEDS = (3,)
+# (seed, variant, drops): episodes with dropped items, re-grasped (two drops: a repeated failure; one: a retry)
+DROP_SPECS: list[tuple[int, str, int]] = [(20, "basic", 2), (21, "where", 2), (22, "which", 2), (23, "basic", 1),
+                                          (24, "basic", 2), (25, "where", 1)]
 _CACHE: dict[str, Path] = {}
 
 
@@ -163,6 +187,17 @@ def shared_scene_dataset(tmp_path_factory) -> Path:
         root = tmp_path_factory.getbasetemp() / "data_scenes"
         _CACHE["scenes"] = write_scene_dataset(root, SPECS, failures=FAILED_SEEDS)
     return _CACHE["scenes"]
+
+
+def shared_drop_dataset(tmp_path_factory) -> Path:
+    """The episodes of ``DROP_SPECS`` (items dropped and re-grasped), written once per test session."""
+    if "drops" not in _CACHE:
+        root = tmp_path_factory.getbasetemp() / "data_drops"
+        writer = LeRobotWriter(root, WriterConfig(image_format="png"))
+        for seed, variant, drops in DROP_SPECS:
+            writer.add_episode(make_scene_record(seed, variant, drops=drops))
+        _CACHE["drops"] = root
+    return _CACHE["drops"]
 
 
 def scene_config(**overrides):

@@ -8,16 +8,16 @@ import pytest
 from collabvla.data import reflection as R
 from collabvla.data.demos import Context
 from collabvla.data.mixture import DataConfig, build_dataset, stage_dataset
-from tests.data.scenes import scene_config, shared_scene_dataset
+from tests.data.scenes import scene_config, shared_drop_dataset, shared_scene_dataset
 
 
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory):
-    """Only the Context Reflection corpus of the training split (every kind, 600 samples)."""
+    """Only the Context Reflection corpus of the training split (every kind, 600 samples), from the standard
+    episodes and the ones with dropped items."""
     data = DataConfig(heldout_samples=600)
-    ds = build_dataset(
-        scene_config(), [shared_scene_dataset(tmp_path_factory)], 2, data=data, seed=0, only_reflection=True
-    )
+    roots = [shared_scene_dataset(tmp_path_factory), shared_drop_dataset(tmp_path_factory)]
+    ds = build_dataset(scene_config(), roots, 2, data=data, seed=0, only_reflection=True)
     ds.split = "train"
     return ds
 
@@ -198,3 +198,85 @@ def test_which_questions_ask_for_what_the_subgoal_does():
         with_verb = [q for q in asked if "should I" in q]
         assert with_verb and all(f"should I {verb}" in q for q in with_verb), asked
         assert not any("pick up" in q for q in asked) or verb == "pick up"
+
+
+# ------------------------------------------------------------------ repeated failures (injected "drop2" faults)
+def _window(demo, count: int) -> set[int]:
+    """The frames within the failure window of each onset of a subgoal's ``count``-th failure, by hand."""
+    window, out = DataConfig().failure_window, set()
+    for t in range(demo.length):
+        if demo.failures[t] == count and (t == 0 or demo.failures[t - 1] < count):
+            out |= {u for u in range(t, t + window) if u < demo.length and demo.failures[u] == count}
+    return out
+
+
+def test_drop_episodes_carry_their_failures_and_are_never_imitated(corpus, tmp_path_factory):
+    from collabvla.data.mixture import stage1_recipes
+
+    dropped = [demo for demo in corpus.demos if demo.fault == "drop2"]
+    assert dropped and all(demo.failures is not None and demo.success for demo in dropped)
+    assert {int(demo.failures.max()) for demo in dropped} == {1, 2}
+    assert all(demo.failures is None or not demo.failures.any() for demo in corpus.demos if demo.fault is None)
+    ctx = Context(corpus.demos, 8, 32, DataConfig(), 4)
+    used = {r.demo for r in stage1_recipes(ctx, scene_config(), np.random.default_rng(0))}
+    assert used and not used & {d for d, demo in enumerate(corpus.demos) if not demo.imitable}
+
+
+def test_repeated_failure_asks_only_after_the_second_failure_of_a_subgoal(corpus):
+    from collabvla.sim.human import REPEATED_FAILURE
+
+    items = _of(corpus, "repeated_failure")
+    assert items
+    for _, r in items:
+        demo = corpus.demos[r.demo]
+        item = demo.subgoal(r.t)["object"]
+        assert r.ask == 1 and demo.failures[r.t] == 2 and r.t in _window(demo, 2)
+        assert item in r.reflection and r.reflection.endswith("?") and REPEATED_FAILURE.search(r.reflection.lower())
+    asked_at = {(r.demo, r.t) for _, r in items}
+    assert not any(corpus.demos[d].failures[t] < 2 for d, t in asked_at)
+
+
+def test_after_a_first_failure_the_robot_retries_without_asking(corpus):
+    retries = _of(corpus, "retry")
+    assert retries
+    for _, r in retries:
+        demo = corpus.demos[r.demo]
+        assert r.ask == 0 and demo.failures[r.t] == 1 and r.t in _window(demo, 1)
+        assert r.reflection.endswith(".") and demo.subgoal(r.t)["object"] in r.reflection
+    # right after a first failure only the ambiguity question (about which object, not the failure) may ask;
+    # right after a repeated one no other kind contradicts its ask = 1 (the real ask/tip/failure kinds have
+    # their own frames)
+    own = {"repeated_failure", "repeated_failure_tip", "real_ask", "tip", "real_failure"}
+    checked = 0
+    for r in corpus.recipes:
+        demo, kind = corpus.demos[r.demo], r.source.removeprefix(R.PREFIX)
+        if demo.failures is None:
+            continue
+        if r.t in _window(demo, 1):
+            assert r.ask == 0 or kind == "ambiguity", r
+            checked += 1
+        if r.t in _window(demo, 2):
+            assert kind in own, r
+            checked += 1
+    assert checked
+
+
+def test_repeated_failure_tip_gives_the_scripted_hint_and_the_recovery(corpus):
+    from collabvla.sim.human import SimulatedHuman
+    from collabvla.sim.scripts import HiddenScript
+
+    tips = _of(corpus, "repeated_failure_tip")
+    assert tips
+    for i, r in tips[:40]:
+        demo = corpus.demos[r.demo]
+        sg = demo.subgoal(r.t)
+        assert r.ask == 0 and demo.failures[r.t] == 2 and r.t in _window(demo, 2)
+        # the tip is what the scripted human answers the repeated-failure question, from the hidden script
+        question = f"I dropped the {sg['object']} twice. How should I grasp it?"
+        hint = SimulatedHuman(HiddenScript.from_dict(demo.script)).answer(question)
+        assert r.info["hint"] == hint and r.human_tip.endswith(hint)
+        assert sg["object"] in hint and sg["target"] in hint
+        sample = corpus[i]
+        assert sample.ask == 0 and hint in sample.human_tip
+        # the action trace is the recovery: the demo's own chunk from the frame on
+        np.testing.assert_allclose(sample.actions, demo.action_chunk(r.t, sample.actions.shape[0]))

@@ -24,6 +24,9 @@ DEFAULT_REFLECTION_WEIGHTS = (
     ("perturbed_action", 0.75),
     ("perturbed_goal", 0.75),
     ("real_failure", 0.75),
+    ("repeated_failure", 1.0),
+    ("repeated_failure_tip", 2.0),
+    ("retry", 0.75),
 )
 
 
@@ -41,6 +44,8 @@ class DataConfig:
     shuffle_min_gap: a shuffled [PAST] frame is at least this many steps *after* [NOW].
     backwards_gap: the steps the robot "moved back" in a perturbed-action sample.
     failure_tail: the last frames of a failed episode that get failure reflections.
+    failure_window: the frames from a noticed failure's onset on (an injected "drop2") that get ``retry`` (after a
+        subgoal's first failure) or ``repeated_failure`` and its tip partner (after its second) samples.
     heldout_fraction / heldout_min_episodes / heldout_samples: the held-out split (``splits``, ``heldout``).
     llava_files: LLaVA-style JSONL files for the general mixture (images relative to each file).
     dialogue_logs: the operator console's dialogue logs (``data.dialogue``): every sample of theirs joins stage 2
@@ -62,6 +67,7 @@ class DataConfig:
     shuffle_min_gap: int = 8
     backwards_gap: int = 3
     failure_tail: int = 10
+    failure_window: int = 5
     heldout_fraction: float = 0.1
     heldout_min_episodes: int = 1
     heldout_samples: int = 200
@@ -89,7 +95,7 @@ class DataConfig:
         for name in ("interleave_mention_prob", "goal_image_final_prob", "ask_fraction", "heldout_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"DataConfig.{name}: expected a value in [0, 1], got {getattr(self, name)}")
-        for name in ("shuffle_min_gap", "backwards_gap", "failure_tail", "heldout_samples"):
+        for name in ("shuffle_min_gap", "backwards_gap", "failure_tail", "failure_window", "heldout_samples"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"DataConfig.{name}: expected a positive int, got {getattr(self, name)!r}")
         if self.stage2_scale <= 0:

@@ -57,10 +57,35 @@ class Demo:
     subgoal_fraction: float = 1.0
     script: dict[str, Any] | None = None
     boxes: list[dict[str, tuple[int, int, int, int]]] | None = None  # per frame, at the resized scale
+    fault: str | None = None  # an injected fault ("drop", "drop2"; ``collabvla.sim.faults``), else None
+    # (T,) int: failures of the frame's subgoal noticed before it ("drop2": 1 after the first drop, 2 after the
+    # second); None when the dataset does not say (zero everywhere)
+    failures: np.ndarray | None = None
 
     @property
     def length(self) -> int:
         return int(self.frames.shape[0])
+
+    @property
+    def imitable(self) -> bool:
+        """Whether the episode is a demo to imitate: it succeeded, and no fault was injected (a faulted episode's
+        recorded actions are the executed ones, forced gripper openings included)."""
+        return self.success and self.fault is None
+
+    def failures_at(self, t: int) -> int:
+        """Failures of frame ``t``'s subgoal noticed before frame ``t`` (0 without the annotation)."""
+        return 0 if self.failures is None else int(self.failures[t])
+
+    def failure_onsets(self, count: int) -> list[int]:
+        """The frames at which a subgoal's ``count``-th failure is first counted (the frame just after it)."""
+        if self.failures is None:
+            return []
+        return [
+            t
+            for t in range(self.length)
+            if self.failures[t] == count
+            and (t == 0 or self.failures[t - 1] < count or self.subgoal_index[t - 1] != self.subgoal_index[t])
+        ]
 
     @property
     def ask_frames(self) -> list[int]:
@@ -240,6 +265,17 @@ def _strings(episode: Episode, key: str, default: str) -> list[str]:
     return [str(v) if v is not None else "" for v in col]
 
 
+def _failures(episode: Episode) -> np.ndarray | None:
+    """The sidecar's per-frame ``subgoal_failures`` (``collabvla collect`` writes it), or None."""
+    values = (episode.sidecar or {}).get("subgoal_failures")
+    if values is None:
+        return None
+    if len(values) != episode.length:
+        raise ValueError(f"episode {episode.index}: subgoal_failures has {len(values)} entries for {episode.length} "
+                         "frames")
+    return np.asarray(values, dtype=np.int64)
+
+
 def load_demos(
     roots: list[Path], image_size: int, proprio_dim: int, action_dim: int, camera: str | None = None
 ) -> tuple[list[Demo], dict[str, NormStats]]:
@@ -302,6 +338,8 @@ def load_demos(
                     subgoal_fraction=float(meta.get("collabvla/subgoal_fraction", 1.0)),
                     script=ep.script,
                     boxes=boxes,
+                    fault=(ep.sidecar or {}).get("fault"),
+                    failures=_failures(ep),
                 )
             )
     return demos, pooled

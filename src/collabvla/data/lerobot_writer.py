@@ -180,6 +180,8 @@ class LeRobotWriter:
             "episode_index": index,
             **record.meta(),
             "object_boxes": [{k: list(map(int, v)) for k, v in s.object_boxes.items()} for s in record.steps],
+            # per frame: failures of its subgoal noticed before it (an injected "drop2"; ``failures`` lists them)
+            "subgoal_failures": [int(s.failures) for s in record.steps],
         }
         atomic_write_json(script_path, sidecar, indent=2, end="\n", fsync=True)
         placed.append(script_path)

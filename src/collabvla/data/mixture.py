@@ -72,9 +72,9 @@ class StageDataset(torch.utils.data.Dataset):
         self.stage, self.split = stage, split
         self.image_shift = image_shift if split == "train" else 0
         self.action_frames = action_frames if split == "train" and stage == 1 else 0
-        # the frames the extra action frames are drawn from: every non-ask frame of a successful demo
+        # the frames the extra action frames are drawn from: every non-ask frame of a demo to imitate
         self.frame_pool = [
-            (d, t) for d, demo in enumerate(demos) if demo.success for t in range(demo.length) if not demo.ask[t]
+            (d, t) for d, demo in enumerate(demos) if demo.imitable for t in range(demo.length) if not demo.ask[t]
         ] if self.action_frames else []
         self.demos, self.recipes, self.llava_items = demos, recipes, llava_items
         self.dialogue_samples = dialogue_samples or []
@@ -204,7 +204,7 @@ def stage1_recipes(ctx: Context, config: CollabVLAConfig, rng: np.random.Generat
     ratios = _goal_ratios(config, ctx.data)
     out = []
     for d, demo in enumerate(ctx.demos):
-        if not demo.success:  # failed episodes (e.g. injected faults) feed Context Reflection, never imitation
+        if not demo.imitable:  # failed or faulted episodes feed Context Reflection, never imitation
             continue
         for t in range(demo.length):
             goal = G.choose_goal(
@@ -216,7 +216,7 @@ def stage1_recipes(ctx: Context, config: CollabVLAConfig, rng: np.random.Generat
 
 def manipulation_recipes(ctx: Context, config: CollabVLAConfig, n: int, rng: np.random.Generator) -> list[Recipe]:
     ratios = _goal_ratios(config, ctx.data)
-    frames = [(d, t) for d, demo in enumerate(ctx.demos) if demo.success for t in range(demo.length)]
+    frames = [(d, t) for d, demo in enumerate(ctx.demos) if demo.imitable for t in range(demo.length)]
     if not frames or n <= 0:
         return []
     picks = rng.choice(len(frames), size=n, replace=n > len(frames))

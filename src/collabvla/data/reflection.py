@@ -4,27 +4,38 @@ Each sample is ``{observation sequence ([PAST], [NOW]), instruction, action trac
 reflection explains the observations and diagnoses uncertainty or failure. Kinds (source names
 ``context_reflection/<kind>``), each built from the demos and their hidden scripts:
 
-=================  ===  ==================================================================================
-kind               ask  what
-=================  ===  ==================================================================================
-shuffled            0   (i) [PAST] is a *later* frame of the same episode: order broken; go by [NOW]
-irrelevant          0   (i) [PAST] is a frame of another episode; ignore it
-ambiguity           1   (ii) the goal names only the category and the scene has several such objects -
-                        already there, or a recoloured copy of the object pasted into the frames; the
-                        reflection is the question
-ambiguity_tip       0   the same case with the human's answer as ``<HumanTip>``: a reflection using it
-unambiguous         0   the category-only goal with one such object in the scene: no need to ask
-perturbed_action    0   (iii) the robot moved the wrong way ([PAST] later than [NOW] within one motion);
-                        the action trace is the expert's chunk with its motion reversed plus noise
-perturbed_goal      0   (iii) the goal names another object than the one held / carried to: diagnose
-real_ask            1   the expert's real ask event of an ambiguous episode (question phrased variously)
-tip                 0   the frames at and right after it, with the human's answer as tip, ask 0
-real_failure        0   an episode that failed (``collabvla/success`` false): what is not done yet, retry
-=================  ===  ==================================================================================
+====================  ===  ==================================================================================
+kind                  ask  what
+====================  ===  ==================================================================================
+shuffled               0   (i) [PAST] is a *later* frame of the same episode: order broken; go by [NOW]
+irrelevant             0   (i) [PAST] is a frame of another episode; ignore it
+ambiguity              1   (ii) the goal names only the category and the scene has several such objects -
+                           already there, or a recoloured copy of the object pasted into the frames; the
+                           reflection is the question
+ambiguity_tip          0   the same case with the human's answer as ``<HumanTip>``: a reflection using it
+unambiguous            0   the category-only goal with one such object in the scene: no need to ask
+perturbed_action       0   (iii) the robot moved the wrong way ([PAST] later than [NOW] within one motion);
+                           the action trace is the expert's chunk with its motion reversed plus noise
+perturbed_goal         0   (iii) the goal names another object than the one held / carried to: diagnose
+real_ask               1   the expert's real ask event of an ambiguous episode (question phrased variously)
+tip                    0   the frames at and right after it, with the human's answer as tip, ask 0
+real_failure           0   an episode that failed (``collabvla/success`` false): what is not done yet, retry
+retry                  0   just after a subgoal's *first* noticed failure (an injected "drop2" fault): say what
+                           fell and retry on one's own
+repeated_failure       1   just after the *second* failure of the same subgoal: the reflection is the question
+                           ("I dropped the carrot twice. How should I grasp it?")
+repeated_failure_tip   0   the same frame with the human's corrective hint as
+                           ``<HumanTip>`` (``sim.human.corrective_hint``); its action trace is the recovery
+====================  ===  ==================================================================================
 
 Actions: CR samples carry the (possibly perturbed) action trace of the observations, not a target; stage 2
-never trains the DiT on them (paper Sec. 3.4: the action model is frozen). Real injected faults (a dropped
-object) need the simulator to offer them; until then ``real_failure`` uses the failed episodes a dataset has.
+never trains the DiT on them (paper Sec. 3.4: the action model is frozen). ``real_failure`` uses the failed
+episodes a dataset has (``collabvla collect --fault-fraction P``: injected drops). The failure kinds read where a
+subgoal failed from the per-frame annotation the expert wrote (``Demo.failures``, ``collect --fault drop2``):
+frames within ``DataConfig.failure_window`` of a failure's onset; the paper's model "proactively solicits human
+guidance when confronted with uncertainty or repeated failure" (Sec. 1), so one failure is retried alone (ask 0)
+and a second one of the same subgoal is asked about (ask 1). Those repeated-failure frames are left out of the
+other kinds, whose ask 0 would contradict them.
 
 Every maker is a pure function of (demos, demo, frame, rng); the random choices that an ask sample and its
 tip partner must share (which colour is pasted where) come from ``ctx.rng`` keyed by demo and frame only.
@@ -42,6 +53,7 @@ from collabvla.data.goals import find_mentions, usable_box
 from collabvla.data.phrasing import clause, number_word, say
 from collabvla.data.rationales import with_place
 from collabvla.sim.catalogue import CATEGORIES, COLOURS
+from collabvla.sim.human import corrective_hint
 
 PREFIX = "context_reflection/"
 MIN_MASK_FILL = 0.3  # a pasted copy needs at least this share of its box to be the object
@@ -98,6 +110,21 @@ USE_TIP = (
 UNAMBIGUOUS = (
     "Only one {cat}: {plan}.",
     "There is one {cat}; {plan}.",
+)
+RETRY = (
+    "I dropped the {object}; {plan} again.",
+    "The {object} fell. Retry: {plan}.",
+    "Dropped it. Again: {plan}.",
+)
+REPEATED_FAILURE = (  # each says "twice", "again" or "failed": what the scripted human recognises
+    "I dropped the {object} twice. How should I grasp it?",
+    "The {object} fell again. How do I hold it?",
+    "I failed twice to carry the {object}. Can you help?",
+)
+USE_HINT = (
+    "OK, as you say: {plan}.",
+    "With your hint: {plan}.",
+    "The human says how; {plan}.",
 )
 
 def _options(names: list[str]) -> str:
@@ -238,7 +265,13 @@ class Kind:
 
 
 def _all_frames(ctx: Context, ok: Callable[[Demo, int], bool]) -> list[tuple[int, int]]:
-    return [(d, t) for d, demo in enumerate(ctx.demos) for t in range(demo.length) if ok(demo, t)]
+    """The frames where ``ok`` holds, except those just after a repeated failure (``repeated_failure``'s)."""
+    return [
+        (d, t)
+        for d, demo in enumerate(ctx.demos)
+        for t in sorted(set(range(demo.length)) - set(failure_frames(demo, 2, ctx.data.failure_window)))
+        if ok(demo, t)
+    ]
 
 
 def _recipe(kind: str, ctx: Context, d: int, t: int, goal: str, reflection: str, ask: int, **kw) -> Recipe:
@@ -581,6 +614,61 @@ def _make_failure(ctx: Context, d: int, t: int, rng: np.random.Generator) -> Rec
     return _recipe("real_failure", ctx, d, t, demo.instruction, text, 0)
 
 
+# failures noticed by the expert (an injected "drop2" fault): retry once alone, ask after the second
+def failure_frames(demo: Demo, count: int, window: int) -> list[int]:
+    """The frames from each onset of a subgoal's ``count``-th noticed failure on, ``window`` of them at most,
+    while the subgoal and its failure count stay the same (the re-grasp right after the failure)."""
+    out: list[int] = []
+    for onset in demo.failure_onsets(count):
+        for u in range(onset, min(onset + window, demo.length)):
+            if demo.failures_at(u) != count or demo.subgoal_index[u] != demo.subgoal_index[onset]:
+                break
+            if not demo.ask[u]:
+                out.append(u)
+    return out
+
+
+def _failure_window(count: int) -> Callable[[Context], list[tuple[int, int]]]:
+    def candidates(ctx: Context) -> list[tuple[int, int]]:
+        return [
+            (d, t) for d, demo in enumerate(ctx.demos) for t in failure_frames(demo, count, ctx.data.failure_window)
+        ]
+
+    return candidates
+
+
+def _dropped(demo: Demo, t: int) -> tuple[str, dict]:
+    """The item of frame ``t``'s subgoal (the one that fell) and the subgoal."""
+    sg = demo.subgoal(t) or {}
+    return sg.get("object") or "item", sg
+
+
+def _make_retry(ctx: Context, d: int, t: int, rng: np.random.Generator) -> Recipe:
+    demo = ctx.demos[d]
+    item, _ = _dropped(demo, t)
+    text = say(rng, RETRY, object=item, plan=clause(plan_naming(demo, t, item)))
+    return _recipe("retry", ctx, d, t, demo.instruction, text, 0, info={"failures": demo.failures_at(t)})
+
+
+def _make_repeated_failure(ctx: Context, d: int, t: int, rng: np.random.Generator) -> Recipe:
+    demo = ctx.demos[d]
+    item, _ = _dropped(demo, t)
+    text = say(rng, REPEATED_FAILURE, object=item)
+    return _recipe("repeated_failure", ctx, d, t, demo.instruction, text, 1, info={"failures": demo.failures_at(t)})
+
+
+def _make_repeated_failure_tip(ctx: Context, d: int, t: int, rng: np.random.Generator) -> Recipe:
+    demo = ctx.demos[d]
+    item, sg = _dropped(demo, t)
+    hint = corrective_hint(item, sg.get("target"), sg.get("relation"))
+    tip = " ".join(x for x in (tips_before(demo, t), hint) if x)
+    text = say(rng, USE_HINT, plan=clause(plan_naming(demo, t, item)))
+    return _recipe(
+        "repeated_failure_tip", ctx, d, t, demo.instruction, text, 0, human_tip=tip,
+        info={"failures": demo.failures_at(t), "hint": hint},
+    )
+
+
 KINDS: dict[str, Kind] = {
     k.name: k
     for k in (
@@ -594,6 +682,9 @@ KINDS: dict[str, Kind] = {
         Kind("real_ask", 1, _real_ask_candidates, _make_real_ask),
         Kind("tip", 0, _tip_candidates, _make_tip),
         Kind("real_failure", 0, _failure_candidates, _make_failure),
+        Kind("retry", 0, _failure_window(1), _make_retry),
+        Kind("repeated_failure", 1, _failure_window(2), _make_repeated_failure),
+        Kind("repeated_failure_tip", 0, _failure_window(2), _make_repeated_failure_tip),
     )
 }
 

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from collabvla.cli_args import (
+    add_fault,
     add_human,
     add_human_timeout,
     add_llm,
@@ -46,6 +47,7 @@ CLOSED_LOOP: dict[str, object] = {
     "max_steps": None,
     "ask_threshold": None,  # None: the checkpoint's calibrated threshold, else its config's
     "ask_thresholds": None,  # a sweep: the same episodes once per threshold (eval.ask_sweep)
+    "fault": None,  # an injected fault in the policy's actions (sim.faults)
 }
 # Flags a mode uses besides --checkpoint, --out, --seed, --threads and --quiet (the rest of CLOSED_LOOP it refuses).
 MODE_USES = {"open_loop": set(), "context_reflection": {"llm_url", "llm_model", "ask_threshold"}}
@@ -98,6 +100,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="T1,T2,...",
         help="the asking trade-off: play the same episodes once per threshold (the checkpoint's default one is "
         "added) into OUT/threshold_<t>/, and write OUT/ask_sweep.json for `collabvla report --ask-sweep`",
+    )
+    add_fault(
+        loop,
+        None,
+        help="inject a fault into the policy's executed actions: drop (the gripper opens the first time it carries "
+        "an item) or drop2 (the first two times: a repeated failure); results.json then has a faults block (SR, "
+        "asks after the drops); compare --human scripted with --human none (default: no fault)",
     )
     modes = parser.add_argument_group("other modes (held-out data instead of episodes; give one)")
     modes.add_argument(
@@ -187,6 +196,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
             name=s["name"],
             max_steps=s["max_steps"],
             ask_threshold=s["ask_threshold"],
+            fault=s["fault"],
         )
     except ValueError as exc:
         sys.stderr.write(f"{PROG}: error: {exc}\n")

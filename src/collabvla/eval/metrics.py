@@ -63,6 +63,12 @@ class EpisodeLog:
     num_candidates: int | None = None  # plausible targets of an ambiguous episode (from its hidden script)
     # the highest p(ask) of the episode's steps (``collabvla calibrate --rollouts`` scores episodes by it)
     max_ask_probability: float = 0.0
+    # an injected fault (``collabvla eval --fault``; ``collabvla.sim.faults``): its kind, the drops injected, and
+    # the asks after the last of its drops (None unless all of them were injected: the policy never carried
+    # an item often enough)
+    fault: str | None = None
+    faults_injected: int = 0
+    asks_after_faults: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.task, str) or not self.task:
@@ -81,6 +87,12 @@ class EpisodeLog:
             raise ValueError(f"EpisodeLog.wall_time_s: expected a finite number >= 0, got {wall!r}")
         self.wall_time_s = wall
         _check_count("num_asks", self.num_asks)
+        _check_count("faults_injected", self.faults_injected)
+        if self.asks_after_faults is not None:
+            _check_count("asks_after_faults", self.asks_after_faults)
+            if self.asks_after_faults > self.num_asks:
+                raise ValueError(f"EpisodeLog.asks_after_faults: {self.asks_after_faults} is more than num_asks "
+                                 f"({self.num_asks})")
         if self.num_reasoning_generations is not None:
             _check_count("num_reasoning_generations", self.num_reasoning_generations)
         if self.error is not None and self.success:
@@ -206,13 +218,46 @@ def results_from_episodes(model: str, logs: Sequence[EpisodeLog], collaborative:
         "episodes": len(logs),
         "errors": sum(t["errors"] for t in tasks.values()),
     }
-    return {
+    out = {
         "model": model,
         "collaborative": bool(collaborative),
         "tasks": tasks,
         "variants": variants,
         "overall": overall,
         "episode_logs": [log.to_dict() for log in logs],
+    }
+    if any(log.fault is not None for log in logs):
+        out["faults"] = fault_summary(logs)
+    return out
+
+
+def fault_summary(logs: Sequence[EpisodeLog]) -> dict[str, Any]:
+    """SR and asks of episodes with injected faults (``collabvla eval --fault``; docs/metrics.md, "faults").
+
+    ``faulted`` pools the episodes whose fault kind had all its drops injected (the others never carried an item
+    often enough to be tested): their ``sr`` (%), ``asks`` (mean asks per episode), ``asks_after`` (mean asks
+    after the last drop) and ``asked_after`` (% of them that asked at least once after it). ``fault`` is the
+    kind, ``episodes`` all the episodes, ``injected`` the drops injected in all.
+    """
+    _require_logs(logs, "fault_summary")
+    kinds = sorted({log.fault for log in logs if log.fault is not None})
+    if len(kinds) != 1:
+        raise ValueError(f"fault_summary: expected the episodes of one fault kind, got {kinds or 'none'}")
+    tested = [log for log in logs if log.asks_after_faults is not None]
+    faulted: dict[str, Any] = {"episodes": len(tested)}
+    if tested:
+        faulted.update(
+            sr=success_rate(tested),
+            asks=float(np.mean([log.num_asks for log in tested])),
+            asks_after=float(np.mean([log.asks_after_faults for log in tested])),
+            asked_after=100.0 * sum(bool(log.asks_after_faults) for log in tested) / len(tested),
+        )
+    return {
+        "fault": kinds[0],
+        "episodes": len(logs),
+        "injected": sum(log.faults_injected for log in logs),
+        "sr": success_rate(logs),
+        "faulted": faulted,
     }
 
 

@@ -33,6 +33,9 @@ from collabvla.eval.metrics import EpisodeLog, results_from_episodes
 from collabvla.io import atomic_write_json
 from collabvla.policy.config import resolve_execute_steps
 from collabvla.policy.human import HUMANS, make_human
+from collabvla.sim.faults import extra_steps
+
+FAULT_SEED = 0xFA17  # mixed with the episode's seed: when the injected drops start
 
 
 @dataclass(frozen=True)
@@ -57,8 +60,11 @@ class EvalConfig:
     max_steps: int | None = None  # cap on control steps per episode (smoke tests); None: the script's budget
     human_timeout_s: float = 60.0  # seconds a terminal human has to reply
     ask_threshold: float | None = None  # PolicyConfig.ask_threshold (None: the calibrated one, else the config's)
+    # an injected fault in the policy's executed actions (collabvla.sim.faults: "drop", "drop2"); None: none
+    fault: str | None = None
 
     def __post_init__(self) -> None:
+        from collabvla.sim.faults import check_fault
         from collabvla.sim.names import TASKS
         from collabvla.sim.variants import check_variant
 
@@ -83,6 +89,7 @@ class EvalConfig:
             raise ValueError(f"human_timeout_s: expected > 0, got {self.human_timeout_s}")
         if self.ask_threshold is not None and not 0.0 <= self.ask_threshold <= 1.0:
             raise ValueError(f"ask_threshold: expected a number in [0, 1] or None, got {self.ask_threshold}")
+        check_fault(self.fault)
 
 
 @dataclass(frozen=True)
@@ -147,6 +154,11 @@ def run_episode(
 ) -> EpisodeLog:
     """One closed-loop episode; never raises (a crash is a failed episode with its error).
 
+    With ``config.fault`` the episode's executed actions pass through a ``sim.faults.DropInjector`` (seeded by
+    the episode): the first times the robot carries an item (simulator state: grasped and lifted, gripper
+    commanded closed), its gripper is forced open; the log counts the drops injected and the asks after the last
+    one (``faults_injected``, ``asks_after_faults``), and the step budget grows as for the experts.
+
     ``human`` overrides the config's human (any object with ``answer(question, image)``); ``on_step(step_index,
     result)`` is called after every policy step (``collabvla run`` prints with it); ``on_frame(instruction,
     image)``, before every policy step, may return a ``HumanReply`` (a tip volunteered unasked), which the step
@@ -160,6 +172,7 @@ def run_episode(
     t0 = time.perf_counter()  # restarted at reset; kept from here only when the env cannot be built
     log = dict(reflections=[], questions=[], replies=[])
     success, frac, asks, max_ask = False, 0.0, 0, 0.0
+    inject, asks_after = None, 0
     video_path, candidates = None, None
     try:
         import collabvla.sim as sim
@@ -176,7 +189,9 @@ def run_episode(
             )
         env = worker.envs[key]
         t0 = time.perf_counter()  # Time covers the episode alone, from reset on: never the env's creation
-        obs, info = env.reset(seed=job.seed)
+        inject = _injector(cfg.fault, job.seed)
+        extra = extra_steps(cfg.fault)  # the re-grasps' steps (sim.faults); options only when there are some
+        obs, info = env.reset(seed=job.seed, **({"options": {"extra_steps": extra}} if extra else {}))
         script = env.unwrapped.hidden_script
         candidates = len(script.ambiguity.candidates) if script.ambiguity is not None else None
         policy = CollabPolicy(
@@ -206,8 +221,13 @@ def run_episode(
             if res.asked:
                 log["questions"].append(res.question or "")
                 log["replies"].append(res.human_reply)
+                if inject is not None and inject.done:
+                    asks_after += 1
             for action in res.actions[: policy.execute_steps]:
-                obs, _, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
+                action = np.clip(action, -1.0, 1.0)
+                if inject is not None:
+                    action = inject(action, bool(action[-1] < 0) and env.unwrapped.carried_object() is not None)
+                obs, _, terminated, truncated, info = env.step(action)
                 if cfg.video:
                     frames.append(_caption(env.render(), res.reflection, res.question, res.human_reply))
                 if terminated or truncated or (cfg.max_steps is not None and info["elapsed_steps"] >= cfg.max_steps):
@@ -238,7 +258,19 @@ def run_episode(
         video=video_path,
         num_candidates=candidates,
         max_ask_probability=max_ask,
+        fault=cfg.fault,
+        faults_injected=0 if inject is None else inject.injected,
+        asks_after_faults=asks_after if inject is not None and inject.done else None,
     )
+
+
+def _injector(fault: str | None, seed: int):
+    """The episode's ``DropInjector`` for ``fault`` (its delays drawn from the episode seed), or None."""
+    if fault is None:
+        return None
+    from collabvla.sim.faults import DropInjector
+
+    return DropInjector.for_fault(fault, np.random.default_rng([int(seed), FAULT_SEED]))
 
 
 def _observation(obs: dict, tip: Any):

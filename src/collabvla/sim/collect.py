@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from collabvla.data.lerobot_writer import LeRobotWriter, WriterConfig
 from collabvla.sim.episode import EpisodeRecord
-from collabvla.sim.names import FETCH_TASKS, TASKS
+from collabvla.sim.names import FAULTS, FETCH_TASKS, REPLANNING_TASKS, TASKS
 from collabvla.sim.variants import check_variant
 
 ExpertFn = Callable[..., EpisodeRecord]  # run_expert(task, variant, seed, image_size=...) -> EpisodeRecord
@@ -55,7 +55,8 @@ class CollectConfig:
     image_format: str = "mp4"
     max_failures: int | None = None  # per task; None: max(10, episodes)
     resume: bool = False
-    fault_fraction: float = 0.0  # share of episodes played with an injected "drop" fault and kept as failures
+    fault_fraction: float = 0.0  # share of episodes played with an injected fault and kept (sim.faults)
+    fault: str = "drop"  # the fault those episodes get: "drop" (a failure) or "drop2" (a repeated failure)
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -71,6 +72,12 @@ class CollectConfig:
                 raise ValueError(f"{name}: expected a positive integer, got {getattr(self, name)}")
         if not 0.0 <= self.fault_fraction < 1.0:
             raise ValueError(f"fault_fraction: expected a number in [0, 1), got {self.fault_fraction}")
+        if self.fault not in FAULTS:
+            raise ValueError(f"fault: expected one of {FAULTS}, got {self.fault!r}")
+        unable = [t for t in self.tasks if t not in REPLANNING_TASKS]
+        if self.fault == "drop2" and self.fault_fraction > 0 and unable:
+            raise ValueError(f"fault: 'drop2' needs an expert that re-grasps a dropped item; {unable[0]!r} has none "
+                             f"(families that can: {', '.join(REPLANNING_TASKS)})")
         if self.max_failures is not None and self.max_failures < 0:
             raise ValueError(f"max_failures: expected >= 0, got {self.max_failures}")
         WriterConfig(image_format=self.image_format)  # validates image_format
@@ -172,7 +179,7 @@ class _Scheduler:
                     seed += 1
                 self._next_seed[task] = seed + 1
                 self.in_flight[task] += 1
-                return _Job(task, seed, "drop" if faulted(seed, self.config.fault_fraction) else None)
+                return _Job(task, seed, self.config.fault if faulted(seed, self.config.fault_fraction) else None)
         return None
 
     def finished(self, job: _Job, success: bool) -> None:

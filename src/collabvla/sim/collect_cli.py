@@ -10,7 +10,17 @@ import argparse
 import sys
 from pathlib import Path
 
-from collabvla.cli_args import add_quiet, add_task, add_variant, fraction, int_range, non_negative_int, positive_int
+from collabvla.cli_args import (
+    add_fault,
+    add_quiet,
+    add_task,
+    add_variant,
+    fraction,
+    int_range,
+    non_negative_int,
+    positive_int,
+    usage_error,
+)
 from collabvla.sim import MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
 
 
@@ -51,8 +61,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=fraction,
         default=0.0,
         metavar="P",
-        help="share of episodes played with an injected fault (the gripper drops the item) and kept as real "
-        "failures for the Context Reflection data (default 0)",
+        help="share of episodes played with an injected fault (the gripper drops the item) and kept for the "
+        "Context Reflection data, never imitated (default 0)",
+    )
+    add_fault(
+        parser,
+        None,
+        help="the fault of those episodes: drop (once; the episode fails, default) or drop2 (a repeated failure: "
+        "dropped on two successive grasps of one subgoal, the expert re-grasps, the third attempt is fault-free; "
+        "the Panda families only); needs --fault-fraction",
     )
     parser.add_argument(
         "--max-failures",
@@ -71,6 +88,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     tasks = args.task
+    if args.fault is not None and args.fault_fraction == 0:
+        return usage_error("collabvla collect", "--fault: no episode gets a fault without --fault-fraction P > 0")
     from collabvla.sim.collect import CollectConfig, collect, dataset_dirs
 
     if not args.resume:
@@ -81,20 +100,21 @@ def run(args: argparse.Namespace) -> int:
                     "or choose another --out\n"
                 )
                 return 2
-    config = CollectConfig(
-        tasks=tasks,
-        variant=args.variant,
-        episodes=args.episodes,
-        out=args.out,
-        workers=args.workers,
-        image_size=args.image_size,
-        seed=args.seed,
-        image_format=args.image_format,
-        max_failures=args.max_failures,
-        resume=args.resume,
-        fault_fraction=args.fault_fraction,
-    )
     try:
+        config = CollectConfig(
+            tasks=tasks,
+            variant=args.variant,
+            episodes=args.episodes,
+            out=args.out,
+            workers=args.workers,
+            image_size=args.image_size,
+            seed=args.seed,
+            image_format=args.image_format,
+            max_failures=args.max_failures,
+            resume=args.resume,
+            fault_fraction=args.fault_fraction,
+            fault=args.fault or "drop",
+        )
         report = collect(config, progress=not args.quiet)
     except (ValueError, FileExistsError, FileNotFoundError) as exc:
         sys.stderr.write(f"collabvla collect: {exc}\n")

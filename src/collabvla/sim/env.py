@@ -42,6 +42,8 @@ from collabvla.sim.variants import resolve_variant
 from collabvla.sim.vulkan import default_render_backend
 
 POLICY_CAMERA = "policy_camera"
+HAND_RADIUS = 0.04  # metres from the tool centre point within which a carried item counts as in the hand
+LIFT_CLEARANCE = 0.01  # metres above the table an item's bottom must be to count as carried
 _TEXT_CHARSET = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.;:'?!-()")
 
 
@@ -208,6 +210,22 @@ class CollabSimEnv(BaseEnv):
     def is_grasping(self, name: str) -> bool:
         return bool(_np(self.agent.is_grasping(self.actors[name])))
 
+    def object_in_hand(self, name: str) -> bool:
+        """Whether ``name``'s centre is within ``HAND_RADIUS`` of the tool centre point (an expert that carries
+        it notices a drop when it is not: ``ScriptedExpert.watch_drops``)."""
+        return float(np.linalg.norm(self.object_position(name) - self.tcp_position())) < HAND_RADIUS
+
+    def carried_object(self) -> str | None:
+        """The item the gripper holds off the table (grasped, and its bottom ``LIFT_CLEARANCE`` above the table),
+        or None: what the evaluator's injected faults wait for (``collabvla eval --fault``)."""
+        for obj in self.hidden_script.objects:
+            if CATEGORIES[obj.category].receptacle or obj.name not in self.actors:
+                continue
+            lifted = self.object_position(obj.name)[2] - self.half_extents(obj.name)[2] > LIFT_CLEARANCE
+            if lifted and self.is_grasping(obj.name):
+                return obj.name
+        return None
+
     def proprio(self) -> np.ndarray:
         """The robot state the policy gets: joint positions then the tool-centre-point position."""
         qpos = _np(self.agent.robot.get_qpos()).astype(np.float32)
@@ -286,7 +304,9 @@ class CollabSimWrapper(gym.Wrapper):
 
     ``observation``: ``{"image": (S, S, 3) uint8, "proprio": (P,) float32, "instruction": str}``;
     ``info``: ``success`` (bool), ``subgoal_fraction`` (float), ``subgoals_done`` (int), ``elapsed_steps`` (int).
-    ``truncated`` once ``elapsed_steps`` reaches the script's ``max_steps``; ``terminated`` on success.
+    ``truncated`` once ``elapsed_steps`` reaches the script's ``max_steps`` (plus ``reset(options={"extra_steps":
+    n})``'s ``n`` for that episode: the re-grasps of an injected fault, ``collabvla.sim.faults.extra_steps``);
+    ``terminated`` on success.
     """
 
     INFO_KEYS = ("success", "subgoal_fraction", "subgoals_done")
@@ -305,6 +325,7 @@ class CollabSimWrapper(gym.Wrapper):
         self.action_space = gym.spaces.Box(np.asarray(low, np.float32).reshape(-1),
                                            np.asarray(high, np.float32).reshape(-1), dtype=np.float32)
         self._elapsed = 0
+        self._extra_steps = 0
 
     def _obs(self, raw: dict) -> dict[str, Any]:
         base = self.env.unwrapped
@@ -320,8 +341,12 @@ class CollabSimWrapper(gym.Wrapper):
         }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        raw_obs, raw_info = self.env.reset(seed=seed, options=options)
-        self._elapsed = 0
+        options = dict(options or {})
+        extra = int(options.pop("extra_steps", 0))
+        if extra < 0:
+            raise ValueError(f"options['extra_steps']: expected an integer >= 0, got {extra}")
+        raw_obs, raw_info = self.env.reset(seed=seed, options=options or None)
+        self._elapsed, self._extra_steps = 0, extra
         return self._obs(raw_obs), self._info(raw_info)
 
     def step(self, action):
@@ -331,6 +356,6 @@ class CollabSimWrapper(gym.Wrapper):
         raw_obs, _, _, _, raw_info = self.env.step(action)
         self._elapsed += 1
         info = self._info(raw_info)
-        truncated = self._elapsed >= self.env.unwrapped.hidden_script.max_steps
+        truncated = self._elapsed >= self.env.unwrapped.hidden_script.max_steps + self._extra_steps
         reward = info["subgoal_fraction"]
         return self._obs(raw_obs), reward, info["success"], truncated, info

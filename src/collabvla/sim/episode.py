@@ -26,6 +26,9 @@ class StepRecord:
     answer: str | None = None  # the simulated human's answer, taken from the hidden script
     # pixel boxes (x0, y0, x1, y1) of named objects visible in ``image``, for interleaved goal crops
     object_boxes: dict[str, tuple[int, int, int, int]] = field(default_factory=dict)
+    # failures of this step's subgoal noticed before this step (an injected "drop2" fault): 0 on its first
+    # attempt, 1 after one drop (the re-grasp), 2 after the second (the recovery)
+    failures: int = 0
 
 
 @dataclass
@@ -42,7 +45,10 @@ class EpisodeRecord:
     subgoal_fraction: float  # Table 2's LEN for this episode
     fps: int = 10
     robot: str = "panda"
-    fault: str | None = None  # an injected fault ("drop": the gripper opened while carrying), else None
+    fault: str | None = None  # an injected fault ("drop", "drop2": the gripper opened while carrying), else None
+    # the failures the expert noticed, in order: {"subgoal_index", "attempt" (1, 2, ...), "object", "step" (the
+    # first step that counts it in ``StepRecord.failures``)}
+    failures: list[dict[str, Any]] = field(default_factory=list)
 
     def meta(self) -> dict[str, Any]:
         """Everything but the per-step arrays, JSON-serialisable."""

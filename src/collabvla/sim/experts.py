@@ -29,12 +29,21 @@ from typing import Any
 import numpy as np
 
 from collabvla.sim.episode import EpisodeRecord, StepRecord
+from collabvla.sim.faults import DROP_STEPS, DropInjector, check_fault, extra_steps  # noqa: F401 (DROP_STEPS: re-exported)
 from collabvla.sim.human import SimulatedHuman
+from collabvla.sim.names import FAULTS, REPLANNING_TASKS  # noqa: F401 (FAULTS: re-exported)
 
 GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, -1.0
 DEFAULT_ACTION_NOISE = 0.1
-FAULTS = ("drop",)
-DROP_STEPS = 6  # control steps the gripper is forced open for a "drop" fault
+
+
+class ItemDropped(Exception):
+    """Thrown into an expert's :meth:`ScriptedExpert.solve` when the item it carries is no longer in the hand
+    (``watch_drops``): the generator catches it and re-plans the subgoal (re-grasps)."""
+
+    def __init__(self, item: str, subgoal_index: int, failures: int) -> None:
+        super().__init__(f"dropped the {item} (subgoal {subgoal_index}, failure {failures})")
+        self.item, self.subgoal_index, self.failures = item, subgoal_index, failures
 
 
 @dataclass
@@ -53,6 +62,7 @@ class Move:
     tol: float = 0.01
     max_steps: int = 30
     noisy: bool = True
+    carrying: str | None = None  # the item the gripper holds on this move (watched for drops)
 
 
 @dataclass
@@ -85,6 +95,7 @@ class ExpertStep:
     question: str | None = None
     answer: str | None = None
     noisy: bool = True  # whether run_expert may perturb the executed action (not while grasping/releasing)
+    failures: int = 0  # failures of this subgoal the expert has noticed so far (0: its first attempt)
 
 
 Command = Move | Hold | Ask
@@ -101,6 +112,8 @@ class ScriptedExpert:
     max_speed: float | None = None
     noise_mask: tuple[float, ...] = (1.0, 1.0, 1.0, 0.0)
     settle_steps: int = 5  # still steps after the last command, for the last object to come to rest
+    # whether solve() catches ItemDropped and re-grasps (run_expert refuses fault="drop2" for experts without)
+    replans_drops: bool = False
 
     def __init__(self, env, human: SimulatedHuman) -> None:
         self.env = env  # the unwrapped CollabSimEnv
@@ -114,6 +127,9 @@ class ScriptedExpert:
         self._pending_answer: Any = None
         self._last_plan, self._last_index = "", 0
         self.finished = False
+        self.watch_drops = False  # notice drops on carrying moves (run_expert sets it for fault="drop2")
+        self.failures: dict[int, int] = {}  # subgoal index -> noticed failures
+        self.failure_events: list[dict[str, Any]] = []  # one per noticed failure: subgoal_index, attempt, object
 
     # -------------------------------------------------------------- what a family writes
     def solve(self) -> Generator[Command, Any, None]:
@@ -142,11 +158,13 @@ class ScriptedExpert:
         raise ValueError(f"the answer {answer!r} does not single out one of {candidates}")
 
     # -------------------------------------------------------------- the driver
-    def _next_command(self) -> Command | None:
+    def _next_command(self, dropped: ItemDropped | None = None) -> Command | None:
         if self.finished:
             return None
         try:
-            if self._pending_answer is not None:
+            if dropped is not None:
+                cmd = self._gen.throw(dropped)
+            elif self._pending_answer is not None:
                 answer, self._pending_answer = self._pending_answer, None
                 cmd = self._gen.send(answer)
             else:
@@ -159,6 +177,26 @@ class ScriptedExpert:
         self._last_plan, self._last_index = cmd.plan, cmd.subgoal_index
         return cmd
 
+    def _dropped(self, cmd: Command) -> bool:
+        """Whether ``cmd`` carries an item that simulator state says is no longer in the hand."""
+        return (
+            self.watch_drops
+            and isinstance(cmd, Move)
+            and cmd.carrying is not None
+            and not self.env.object_in_hand(cmd.carrying)
+        )
+
+    def _notice_drop(self, cmd: Move) -> Command | None:
+        """Count the failure of ``cmd``'s subgoal and let solve() re-plan it; the command it re-plans with."""
+        i = cmd.subgoal_index
+        self.failures[i] = self.failures.get(i, 0) + 1
+        self.failure_events.append({"subgoal_index": i, "attempt": self.failures[i], "object": cmd.carrying})
+        return self._next_command(ItemDropped(str(cmd.carrying), i, self.failures[i]))
+
+    def _step(self, action: np.ndarray, cmd: Command, **kw: Any) -> ExpertStep:
+        failures = self.failures.get(cmd.subgoal_index, 0)
+        return ExpertStep(action, cmd.plan, cmd.subgoal_index, failures=failures, **kw)
+
     def act(self) -> ExpertStep | None:
         """The next step's action and annotations, or None when the expert has finished."""
         for _ in range(1000):  # skip commands that are already satisfied
@@ -167,19 +205,18 @@ class ScriptedExpert:
                 if self._cmd is None:
                     return None
             cmd = self._cmd
+            if self._dropped(cmd):
+                self._target = self.env.tcp_position()  # re-plan from where the hand is
+                self._cmd = self._notice_drop(cmd)
+                if self._cmd is None:
+                    return None
+                continue
             if isinstance(cmd, Ask):
                 answer = self.human.answer(cmd.question, None)
                 self._pending_answer = answer if answer is not None else ""
                 self._cmd = None
-                return ExpertStep(
-                    self.compose_action(np.zeros(3), self._gripper),
-                    cmd.plan,
-                    cmd.subgoal_index,
-                    ask=True,
-                    question=cmd.question,
-                    answer=answer,
-                    noisy=False,
-                )
+                action = self.compose_action(np.zeros(3), self._gripper)
+                return self._step(action, cmd, ask=True, question=cmd.question, answer=answer, noisy=False)
             if isinstance(cmd, Hold):
                 if self._cmd_steps >= cmd.steps:
                     self._cmd = None
@@ -187,7 +224,7 @@ class ScriptedExpert:
                 self._cmd_steps += 1
                 self._gripper = cmd.gripper
                 delta = self._target - self.env.tcp_position()
-                return ExpertStep(self.compose_action(delta, cmd.gripper), cmd.plan, cmd.subgoal_index, noisy=False)
+                return self._step(self.compose_action(delta, cmd.gripper), cmd, noisy=False)
             # Move
             delta = np.asarray(cmd.target, dtype=np.float64) - self.env.tcp_position()
             if np.linalg.norm(delta) < cmd.tol or self._cmd_steps >= cmd.max_steps:
@@ -196,7 +233,7 @@ class ScriptedExpert:
                 continue
             self._cmd_steps += 1
             self._gripper = cmd.gripper
-            return ExpertStep(self.compose_action(delta, cmd.gripper), cmd.plan, cmd.subgoal_index, noisy=cmd.noisy)
+            return self._step(self.compose_action(delta, cmd.gripper), cmd, noisy=cmd.noisy)
         raise RuntimeError(f"{type(self).__name__}: more than 1000 commands in one step")
 
 
@@ -244,6 +281,10 @@ def run_expert(
     ``fault="drop"`` injects a real failure: after a few steps of carrying an item (gripper closed, moving), the
     executed gripper action is forced open for ``DROP_STEPS`` steps, so the item falls; the expert goes on as if
     it still held it. The recorded actions are the executed ones (a failure trajectory, not a demo to imitate).
+    ``fault="drop2"`` (a repeated failure, ``collabvla.sim.faults``): the item is dropped on two successive carries
+    of the same subgoal; the expert notices each drop from simulator state and re-grasps, and its third carry is
+    fault-free. Each step's ``failures`` and the record's ``failures`` say where the drops were noticed. Only
+    the families of ``REPLANNING_TASKS`` can re-plan; the others raise ``ValueError``.
     """
     from collabvla.sim.tasks import family_module
 
@@ -251,8 +292,10 @@ def run_expert(
         raise ValueError(f"seed must be an int, got {seed!r}")
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
-    if fault is not None and fault not in FAULTS:
-        raise ValueError(f"fault must be one of {FAULTS} or None, got {fault!r}")
+    check_fault(fault)
+    if fault == "drop2" and task not in REPLANNING_TASKS:
+        raise ValueError(f"fault: 'drop2' needs an expert that re-grasps a dropped item: {task!r} has none; "
+                         f"families that can: {', '.join(REPLANNING_TASKS)}")
     module = family_module(task)
     env = _env_for(task, variant, image_size) if reuse_env else None
     if env is None:
@@ -260,17 +303,18 @@ def run_expert(
 
         env = make(task, variant=variant, image_size=image_size)
     try:
-        obs, info = env.reset(seed=int(seed))
+        obs, info = env.reset(seed=int(seed), options={"extra_steps": extra_steps(fault)})
         base = env.unwrapped
         script = base.hidden_script
         human = SimulatedHuman(script)
         expert = module.EXPERT(base, human)
+        expert.watch_drops = fault == "drop2"
         rng = np.random.default_rng([int(seed), 0xA11CE])
         mask = np.asarray(expert.noise_mask, dtype=np.float32)
         steps: list[StepRecord] = []
         names = [o.name for o in script.objects]
-        carrying, drop_left = 0, 0
-        drop_after = int(rng.integers(2, 6)) if fault == "drop" else -1
+        inject = DropInjector.for_fault(fault, rng) if fault is not None else None
+        faulted_subgoal: int | None = None  # "drop2": both drops on the subgoal of the first
         while True:
             out = expert.act()
             if out is None:
@@ -279,12 +323,12 @@ def run_expert(
             if not out.noisy:
                 noise[:] = 0.0
             executed = np.clip(out.action + noise, -1.0, 1.0)
-            carrying = carrying + 1 if out.action[-1] <= GRIPPER_CLOSED + 1e-6 and out.noisy else 0
-            if carrying == drop_after:
-                drop_left, drop_after = DROP_STEPS, -1
-            if drop_left > 0:  # the injected fault: the gripper opens while carrying
-                executed[-1] = GRIPPER_OPEN
-                drop_left -= 1
+            if inject is not None:  # the injected fault: the gripper opens while carrying
+                carrying = out.action[-1] <= GRIPPER_CLOSED + 1e-6 and out.noisy
+                carrying = carrying and faulted_subgoal in (None, out.subgoal_index)
+                executed = inject(executed, carrying)
+                if inject.injected and faulted_subgoal is None:
+                    faulted_subgoal = out.subgoal_index
             recorded = executed if fault is not None else out.action
             steps.append(
                 StepRecord(
@@ -297,6 +341,7 @@ def run_expert(
                     question=out.question,
                     answer=out.answer,
                     object_boxes=base.object_boxes(names),
+                    failures=out.failures,
                 )
             )
             obs, _, terminated, truncated, info = env.step(executed)
@@ -314,7 +359,18 @@ def run_expert(
             fps=int(base.control_freq),
             robot=script.robot,
             fault=fault,
+            failures=[{**event, "step": step} for event, step in _noticed(expert.failure_events, steps)],
         )
     finally:
         if not reuse_env:
             env.close()
+
+
+def _noticed(events: list[dict[str, Any]], steps: list[StepRecord]) -> list[tuple[dict[str, Any], int]]:
+    """Each noticed failure with the first recorded step that counts it (the step just after the drop)."""
+    out = []
+    for event in events:
+        i, n = event["subgoal_index"], event["attempt"]
+        first = next((t for t, s in enumerate(steps) if s.subgoal_index == i and s.failures >= n), len(steps))
+        out.append((event, first))
+    return out

@@ -6,6 +6,9 @@ Answers come only from the script's facts, matched to the question's wording:
 * "which ..." / "what ..." -> ``facts["which_object"]``
 * "where ...", "on/in which ...", "which cloth/plate/basket" -> ``facts["where"]``
 * "order" / "first" / "next" -> ``facts["order"]``
+* a repeated failure ("twice", "again", "dropped", "fell", "slipped", "failed") -> a corrective hint for the
+  item it names, from the script's subgoal for that item (``corrective_hint``): how to grasp it again and
+  where it goes. Checked first: such a question may also say "which" or "where".
 
 A question that matches none of them gets the fact that resolves the episode's ambiguity (what a helpful
 person would say), or, in an unambiguous episode, the full goal. Pure Python.
@@ -16,6 +19,19 @@ from __future__ import annotations
 import re
 
 from collabvla.sim.scripts import HiddenScript
+
+REPEATED_FAILURE = re.compile(r"\b(twice|again|dropped|drops|fell|falls|slipped|slips|failed|fails)\b")
+CORRECTIVE_HINT = "pick up the {item} again from straight above, at its middle, and keep the gripper closed"
+
+
+def corrective_hint(item: str, target: str | None = None, relation: str | None = None) -> str:
+    """What the human tells a robot that dropped ``item`` twice: how to grasp it again, and where it goes (the
+    subgoal's ``relation`` and ``target``). The Context Reflection data uses the same words
+    (``repeated_failure_tip``)."""
+    hint = CORRECTIVE_HINT.format(item=item)
+    if target and relation in ("on", "in", "near"):
+        hint += f" until it is {relation} the {target}"
+    return hint
 
 
 class SimulatedHuman:
@@ -29,6 +45,8 @@ class SimulatedHuman:
         self.questions.append(question)
         q = question.lower()
         facts = self.script.facts
+        if REPEATED_FAILURE.search(q):
+            return self._corrective(q)
         if re.search(r"\bwhere\b|\b(on|in|onto|into) which\b|\bwhich (cloth|plate|basket)\b", q) \
                 and "where" in facts:
             return facts["where"]
@@ -39,3 +57,13 @@ class SimulatedHuman:
         if self.script.ambiguity is not None:
             return self.script.ambiguity.answer
         return self.script.goal
+
+    def _corrective(self, question: str) -> str:
+        """The corrective hint for the item a repeated-failure question names (by name, else by category;
+        else the first subgoal's item)."""
+        subgoals = self.script.subgoals
+        words = set(re.findall(r"[a-z]+", question))
+        named = [sg for sg in subgoals if sg.object.lower() in question]
+        by_category = [sg for sg in subgoals if self.script.object(sg.object).category.lower() in words]
+        sg = (named or by_category or subgoals)[0]
+        return corrective_hint(sg.object, sg.target, sg.relation)

@@ -17,3 +17,11 @@ TASKS: tuple[str, ...] = FETCH_TASKS + WIDOWX_TASKS
 # Variant proportions of the paper's suite (Sec. 4); "basic" is for training and debugging.
 VARIANT_WEIGHTS: dict[str, float] = {"long_horizon": 0.5, "ambiguous": 0.3, "clutter": 0.2}
 VARIANTS: tuple[str, ...] = ("basic", "long_horizon", "ambiguous", "clutter")
+
+# Injected faults (``collabvla.sim.faults``): "drop" opens the gripper once while an item is carried (a real
+# failure); "drop2" drops it on two successive carries of the same subgoal (a repeated failure: the expert
+# notices, re-grasps, and the third attempt is fault-free).
+FAULTS: tuple[str, ...] = ("drop", "drop2")
+# The families whose expert notices a dropped item and re-grasps it (the Panda pick-and-place expert); the Fetch
+# experts cannot re-plan a subgoal yet, so "drop2" is refused for them.
+REPLANNING_TASKS: tuple[str, ...] = WIDOWX_TASKS
