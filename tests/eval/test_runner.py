@@ -184,3 +184,107 @@ def test_rows_that_do_not_ask_have_a_blank_dream(monkeypatch, tmp_path, ablation
     results = results_from_episodes(ablation, [log], collaborative=config.use_ask)
     assert results["collaborative"] is False
     assert results["tasks"]["open_close_drawer"]["dream"] is None and results["overall"]["dream"] is None
+
+
+class _CarryingEnv:
+    """A fake env with a real hidden script: the item is held while the executed gripper stays closed, and falls
+    when it opens (a closed gripper after an open one grasps it again). Episodes fail after 40 steps."""
+
+    def __init__(self, size: int):
+        import numpy as np
+
+        from collabvla.sim.scripts import HiddenScript
+        from tests.data.scenes import make_scene_record
+
+        script = HiddenScript.from_dict(make_scene_record(0).script)
+        self.item = script.subgoals[0].object
+        self.unwrapped = self
+        self.hidden_script = script
+        self.obs = {"image": np.zeros((size, size, 3), np.uint8), "proprio": np.zeros(12, np.float32),
+                    "instruction": script.instruction}
+        self.gripper: list[float] = []
+        self.options = None
+
+    def carried_object(self):
+        return self.item if self.gripper and self.gripper[-1] < 0 else None
+
+    def reset(self, seed, options=None):
+        self.gripper, self.options = [], options
+        return self.obs, {}
+
+    def step(self, action):
+        self.gripper.append(float(action[-1]))
+        n = len(self.gripper)
+        return self.obs, 0.0, False, n >= 40, {"success": False, "subgoal_fraction": 0.0, "elapsed_steps": n}
+
+
+class _AskingPolicy:
+    """A stand-in for CollabPolicy: closed-gripper chunks, and a repeated-failure question at every step."""
+
+    QUESTION = "I dropped the carrot twice. How should I grasp it?"
+
+    def __init__(self, model, human=None, seed=0, config=None):
+        self.human, self.execute_steps, self.steps, self.asks, self.replies = human, 4, 0, 0, []
+
+    def reset(self, instruction):
+        pass
+
+    @property
+    def stats(self):
+        return {"steps": self.steps, "asks": self.asks}
+
+    def step(self, obs):
+        import numpy as np
+
+        from collabvla.policy.types import StepResult
+
+        self.steps += 1
+        self.asks += 1
+        reply = self.human.answer(self.QUESTION, obs.image) if self.human is not None else None
+        self.replies.append(reply)
+        actions = np.tile(np.array([0.0, 0.0, 0.0, -1.0], np.float32), (8, 1))
+        return StepResult(actions, self.QUESTION, True, self.QUESTION, reply, 0.9)
+
+
+@pytest.mark.parametrize("human", ["scripted", "none"])
+def test_eval_injects_the_drops_into_the_policy_and_counts_asks_after_them(monkeypatch, tmp_path, human):
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    import collabvla.policy.policy as policy_module
+    import collabvla.sim as sim
+    from collabvla.eval.metrics import results_from_episodes
+    from collabvla.eval.runner import FAULT_SEED, EpisodeJob, EvalWorker, run_episode
+    from collabvla.sim.faults import DROP_STEPS, DropInjector, extra_steps
+    from collabvla.sim.human import corrective_hint
+
+    config = CollabVLAConfig.preset("tiny", proprio_dim=12)
+    env = _CarryingEnv(config.image_size)
+    monkeypatch.setattr(sim, "make", lambda task, **kwargs: env)
+    monkeypatch.setattr(policy_module, "CollabPolicy", _AskingPolicy)
+    cfg = EvalConfig(tasks=("put_carrot_on_plate",), variant="basic", human=human, fault="drop2")
+    model = SimpleNamespace(config=config)  # the fake policy never runs it
+    log = run_episode(EvalWorker("fake", cfg, tmp_path, model=model), EpisodeJob("put_carrot_on_plate", 0, 7))
+    assert log.error is None and log.fault == "drop2" and log.faults_injected == 2
+    assert env.options == {"extra_steps": extra_steps("drop2")}
+    opened = np.flatnonzero(np.array(env.gripper) > 0)
+    delays = DropInjector.for_fault("drop2", np.random.default_rng([7, FAULT_SEED])).delays
+    # the item is held from the step after a closed one: carrying from step 1 on, the first drop starts at step
+    # delays[0]; after it the gripper closes again, holds from the next step, and the second waits delays[1]
+    first = delays[0]
+    second = first + DROP_STEPS + delays[1]
+    assert list(opened) == [*range(first, first + DROP_STEPS), *range(second, second + DROP_STEPS)]
+    # asks after the second drop: the policy steps that start once it has ended (one every 4 env steps)
+    after = sum(1 for k in range(log.num_asks) if 4 * k >= second + DROP_STEPS)
+    assert log.num_asks == 10 and log.asks_after_faults == after and 0 < after < log.num_asks
+    expected = corrective_hint(env.item, env.hidden_script.subgoals[0].target, "on") if human == "scripted" else None
+    assert set(log.replies) == {expected}
+    faults = results_from_episodes("fake", [log], collaborative=True)["faults"]
+    assert faults["fault"] == "drop2" and faults["injected"] == 2 and faults["faulted"]["episodes"] == 1
+    assert faults["faulted"]["asks_after"] == after and faults["faulted"]["sr"] == 0.0
+
+
+def test_bad_fault_values_are_refused():
+    with pytest.raises(ValueError, match="fault: expected one of"):
+        EvalConfig(tasks=("stack_block",), fault="explode")

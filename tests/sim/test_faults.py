@@ -50,3 +50,81 @@ def test_a_drop_fault_makes_the_real_expert_fail():
     assert any(recorded[i, -1] > 0 for i in carrying)
     with pytest.raises(ValueError, match="fault"):
         run_expert("put_carrot_on_plate", "basic", 0, fault="explode")
+
+
+# ------------------------------------------------------------------ repeated failures ("drop2")
+def test_the_injector_drops_the_first_carries_only():
+    from collabvla.sim.faults import DROP_STEPS, DropInjector
+
+    inject = DropInjector(delays=(2, 3))
+    closed = np.array([0.0, 0.0, 0.0, -1.0], np.float32)
+    carrying = [True] * 12 + [False] * 2 + [True] * 12 + [False] * 2 + [True] * 12
+    executed = [inject(closed, c)[-1] for c in carrying]
+    opened = [i for i, g in enumerate(executed) if g > 0]
+    first, second = 1, 14 + 2  # the 2nd carrying step of the first carry, the 3rd of the second
+    assert opened == [*range(first, first + DROP_STEPS), *range(second, second + DROP_STEPS)]
+    assert inject.injected == 2 and inject.done and inject.at == [first, second]
+    assert closed[-1] == -1.0  # the caller's action is never modified in place
+    with pytest.raises(ValueError, match="fault"):
+        DropInjector.for_fault("explode", np.random.default_rng(0))
+    assert DropInjector.for_fault("drop2", np.random.default_rng(0)).drops == 2
+
+
+def test_drop2_is_refused_where_no_expert_regrasps(tmp_path):
+    from collabvla.sim.experts import run_expert
+
+    with pytest.raises(ValueError, match="drop2.*pick_item"):
+        run_expert("pick_item", "basic", 0, fault="drop2")
+    with pytest.raises(ValueError, match="fault.*drop2.*move_near"):
+        CollectConfig(tasks=("stack_block", "move_near"), variant="basic", episodes=1, out=tmp_path,
+                      fault_fraction=0.5, fault="drop2")
+    with pytest.raises(ValueError, match="fault: expected one of"):
+        CollectConfig(tasks=("stack_block",), variant="basic", episodes=1, out=tmp_path, fault="explode")
+
+
+def test_collect_plays_the_fault_kind_asked_for(tmp_path):
+    config = CollectConfig(tasks=("stack_block",), variant="basic", episodes=8, out=tmp_path / "d", image_size=32,
+                           fault_fraction=0.3, fault="drop2")
+    report = collect(config, expert_fn=faulty_expert, progress=False)
+    assert report.ok
+    ds = LeRobotEpisodes(tmp_path / "d")
+    faults = {int(ep.meta["collabvla/seed"]): ep.sidecar["fault"] for ep in ds}
+    assert faults == {s: "drop2" if faulted(s, 0.3) else None for s in range(8)} and "drop2" in faults.values()
+
+
+def test_the_record_says_where_each_failure_happened(tmp_path):
+    """The sidecar holds the per-frame failure counts and the list of noticed failures; Demo reads them back."""
+    from collabvla.data.demos import load_demos
+    from collabvla.data.lerobot_writer import LeRobotWriter, WriterConfig
+    from tests.data.scenes import make_scene_record
+
+    record = make_scene_record(5, "where", drops=2)
+    LeRobotWriter(tmp_path / "d", WriterConfig(image_format="png")).add_episode(record)
+    ep = next(iter(LeRobotEpisodes(tmp_path / "d")))
+    assert ep.sidecar["subgoal_failures"] == [s.failures for s in record.steps]
+    onsets = [[s.failures for s in record.steps].index(n) for n in (1, 2)]
+    assert [(f["attempt"], f["step"]) for f in ep.sidecar["failures"]] == [(1, onsets[0]), (2, onsets[1])]
+    assert 0 < onsets[0] < onsets[1]
+    demo = load_demos([tmp_path / "d"], 32, 4, 4)[0][0]
+    assert demo.fault == "drop2" and not demo.imitable and demo.success
+    assert demo.failure_onsets(1) == onsets[:1] and demo.failure_onsets(2) == onsets[1:]
+    assert demo.failures_at(onsets[1] - 1) == 1 and demo.failures_at(demo.length - 1) == 2
+
+
+def test_the_real_expert_regrasps_after_each_drop_and_recovers():
+    from collabvla.sim.experts import close_cached_envs, run_expert
+
+    rec = run_expert("put_carrot_on_plate", "basic", 1, fault="drop2")
+    close_cached_envs()
+    item = rec.script["subgoals"][0]["object"]
+    assert rec.fault == "drop2" and rec.success  # the third, fault-free attempt succeeds
+    assert [(f["subgoal_index"], f["attempt"], f["object"]) for f in rec.failures] == [(0, 1, item), (0, 2, item)]
+    counts = [s.failures for s in rec.steps]
+    assert counts == sorted(counts) and set(counts) == {0, 1, 2}
+    assert [counts.index(n) for n in (1, 2)] == [f["step"] for f in rec.failures]
+    # each failure is noticed after a forced opening while carrying, and is followed by a re-grasp
+    grip = np.array([s.action[-1] for s in rec.steps])
+    for f in rec.failures:
+        before = grip[max(0, f["step"] - 8) : f["step"]]
+        assert (before > 0).any() and rec.steps[f["step"]].plan == f"pick up the {item}"
+    assert len(rec.steps) > rec.script["max_steps"]  # the budget grew for the re-grasps (sim.faults.extra_steps)
