@@ -18,7 +18,7 @@ from collabvla import cli_args
 from collabvla.cli import COMMANDS, build_parser, main
 from collabvla.config import ABLATIONS
 from collabvla.policy.human import HUMANS
-from collabvla.sim.names import TASKS
+from collabvla.sim.names import FAULTS, TASKS
 from collabvla.sim.variants import VARIANT_CHOICES
 
 RETIRED = {"--tasks": "--task", "--no-progress": "--quiet", "--no-video": "--video"}
@@ -67,6 +67,9 @@ def test_shared_options_take_their_choices_from_the_name_modules(options):
             assert tuple(opts["--ablation"].choices) == ABLATIONS, name
         if "--video" in opts:
             assert opts["--video"].nargs == 0 and not opts["--video"].default, name
+        if "--fault" in opts:
+            assert opts["--fault"].choices is FAULTS, name
+    assert "--fault" in options["collect"] and "--fault" in options["eval"]
 
 
 def test_eval_and_run_offer_the_same_humans(options):
@@ -120,6 +123,8 @@ def _exit_code(argv: list[str]) -> int:
         (["--episodes", "0"], "--episodes: expected a positive integer"),
         (["--human", "robot"], "invalid choice: 'robot'"),
         (["--human", "terminal", "--workers", "2"], "workers must be 1"),
+        (["--open-loop", "D", "--fault", "drop2"], "ignore --fault"),
+        (["--fault", "explode"], "invalid choice: 'explode'"),
     ],
 )
 def test_eval_refuses_flags_it_would_ignore_with_one_line_and_exit_2(tmp_path, capsys, argv, message):
@@ -145,6 +150,23 @@ def test_run_takes_one_task_and_refuses_bad_flags(tmp_path, capsys, argv, messag
     assert _exit_code(["run", "--checkpoint", str(tmp_path)] + argv) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--fault", "drop2"], "--fault: no episode gets a fault without --fault-fraction"),
+        (["--fault", "explode", "--fault-fraction", "0.5"], "invalid choice: 'explode'"),
+        (["--task", "pick_item", "--fault", "drop2", "--fault-fraction", "0.5"], "'pick_item' has none"),
+    ],
+)
+def test_collect_refuses_bad_fault_flags(tmp_path, capsys, argv, message):
+    base = ["collect", "--episodes", "1", "--out", str(tmp_path / "d")]
+    task = [] if "--task" in argv else ["--task", "stack_block"]
+    assert _exit_code(base + task + argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "d").exists()
 
 
 def test_task_lists_expand_all_and_keep_order():

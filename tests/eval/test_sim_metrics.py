@@ -150,6 +150,8 @@ def test_metrics_reject_empty_logs():
         ({"num_reasoning_generations": 1.5}, "num_reasoning_generations"),
         ({"success": True, "error": "boom"}, "success"),
         ({"task": ""}, "task"),
+        ({"faults_injected": -1}, "faults_injected"),
+        ({"num_asks": 1, "asks_after_faults": 2}, "asks_after_faults"),
     ],
 )
 def test_episode_log_rejects_bad_fields(kwargs, field):
@@ -198,3 +200,29 @@ def test_results_from_episodes_task_without_successes_is_null():
     res = results_from_episodes("no_ask", [log(success=False, frac=0.3)], collaborative=True)
     task = res["tasks"]["pick_item"]
     assert task["time_s"] is None and task["dream"] is None and math.isclose(task["len"], 0.3)
+
+
+def test_fault_episodes_report_sr_and_asks_after_the_drops():
+    from collabvla.eval.metrics import fault_summary
+
+    drop2 = dict(variant="basic", fault="drop2")
+    logs = [
+        log("put_carrot_on_plate", seed=0, success=True, num_asks=3, faults_injected=2, asks_after_faults=2, **drop2),
+        log("put_carrot_on_plate", seed=1, success=False, frac=0.0, num_asks=1, faults_injected=2,
+            asks_after_faults=0, **drop2),
+        # carried only once: not tested on the repeated failure
+        log("put_carrot_on_plate", seed=2, success=False, frac=0.0, num_asks=0, faults_injected=1, **drop2),
+    ]
+    faults = results_from_episodes("collabvla", logs, collaborative=True)["faults"]
+    assert faults == {
+        "fault": "drop2",
+        "episodes": 3,
+        "injected": 5,
+        "sr": pytest.approx(100 / 3),
+        "faulted": {"episodes": 2, "sr": 50.0, "asks": 2.0, "asks_after": 1.0, "asked_after": 50.0},
+    }
+    assert "faults" not in results_from_episodes("collabvla", [log()], collaborative=True)
+    untested = fault_summary([logs[2]])
+    assert untested["faulted"] == {"episodes": 0} and untested["injected"] == 1
+    with pytest.raises(ValueError, match="one fault kind"):
+        fault_summary([logs[0], log(fault="drop")])
