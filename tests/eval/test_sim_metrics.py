@@ -222,6 +222,11 @@ def test_fault_episodes_report_sr_and_asks_after_the_drops():
         "faulted": {"episodes": 2, "sr": 50.0, "asks": 2.0, "asks_after": 1.0, "asked_after": 50.0},
     }
     assert "faults" not in results_from_episodes("collabvla", [log()], collaborative=True)
+    from collabvla.eval.report import render_faults_markdown
+
+    table = render_faults_markdown([results_from_episodes("collabvla", logs, collaborative=True)])
+    assert table.splitlines()[2] == "| collabvla | drop2 | 3 | 33.3 | 2 | 50.0 | 2.0 | 1.0 | 50.0 |"
+    assert render_faults_markdown([results_from_episodes("collabvla", [log()], collaborative=True)]) == ""
     untested = fault_summary([logs[2]])
     assert untested["faulted"] == {"episodes": 0} and untested["injected"] == 1
     with pytest.raises(ValueError, match="one fault kind"):

@@ -204,11 +204,18 @@ def _closed_loop(args: argparse.Namespace) -> int:
     if s["ask_thresholds"] is not None:
         return _ask_sweep(args, config, s["ask_thresholds"])
     results = evaluate(args.checkpoint, config, args.out, progress=not args.quiet)
-    from collabvla.eval.report import build_sim_table, render_sim_markdown, render_variants_markdown
+    from collabvla.eval.report import (
+        build_sim_table,
+        render_faults_markdown,
+        render_sim_markdown,
+        render_variants_markdown,
+    )
 
     table = build_sim_table([results])
     print(render_sim_markdown(table))
     print(render_variants_markdown(table))
+    if results.get("faults"):
+        print(render_faults_markdown([results]))
     print(f"results: {Path(args.out) / 'results.json'}")
     return 0
 

@@ -271,6 +271,25 @@ def render_variants_markdown(table: SimTable) -> str:
     return "\n".join(lines) + "\n"
 
 
+def render_faults_markdown(results: list[dict[str, Any]]) -> str:
+    """The injected-fault episodes of each run that has them (``collabvla eval --fault``; its ``faults`` block):
+    SR over all its episodes and, over those that got every drop, SR, asks per episode, asks after the last drop
+    and the share that asked after it. Empty when no run has faults."""
+    rows = [r for r in results if r.get("faults")]
+    if not rows:
+        return ""
+    lines = [
+        "| Method | fault | episodes | SR | tested | tested SR | asks | asks after | asked after (%) |",
+        "|---|---|:-:|:-:|:-:|:-:|:-:|:-:|:-:|",
+    ]
+    for r in rows:
+        f, t = r["faults"], r["faults"]["faulted"]
+        cells = [f"{float(t[k]):.1f}" if k in t else DASH for k in ("sr", "asks", "asks_after", "asked_after")]
+        lines.append(f"| {r['model']} | {f['fault']} | {f['episodes']} | {float(f['sr']):.1f} | {t['episodes']} | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 _LATEX_SPECIALS = {
     "\\": r"\textbackslash{}",
     "&": r"\&",
