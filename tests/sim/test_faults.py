@@ -128,3 +128,10 @@ def test_the_real_expert_regrasps_after_each_drop_and_recovers():
         before = grip[max(0, f["step"] - 8) : f["step"]]
         assert (before > 0).any() and rec.steps[f["step"]].plan == f"pick up the {item}"
     assert len(rec.steps) > rec.script["max_steps"]  # the budget grew for the re-grasps (sim.faults.extra_steps)
+
+
+def test_the_families_that_regrasp_are_the_ones_named():
+    from collabvla.sim.names import REPLANNING_TASKS, TASKS
+    from collabvla.sim.tasks import family_module
+
+    assert REPLANNING_TASKS == tuple(t for t in TASKS if family_module(t).EXPERT.replans_drops)

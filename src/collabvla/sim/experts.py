@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from collabvla.sim.episode import EpisodeRecord, StepRecord
-from collabvla.sim.faults import DROP_STEPS, DropInjector, check_fault, extra_steps  # noqa: F401 (DROP_STEPS: re-exported)
+from collabvla.sim.faults import DROP_STEPS, DropInjector, check_fault, extra_steps  # noqa: F401 (re-exported)
 from collabvla.sim.human import SimulatedHuman
 from collabvla.sim.names import FAULTS, REPLANNING_TASKS  # noqa: F401 (FAULTS: re-exported)
 
@@ -293,10 +293,10 @@ def run_expert(
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     check_fault(fault)
-    if fault == "drop2" and task not in REPLANNING_TASKS:
+    module = family_module(task)
+    if fault == "drop2" and not module.EXPERT.replans_drops:
         raise ValueError(f"fault: 'drop2' needs an expert that re-grasps a dropped item: {task!r} has none; "
                          f"families that can: {', '.join(REPLANNING_TASKS)}")
-    module = family_module(task)
     env = _env_for(task, variant, image_size) if reuse_env else None
     if env is None:
         from collabvla.sim import make
