@@ -39,15 +39,21 @@ def test_a_repeated_failure_gets_a_hint_for_the_item_it_names():
                                           "the gripper closed"
 
 
-def test_every_scripted_wording_passes_the_hint_on_and_nobody_answers_nothing():
+def test_the_wordings_reword_the_hint_and_nobody_answers_nothing():
+    from collabvla.sim.paraphrase import heldout_hints
+
     amb = Ambiguity("which", 0, "start", ["red carrot", "purple carrot"], "red carrot", "Which carrot?",
                     "the red carrot")
     script = _script(amb)
-    question = "I dropped the red carrot twice. How should I grasp it?"
-    hint = corrective_hint("red carrot", "white plate", "on")
-    for kind in ("scripted", "paraphrase", "name", "misleading"):
-        human = make_human(kind, script)
-        assert human.answer(question) == hint, kind
+    question = "I dropped the purple carrot twice. How should I grasp it?"
+    hint = corrective_hint("purple carrot", "white plate", "on")
+    for kind in ("scripted", "misleading"):  # the training data's words (misleading lies about the ambiguity only)
+        assert make_human(kind, script).answer(question) == hint, kind
+    assert make_human("name", script).answer(question) == "purple carrot"
+    held_out = heldout_hints(script.subgoals[1])
+    drawn = {ScriptedHuman(script, wording="heldout").answer(question) for _ in range(2)}
+    assert len(drawn) == 1 and drawn <= set(held_out)  # same episode, same words
+    assert hint not in held_out and all("purple carrot" in h and "on the white plate" in h for h in held_out)
     assert make_human("none", script) is None
     human = ScriptedHuman(script, wording="name")
     assert human.answer("Which carrot should I pick up?") == "red carrot"  # the ambiguity is still reworded

@@ -11,15 +11,19 @@ it was not trained on. ``paraphrase`` says the same fact in other words:
 * ``"name"``: the meant object's name alone ("red carrot"), no article, relation or place.
 
 Each form names something that tells the meant object from the other candidates (its colour, which the
-candidates never share, or its place among them). Answers to other questions (the order of a long-horizon
-episode, the goal of an unambiguous one) are passed through unchanged. Pure Python.
+candidates never share, or its place among them). The corrective hint after a repeated failure
+(``sim.human.corrective_hint``) is reworded the same way: ``"heldout"`` draws one of ``HELDOUT_HINT_FORMS`` (the
+item, how to hold it, where it goes, in other words), ``"name"`` says the item's name alone. Answers to other
+questions (the order of a long-horizon episode, the goal of an unambiguous one) are passed through unchanged.
+Pure Python.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from collabvla.sim.scripts import HINT_SEP, HiddenScript, place_hint
+from collabvla.sim.human import corrective_hint
+from collabvla.sim.scripts import HINT_SEP, HiddenScript, Subgoal, place_hint
 
 WORDINGS: tuple[str, ...] = ("train", "heldout", "name")
 
@@ -52,6 +56,29 @@ HELDOUT_FORMS: tuple[str, ...] = (
     "the one {place}",
     "Take the {category} {place}.",
 )
+
+
+# Held-out forms of the corrective hint: {name} the dropped item, {goes} " It goes on the white plate." (or "").
+HELDOUT_HINT_FORMS: tuple[str, ...] = (
+    "Grab the {name} again from the top and hold it tight.{goes}",
+    "Once more: the {name}, right in the middle, firm grip.{goes}",
+    "Try the {name} again, straight down, and do not let go.{goes}",
+)
+
+
+def hinted_subgoal(script: HiddenScript, answer: str) -> Subgoal | None:
+    """The subgoal whose corrective hint ``answer`` is (what the scripted human says after a repeated failure),
+    or None when it is no such hint."""
+    for sg in script.subgoals:
+        if answer == corrective_hint(sg.object, sg.target, sg.relation):
+            return sg
+    return None
+
+
+def heldout_hints(sg: Subgoal) -> list[str]:
+    """The held-out forms of the corrective hint for ``sg``'s item, in ``HELDOUT_HINT_FORMS`` order."""
+    goes = f" It goes {sg.relation} the {sg.target}." if sg.target and sg.relation in ("on", "in", "near") else ""
+    return [form.format(name=sg.object, goes=goes) for form in HELDOUT_HINT_FORMS]
 
 
 def training_phrasings(script: HiddenScript) -> set[str]:
@@ -97,6 +124,12 @@ def paraphrase(script: HiddenScript, answer: str, wording: str, rng: np.random.G
     if wording not in WORDINGS:
         raise ValueError(f"wording: expected one of {WORDINGS}, got {wording!r}")
     amb = script.ambiguity
+    hinted = hinted_subgoal(script, answer) if wording != "train" else None
+    if hinted is not None:
+        if wording == "name":
+            return hinted.object
+        forms = heldout_hints(hinted)
+        return forms[int(rng.integers(len(forms)))]
     if wording == "train" or amb is None or answer != amb.answer:
         return answer
     if wording == "name":
