@@ -102,8 +102,10 @@ def make_scene_record(
             path.append((rest, True, "ask which plate to put the carrot on", True, attempt, rest))
         if attempt < drops:  # carried part of the way, then it falls; the robot notices and opens above it
             here = rest + 0.4 * (at_target - rest)
-            path += [(rest + a * (here - rest), True, place_plan, False, attempt, rest + a * (here - rest))
-                     for a in (0.5, 1.0)]
+            path += [
+                (rest + a * (here - rest), True, place_plan, False, attempt, rest + a * (here - rest))
+                for a in (0.5, 1.0)
+            ]
             rest = here + np.array([0.0, 3.0 * s])
             path.append((here, False, pick_plan, False, attempt + 1, rest))
             continue
@@ -176,8 +178,14 @@ def write_scene_dataset(
 SPECS: list[tuple[int, str]] = [(seed, v) for seed in range(6) for v in ("basic", "where", "which")]
 FAILED_SEEDS = (3,)
 # (seed, variant, drops): episodes with dropped items, re-grasped (two drops: a repeated failure; one: a retry)
-DROP_SPECS: list[tuple[int, str, int]] = [(20, "basic", 2), (21, "where", 2), (22, "which", 2), (23, "basic", 1),
-                                          (24, "basic", 2), (25, "where", 1)]
+DROP_SPECS: list[tuple[int, str, int]] = [
+    (20, "basic", 2),
+    (21, "where", 2),
+    (22, "which", 2),
+    (23, "basic", 1),
+    (24, "basic", 2),
+    (25, "where", 1),
+]
 _CACHE: dict[str, Path] = {}
 
 

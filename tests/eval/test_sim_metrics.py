@@ -208,8 +208,16 @@ def test_fault_episodes_report_sr_and_asks_after_the_drops():
     drop2 = dict(variant="basic", fault="drop2")
     logs = [
         log("put_carrot_on_plate", seed=0, success=True, num_asks=3, faults_injected=2, asks_after_faults=2, **drop2),
-        log("put_carrot_on_plate", seed=1, success=False, frac=0.0, num_asks=1, faults_injected=2,
-            asks_after_faults=0, **drop2),
+        log(
+            "put_carrot_on_plate",
+            seed=1,
+            success=False,
+            frac=0.0,
+            num_asks=1,
+            faults_injected=2,
+            asks_after_faults=0,
+            **drop2,
+        ),
         # carried only once: not tested on the repeated failure
         log("put_carrot_on_plate", seed=2, success=False, frac=0.0, num_asks=0, faults_injected=1, **drop2),
     ]

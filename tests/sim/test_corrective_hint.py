@@ -15,14 +15,26 @@ def _script(ambiguity: Ambiguity | None = None) -> HiddenScript:
         SceneObject("purple carrot", "carrot", "purple", (0.0, 0.1), role="item"),
         SceneObject("white plate", "plate", "white", (0.1, 0.0), role="receptacle"),
     ]
-    subgoals = [Subgoal("on", "red carrot", "white plate", "put the red carrot on the white plate"),
-                Subgoal("on", "purple carrot", "white plate", "put the purple carrot on the white plate")]
+    subgoals = [
+        Subgoal("on", "red carrot", "white plate", "put the red carrot on the white plate"),
+        Subgoal("on", "purple carrot", "white plate", "put the purple carrot on the white plate"),
+    ]
     facts = {"order": "first the red carrot, then the purple carrot"}
     if ambiguity is not None:
         facts["which_object"] = ambiguity.answer
-    return HiddenScript("put_carrot_on_plate", "long_horizon", 7, "panda", "a table", objects,
-                        "put the red carrot, then the purple carrot on the white plate",
-                        "put the carrots on the plate", subgoals, facts, ambiguity)
+    return HiddenScript(
+        "put_carrot_on_plate",
+        "long_horizon",
+        7,
+        "panda",
+        "a table",
+        objects,
+        "put the red carrot, then the purple carrot on the white plate",
+        "put the carrots on the plate",
+        subgoals,
+        facts,
+        ambiguity,
+    )
 
 
 def test_a_repeated_failure_gets_a_hint_for_the_item_it_names():
@@ -35,15 +47,18 @@ def test_a_repeated_failure_gets_a_hint_for_the_item_it_names():
     assert human.answer("I failed twice. Can you help?") == first  # nothing named: the first subgoal's item
     # other questions keep their answers from the script
     assert human.answer("Which carrot comes first?") == "first the red carrot, then the purple carrot"
-    assert corrective_hint("red ball") == "pick up the red ball again from straight above, at its middle, and keep " \
-                                          "the gripper closed"
+    assert (
+        corrective_hint("red ball") == "pick up the red ball again from straight above, at its middle, and keep "
+        "the gripper closed"
+    )
 
 
 def test_the_wordings_reword_the_hint_and_nobody_answers_nothing():
     from collabvla.sim.paraphrase import heldout_hints
 
-    amb = Ambiguity("which", 0, "start", ["red carrot", "purple carrot"], "red carrot", "Which carrot?",
-                    "the red carrot")
+    amb = Ambiguity(
+        "which", 0, "start", ["red carrot", "purple carrot"], "red carrot", "Which carrot?", "the red carrot"
+    )
     script = _script(amb)
     question = "I dropped the purple carrot twice. How should I grasp it?"
     hint = corrective_hint("purple carrot", "white plate", "on")

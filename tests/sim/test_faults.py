@@ -76,15 +76,28 @@ def test_drop2_is_refused_where_no_expert_regrasps(tmp_path):
     with pytest.raises(ValueError, match="drop2.*pick_item"):
         run_expert("pick_item", "basic", 0, fault="drop2")
     with pytest.raises(ValueError, match="fault.*drop2.*move_near"):
-        CollectConfig(tasks=("stack_block", "move_near"), variant="basic", episodes=1, out=tmp_path,
-                      fault_fraction=0.5, fault="drop2")
+        CollectConfig(
+            tasks=("stack_block", "move_near"),
+            variant="basic",
+            episodes=1,
+            out=tmp_path,
+            fault_fraction=0.5,
+            fault="drop2",
+        )
     with pytest.raises(ValueError, match="fault: expected one of"):
         CollectConfig(tasks=("stack_block",), variant="basic", episodes=1, out=tmp_path, fault="explode")
 
 
 def test_collect_plays_the_fault_kind_asked_for(tmp_path):
-    config = CollectConfig(tasks=("stack_block",), variant="basic", episodes=8, out=tmp_path / "d", image_size=32,
-                           fault_fraction=0.3, fault="drop2")
+    config = CollectConfig(
+        tasks=("stack_block",),
+        variant="basic",
+        episodes=8,
+        out=tmp_path / "d",
+        image_size=32,
+        fault_fraction=0.3,
+        fault="drop2",
+    )
     report = collect(config, expert_fn=faulty_expert, progress=False)
     assert report.ok
     ds = LeRobotEpisodes(tmp_path / "d")

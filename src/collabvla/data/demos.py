@@ -271,8 +271,9 @@ def _failures(episode: Episode) -> np.ndarray | None:
     if values is None:
         return None
     if len(values) != episode.length:
-        raise ValueError(f"episode {episode.index}: subgoal_failures has {len(values)} entries for {episode.length} "
-                         "frames")
+        raise ValueError(
+            f"episode {episode.index}: subgoal_failures has {len(values)} entries for {episode.length} frames"
+        )
     return np.asarray(values, dtype=np.int64)
 
 

@@ -76,8 +76,10 @@ class CollectConfig:
             raise ValueError(f"fault: expected one of {FAULTS}, got {self.fault!r}")
         unable = [t for t in self.tasks if t not in REPLANNING_TASKS]
         if self.fault == "drop2" and self.fault_fraction > 0 and unable:
-            raise ValueError(f"fault: 'drop2' needs an expert that re-grasps a dropped item; {unable[0]!r} has none "
-                             f"(families that can: {', '.join(REPLANNING_TASKS)})")
+            raise ValueError(
+                f"fault: 'drop2' needs an expert that re-grasps a dropped item; {unable[0]!r} has none "
+                f"(families that can: {', '.join(REPLANNING_TASKS)})"
+            )
         if self.max_failures is not None and self.max_failures < 0:
             raise ValueError(f"max_failures: expected >= 0, got {self.max_failures}")
         WriterConfig(image_format=self.image_format)  # validates image_format

@@ -295,8 +295,10 @@ def run_expert(
     check_fault(fault)
     module = family_module(task)
     if fault == "drop2" and not module.EXPERT.replans_drops:
-        raise ValueError(f"fault: 'drop2' needs an expert that re-grasps a dropped item: {task!r} has none; "
-                         f"families that can: {', '.join(REPLANNING_TASKS)}")
+        raise ValueError(
+            f"fault: 'drop2' needs an expert that re-grasps a dropped item: {task!r} has none; "
+            f"families that can: {', '.join(REPLANNING_TASKS)}"
+        )
     env = _env_for(task, variant, image_size) if reuse_env else None
     if env is None:
         from collabvla.sim import make
