@@ -174,6 +174,8 @@ def test_no_ref_drops_the_corpus(tmp_path_factory):
 def test_unknown_kind_is_rejected():
     with pytest.raises(ValueError, match="reflection_weights"):
         DataConfig(reflection_weights=(("hallucination", 1.0),))
+    with pytest.raises(ValueError, match="DataConfig.failure_window: expected a positive int"):
+        DataConfig(failure_window=0)
 
 
 def test_which_questions_ask_for_what_the_subgoal_does():
