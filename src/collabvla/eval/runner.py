@@ -33,7 +33,7 @@ from collabvla.eval.metrics import EpisodeLog, results_from_episodes
 from collabvla.io import atomic_write_json
 from collabvla.policy.config import resolve_execute_steps
 from collabvla.policy.human import HUMANS, make_human
-from collabvla.sim.faults import extra_steps
+from collabvla.sim.faults import DropInjector, check_fault, extra_steps
 
 FAULT_SEED = 0xFA17  # mixed with the episode's seed: when the injected drops start
 
@@ -64,7 +64,6 @@ class EvalConfig:
     fault: str | None = None
 
     def __post_init__(self) -> None:
-        from collabvla.sim.faults import check_fault
         from collabvla.sim.names import TASKS
         from collabvla.sim.variants import check_variant
 
@@ -264,12 +263,10 @@ def run_episode(
     )
 
 
-def _injector(fault: str | None, seed: int):
+def _injector(fault: str | None, seed: int) -> DropInjector | None:
     """The episode's ``DropInjector`` for ``fault`` (its delays drawn from the episode seed), or None."""
     if fault is None:
         return None
-    from collabvla.sim.faults import DropInjector
-
     return DropInjector.for_fault(fault, np.random.default_rng([int(seed), FAULT_SEED]))
 
 
