@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.setup-done
 # torch is installed first from its own pin; every later install takes it as a constraint so it is never replaced.
 PIP     := $(BIN)/pip install --disable-pip-version-check -q -c constraints.txt
 
-.PHONY: setup test test-slow quickstart benchmark lint bench clean
+.PHONY: setup test test-slow quickstart benchmark table2 lint bench clean
 
 setup: $(STAMP)
 
@@ -33,6 +33,9 @@ quickstart: setup
 
 benchmark: setup
 	$(BIN)/collabvla benchmark
+
+table2: setup
+	$(BIN)/collabvla table2
 
 lint: setup
 	$(BIN)/ruff check src tests benchmarks examples

@@ -8,7 +8,8 @@ import sys
 
 import pytest
 
-from collabvla.benchmark import STEPS, Steps, _stable, merged_results, plan_sizes
+from collabvla.benchmark import STEPS, merged_results, plan_sizes
+from collabvla.steps import Steps, stable_command
 
 
 def test_the_budget_fixes_the_work():
@@ -43,7 +44,7 @@ def test_stage_1_runs_the_measured_recipe(tmp_path, capsys):
 def test_a_finished_step_is_skipped_and_a_changed_one_runs_again(tmp_path, capsys):
     marker = tmp_path / "ran.txt"
     cmd = [sys.executable, "-c", f"open({str(marker)!r}, 'a').write('x')"]
-    steps = Steps(tmp_path)
+    steps = Steps(tmp_path, "benchmark")
     steps.run("one", cmd)
     steps.run("one", cmd + ["--resume"])  # how to continue is not part of what the step is
     assert marker.read_text() == "x"
@@ -59,14 +60,15 @@ def test_a_finished_step_is_skipped_and_a_changed_one_runs_again(tmp_path, capsy
 def test_stable_commands_ignore_resume_threads_and_progress_bars():
     a = ["/x/python", "-m", "collabvla.cli", "train", "--threads", "2", "--steps", "5"]
     b = ["/y/python", "-m", "collabvla.cli", "train", "--threads", "1", "--steps", "5", "--resume"]
-    assert _stable(a) == _stable(b)
-    assert _stable(a + ["--no-progress"]) == _stable(a + ["--quiet"]) == _stable(a)  # bars are not the work
-    assert _stable(["python", "eval", "--tasks", "x"]) == _stable(["/y/python", "eval", "--task", "x"])
-    assert _stable(a) != _stable(a[:-1] + ["6"])
+    assert stable_command(a) == stable_command(b)
+    # progress bars are not the work
+    assert stable_command(a + ["--no-progress"]) == stable_command(a + ["--quiet"]) == stable_command(a)
+    assert stable_command(["python", "eval", "--tasks", "x"]) == stable_command(["/y/python", "eval", "--task", "x"])
+    assert stable_command(a) != stable_command(a[:-1] + ["6"])
 
 
 def test_a_step_recorded_before_a_flag_rename_is_still_done(tmp_path):
-    steps = Steps(tmp_path)
+    steps = Steps(tmp_path, "benchmark")
     old = ["python", "-m", "collabvla.cli", "eval", "--tasks", "stack_block", "--human", "scripted"]
     (tmp_path / "steps" / "eval.json").write_text(json.dumps({"cmd": old + ["--no-progress"], "seconds": 1.0}))
     assert steps.done("eval", ["/x/python", *old[1:4], "--task", *old[5:]])

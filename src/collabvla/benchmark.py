@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -32,10 +30,12 @@ from typing import Any
 from collabvla.cli_args import add_task, positive_float, positive_int
 from collabvla.io import atomic_write_json, atomic_write_text
 from collabvla.sim.names import TASKS
+from collabvla.steps import AblationCopy, Step, Steps, dataset_roots, expected_roots, train_command
 
 DEFAULT_MINUTES = 150.0
 EVAL_SEED = 100_000  # evaluation episodes play seeds from here; collection uses seeds below it
 AMBIGUOUS_SEED = 50_000  # the ambiguous demos' seeds (the mix demos start at 0)
+DEMO_VARIANTS = ("mix", "ambiguous")  # what `collect` records, one dataset folder each
 # Work per nominal minute (rates measured on a quiet 2-core machine, see docs/benchmark.md).
 DEMOS_PER_MINUTE = 0.4  # demos per family and variant (60 at 150 minutes)
 STEPS = {0: 8.0, 1: 28.0, 2: 10.0}  # optimiser steps per nominal minute, per stage
@@ -58,7 +58,6 @@ EPISODES_PER_MINUTE = 0.067  # eval episodes per family and variant (10 at 150 m
 LR, BATCH_SIZE = "1e-3", "16"
 SCHEDULER = "constant_with_warmup"
 MODELS = ("collabvla", "no_ask")
-RENAMED = {"--tasks": "--task"}  # retired spellings (docs/architecture.md, the CLI convention) -> today's
 EVAL_VARIANTS = {"collabvla": ("basic", "mix", "ambiguous"), "no_ask": ("mix", "ambiguous")}
 
 
@@ -69,13 +68,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_MINUTES,
         help=f"nominal budget on a quiet 2-core machine (default {DEFAULT_MINUTES:g}); fixes the work, not wall time",
     )
+    add_shared_arguments(parser, "runs/benchmark")
+
+
+def add_shared_arguments(parser: argparse.ArgumentParser, out: str) -> None:
+    """The flags ``benchmark`` and ``table2`` share (besides ``--minutes``, whose default differs)."""
     add_task(parser, default=TASKS, help=f"families, or all (default): {', '.join(TASKS)}")
     parser.add_argument(
         "--demos", type=positive_int, default=None, help="demos per family and variant (default: --minutes)"
     )
     parser.add_argument("--episodes", type=positive_int, default=None, help="eval episodes per family and variant")
     parser.add_argument("--workers", type=positive_int, default=2, help="processes for collection and evaluation")
-    parser.add_argument("--out", default="runs/benchmark", help="output folder (default runs/benchmark)")
+    parser.add_argument("--out", default=out, help=f"output folder (default {out})")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
 
@@ -92,76 +96,58 @@ def plan_sizes(minutes: float, demos: int | None = None, episodes: int | None = 
     }
 
 
-class Steps:
-    """Runs CLI steps in order, skipping those recorded as finished with the same command."""
-
-    def __init__(self, out: Path, dry_run: bool = False):
-        self.records = out / "steps"
-        self.dry_run = dry_run
-        self.records.mkdir(parents=True, exist_ok=True)
-
-    def done(self, name: str, cmd: list[str]) -> bool:
-        record = self.records / f"{name}.json"
-        if not record.is_file():
-            return False
-        try:
-            return _stable(json.loads(record.read_text()).get("cmd") or []) == _stable(cmd)
-        except json.JSONDecodeError:
-            return False
-
-    def run(self, name: str, cmd: list[str]) -> None:
-        if self.done(name, cmd):
-            print(f"\n[{name}] done already, skipped: {shlex.join(cmd)}", flush=True)
-            return
-        print(f"\n[{name}] $ {shlex.join(cmd)}", flush=True)
-        if self.dry_run:
-            return
-        start = time.monotonic()
-        proc = subprocess.run(cmd)
-        if proc.returncode != 0:
-            raise SystemExit(f"benchmark: step {name!r} failed (exit {proc.returncode}): {shlex.join(cmd)}")
-        record = {"cmd": _stable(cmd), "seconds": round(time.monotonic() - start, 1)}
-        atomic_write_json(self.records / f"{name}.json", record, indent=2, end="\n")
+def cli() -> list[str]:
+    """How a step calls ``collabvla``: this interpreter, so the steps run in the same environment."""
+    return [sys.executable, "-m", "collabvla.cli"]
 
 
-def _stable(cmd: list[str]) -> list[str]:
-    """The command without the flags that only say how to continue (``--resume``), how fast to run
-    (``--threads``) or whether to draw progress bars (``--quiet``, train's ``--no-progress``), with retired flag
-    spellings renamed (``RENAMED``), so that a record written before a rename still matches."""
-    out, skip = [], False
-    for i, part in enumerate(cmd):
-        if skip:
-            skip = False
-            continue
-        if part in ("--resume", "--quiet", "--no-progress"):
-            continue
-        if part == "--threads":
-            skip = True
-            continue
-        out.append(RENAMED.get(part, part) if i else "python")
-    return out
+def collect_steps(out: Path, tasks: list[str], demos: int, workers: int, seed: int) -> list[Step]:
+    """``collabvla collect`` of every family, ``mix`` demos from ``seed`` and ``ambiguous`` ones from ``seed +
+    AMBIGUOUS_SEED``, into ``out/data/<variant>`` (resumed when a folder already holds episodes)."""
+    seeds = {"mix": seed, "ambiguous": seed + AMBIGUOUS_SEED}
+    plan = []
+    for variant in DEMO_VARIANTS:
+        folder = out / "data" / variant
+        cmd = cli() + ["collect", "--task", *tasks, "--variant", variant, "--episodes", str(demos),
+                       "--workers", str(workers), "--out", str(folder), "--seed", str(seeds[variant]), "--quiet"]
+        plan.append(Step(f"collect_{variant}", tuple(cmd + (["--resume"] if dataset_roots(folder) else []))))
+    return plan
 
 
-def _roots(folder: Path) -> list[Path]:
-    """The dataset folders ``collect`` wrote: ``folder`` itself, or one per robot beneath it."""
-    if (folder / "meta" / "info.json").is_file():
-        return [folder]
-    return sorted(p for p in folder.iterdir() if (p / "meta" / "info.json").is_file()) if folder.is_dir() else []
+def data_roots(out: Path, tasks: list[str]) -> list[str]:
+    """The dataset folders :func:`collect_steps` writes under ``out/data``."""
+    return [str(r) for v in DEMO_VARIANTS for r in expected_roots(out / "data" / v, tasks)]
 
 
-def _expected_roots(folder: Path, tasks: list[str]) -> list[Path]:
-    from collabvla.sim.names import FETCH_TASKS
-
-    robots = {"fetch" if t in FETCH_TASKS else "panda" for t in tasks}
-    return [folder] if len(robots) == 1 else [folder / r for r in sorted(robots)]
+def stage_step(name: str, stage: int, out: Path, steps: int, threads: str, seed: int, extra: list[str]) -> Step:
+    """One ``collabvla train`` step of this recipe (its scheduler; ``--resume`` when interrupted)."""
+    return Step(name, tuple(train_command(cli(), stage, out, steps, threads, seed, extra, SCHEDULER)))
 
 
-def _train_cmd(exe: list[str], stage: int, out: Path, steps: int, threads: str, seed: int, extra: list[str]):
-    from collabvla.train.checkpoint import list_checkpoints
+def stage0_args(roots: list[str]) -> list[str]:
+    """Stage 0 (visual pre-training) of the random ``tiny`` backbone on the demos' renderings."""
+    return ["--data", *roots, "--preset", "tiny", "--lr", LR, "--batch-size", BATCH_SIZE]
 
-    cmd = exe + ["train", "--stage", str(stage), *extra, "--out", str(out), "--steps", str(steps),
-                 "--scheduler", SCHEDULER, "--threads", threads, "--seed", str(seed), "--quiet"]
-    return cmd + (["--resume"] if out.is_dir() and list_checkpoints(out) else [])
+
+def stage1_args(roots: list[str], backbone: Path, warmup: int) -> list[str]:
+    """Stage 1 on the stage-0 backbone (frozen ``W0``) with the measured recipe (``STAGE1_SETTINGS``) and its
+    first ``warmup`` steps DiT-only."""
+    recipe = [a for s in (*STAGE1_SETTINGS, f"train.action_warmup_steps={warmup}") for a in ("--set", s)]
+    return ["--data", *roots, "--preset", "tiny", "--backbone", str(backbone), "--lr", LR,
+            "--batch-size", STAGE1_BATCH_SIZE, *recipe]
+
+
+def stage2_args(roots: list[str], init: Path) -> list[str]:
+    """Stage 2 (reflection tuning) from the stage-1 checkpoint ``init`` (its config, ablation included)."""
+    return ["--data", *roots, "--init", str(init), "--batch-size", BATCH_SIZE]
+
+
+def eval_command(checkpoint: Path, tasks: list[str], variant: str, episodes: int, human: str, workers: int,
+                 out: Path, name: str) -> list[str]:
+    """``collabvla eval`` on the evaluation seeds (from ``EVAL_SEED``: never collected), the same for every model."""
+    return cli() + ["eval", "--checkpoint", str(checkpoint), "--task", *tasks, "--variant", variant,
+                    "--episodes", str(episodes), "--human", human, "--workers", str(workers),
+                    "--seed", str(EVAL_SEED), "--out", str(out), "--name", name]
 
 
 def merged_results(model: str, runs: dict[str, Path]) -> dict[str, Any]:
@@ -180,13 +166,12 @@ def merged_results(model: str, runs: dict[str, Path]) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from collabvla.quickstart import choose_threads, idle_cpus, no_ask_copy
+    from collabvla.quickstart import choose_threads, idle_cpus
 
     tasks = list(args.task)  # the parser has checked every flag
     sizes = plan_sizes(args.minutes, args.demos, args.episodes)
     out = Path(args.out)
-    steps = Steps(out, args.dry_run)
-    exe = [sys.executable, "-m", "collabvla.cli"]
+    steps = Steps(out, "benchmark", args.dry_run)
     start = time.monotonic()
     print(
         f"CollabVLA benchmark: {len(tasks)} families, {sizes['demos']} demos per family and variant (mix, ambiguous), "
@@ -194,44 +179,31 @@ def run(args: argparse.Namespace) -> int:
         f"{sizes['warmup']} of stage 1 train the DiT alone), {sizes['episodes']} eval "
         f"episodes per family and variant; a {args.minutes:g}-minute budget on a quiet 2-core machine"
     )
-    data: dict[str, Path] = {"mix": out / "data" / "mix", "ambiguous": out / "data" / "ambiguous"}
-    seeds = {"mix": args.seed, "ambiguous": args.seed + AMBIGUOUS_SEED}
-    for variant, folder in data.items():
-        cmd = exe + ["collect", "--task", *tasks, "--variant", variant, "--episodes", str(sizes["demos"]),
-                     "--workers", str(args.workers), "--out", str(folder), "--seed", str(seeds[variant]), "--quiet"]
-        steps.run(f"collect_{variant}", cmd + (["--resume"] if _roots(folder) else []))
-    roots = [str(r) for v in data.values() for r in _expected_roots(v, tasks)]
+    roots = data_roots(out, tasks)
     threads = str(choose_threads(idle_cpus()))
-    common = ["--lr", LR, "--batch-size", BATCH_SIZE]
-    steps.run("stage0", _train_cmd(exe, 0, out / "stage0", sizes["steps"][0], threads, args.seed,
-                                   ["--data", *roots, "--preset", "tiny", *common]))
-    recipe = [a for s in (*STAGE1_SETTINGS, f"train.action_warmup_steps={sizes['warmup']}") for a in ("--set", s)]
-    steps.run("stage1", _train_cmd(exe, 1, out / "stage1", sizes["steps"][1], threads, args.seed,
-                                   ["--data", *roots, "--preset", "tiny", "--backbone",
-                                    str(out / "stage0" / "backbone"), "--lr", LR,
-                                    "--batch-size", STAGE1_BATCH_SIZE, *recipe]))
-    steps.run("stage2", _train_cmd(exe, 2, out / "stage2", sizes["steps"][2], threads, args.seed,
-                                   ["--data", *roots, "--init", str(out / "stage1" / "model"),
-                                    "--batch-size", BATCH_SIZE]))
+    stage_steps = sizes["steps"]
     checkpoints = {"collabvla": out / "stage2" / "model", "no_ask": out / "models" / "no_ask"}
-    if not args.dry_run:
-        print(f"\n[no_ask] the stage-2 weights with question triggering off -> {checkpoints['no_ask']}", flush=True)
-        no_ask_copy(checkpoints["collabvla"], checkpoints["no_ask"])
+    steps.execute([
+        *collect_steps(out, tasks, sizes["demos"], args.workers, args.seed),
+        stage_step("stage0", 0, out / "stage0", stage_steps[0], threads, args.seed, stage0_args(roots)),
+        stage_step("stage1", 1, out / "stage1", stage_steps[1], threads, args.seed,
+                   stage1_args(roots, out / "stage0" / "backbone", sizes["warmup"])),
+        stage_step("stage2", 2, out / "stage2", stage_steps[2], threads, args.seed,
+                   stage2_args(roots, out / "stage1" / "model")),
+        Step("no_ask", copy=AblationCopy(checkpoints["collabvla"], checkpoints["no_ask"], "no_ask",
+                                         "the stage-2 weights with question triggering off")),
+    ])
     for model in MODELS:
         runs = {}
         for variant in EVAL_VARIANTS[model]:
             run_dir = out / model / variant
             runs[variant] = run_dir
-            steps.run(
-                f"eval_{model}_{variant}",
-                exe + ["eval", "--checkpoint", str(checkpoints[model]), "--task", *tasks, "--variant", variant,
-                       "--episodes", str(sizes["episodes"]), "--human", "scripted", "--workers", str(args.workers),
-                       "--seed", str(EVAL_SEED), "--out", str(run_dir), "--name", model],
-            )
+            steps.run(f"eval_{model}_{variant}", eval_command(checkpoints[model], tasks, variant, sizes["episodes"],
+                                                              "scripted", args.workers, run_dir, model))
         if not args.dry_run:
             merged = merged_results(model, runs)
             atomic_write_json(out / model / "results.json", merged, indent=2, end="\n")
-    steps.run("report", exe + ["report", *(str(out / m) for m in MODELS), "--out", str(out / "report")])
+    steps.run("report", cli() + ["report", *(str(out / m) for m in MODELS), "--out", str(out / "report")])
     if args.dry_run:
         return 0
     summary = summary_table(out, tasks)

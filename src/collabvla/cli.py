@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("collabvla.policy.run_cli", "run one episode in Collab-Sim, printing reflections and questions"),
     "quickstart": ("collabvla.quickstart", "demos -> stage 1 -> stage 2 -> evaluation -> results table"),
     "benchmark": ("collabvla.benchmark", "one multi-task model on all eight families: demos -> stages 0-2 -> eval"),
+    "table2": ("collabvla.table2", "Table 2: every row trained and evaluated on the same seeds, orderings checked"),
 }
 
 

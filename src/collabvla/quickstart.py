@@ -45,6 +45,8 @@ STAGE1_SHARE, STAGE2_SHARE = 0.48, 0.10
 STEPS_PER_MINUTE = {1: 115.0, 2: 270.0}
 # Constant learning rate after warm-up: the schedule the measured quickstart results were trained with.
 SCHEDULER = "constant_with_warmup"
+# The ablations an existing checkpoint can be copied into (their switches change no parameter; ablation_copy).
+COPYABLE_ABLATIONS = ("no_ask", "no_tuning", "no_ref")
 # Stage-1 optimiser settings for tiny (LoRA, DiT and vision tower from scratch learn faster at 1e-3 than at 3e-4).
 STAGE1_LR, BATCH_SIZE = "1e-3", "16"
 
@@ -118,10 +120,22 @@ def _run(cmd: list[str], log: Path, required: bool = True) -> None:
 
 def no_ask_copy(checkpoint: Path, target: Path) -> Path:
     """The No-Ask model: the trained weights, with ``use_ask`` off (Sec. 4: question triggering disabled)."""
+    return ablation_copy(checkpoint, target, "no_ask")
+
+
+def ablation_copy(checkpoint: Path, target: Path, ablation: str) -> Path:
+    """The weights of ``checkpoint`` (and its stage) saved at ``target`` under its config with ``ablation`` on
+    (``CollabVLAConfig.with_ablation``). Only for ablations whose switches change no parameter: No-Ask (asking
+    off), No-Tuning (a stage-1 model as final) and No-Ref (a stage-1 model whose stage 2 drops the reflection data)."""
     from collabvla import CollabVLA
 
+    if ablation not in COPYABLE_ABLATIONS:
+        raise ValueError(
+            f"ablation_copy: {ablation!r} changes what is trained (train it with --ablation); a copy can switch on "
+            f"{', '.join(COPYABLE_ABLATIONS)}"
+        )
     model = CollabVLA.from_pretrained(checkpoint)
-    model.config = model.config.with_ablation("no_ask")
+    model.config = model.config.with_ablation(ablation)
     return model.save_pretrained(target)
 
 
