@@ -62,17 +62,17 @@ EVAL_VARIANTS = {"collabvla": ("basic", "mix", "ambiguous"), "no_ask": ("mix", "
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_recipe_arguments(parser, DEFAULT_MINUTES, "runs/benchmark")
+
+
+def add_recipe_arguments(parser: argparse.ArgumentParser, minutes: float, out: str) -> None:
+    """The flags ``benchmark`` and ``table2`` share, with their own default budget and output folder."""
     parser.add_argument(
         "--minutes",
         type=positive_float,
-        default=DEFAULT_MINUTES,
-        help=f"nominal budget on a quiet 2-core machine (default {DEFAULT_MINUTES:g}); fixes the work, not wall time",
+        default=minutes,
+        help=f"nominal budget on a quiet 2-core machine (default {minutes:g}); fixes the work, not wall time",
     )
-    add_shared_arguments(parser, "runs/benchmark")
-
-
-def add_shared_arguments(parser: argparse.ArgumentParser, out: str) -> None:
-    """The flags ``benchmark`` and ``table2`` share (besides ``--minutes``, whose default differs)."""
     add_task(parser, default=TASKS, help=f"families, or all (default): {', '.join(TASKS)}")
     parser.add_argument(
         "--demos", type=positive_int, default=None, help="demos per family and variant (default: --minutes)"

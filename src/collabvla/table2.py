@@ -30,7 +30,8 @@ from pathlib import Path
 from typing import Any
 
 from collabvla import benchmark
-from collabvla.cli_args import positive_float, positive_int, usage_error
+from collabvla.cli_args import positive_int, usage_error
+from collabvla.eval.orderings import Claim, combine, evaluate, row_stats
 from collabvla.io import atomic_write_json, atomic_write_text
 from collabvla.steps import AblationCopy, Step, Steps, dataset_roots
 
@@ -72,13 +73,7 @@ SR_CHAIN = ("collabvla", "no_mg", "no_ask", "no_film", "no_ref", "no_moe", "no_t
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--minutes",
-        type=positive_float,
-        default=DEFAULT_MINUTES,
-        help=f"nominal budget on a quiet 2-core machine (default {DEFAULT_MINUTES:g}); fixes the work, not wall time",
-    )
-    benchmark.add_shared_arguments(parser, "runs/table2")
+    benchmark.add_recipe_arguments(parser, DEFAULT_MINUTES, "runs/table2")
     parser.add_argument(
         "--from-benchmark",
         type=Path,
@@ -125,7 +120,7 @@ def plan(out: Path, tasks: list[str], sizes: dict[str, Any], workers: int, seed:
         stage1 = benchmark.stage1_args(roots, backbone, sizes["warmup"]) + ablation
         return [benchmark.stage_step(f"stage1_{name}", 1, train / name / "stage1", n1, threads, seed, stage1),
                 benchmark.stage_step(f"stage2_{name}", 2, train / name / "stage2", n2, threads, seed,
-                             benchmark.stage2_args(roots, train / name / "stage1" / "model"))]
+                                     benchmark.stage2_args(roots, train / name / "stage1" / "model"))]
 
     stage1 = train / "collabvla" / "stage1" / "model"
     steps += arm("collabvla")
@@ -137,13 +132,13 @@ def plan(out: Path, tasks: list[str], sizes: dict[str, Any], workers: int, seed:
         Step("no_ref_stage1", copy=AblationCopy(stage1, models / "no_ref_stage1", "no_ref",
                                                 "CollabVLA's stage-1 weights, for a stage 2 without reflection data")),
         benchmark.stage_step("stage2_no_ref", 2, train / "no_ref" / "stage2", n2, threads, seed,
-                     benchmark.stage2_args(roots, models / "no_ref_stage1")),
+                             benchmark.stage2_args(roots, models / "no_ref_stage1")),
     ]
     for name in TRAINED[1:]:
         steps += arm(name)
     for row in ROWS:
         cmd = benchmark.eval_command(final[row.model], tasks, VARIANT, sizes["episodes"], row.human, workers,
-                             out / row.name, row.name)
+                                     out / row.name, row.name)
         steps.append(Step(f"eval_{row.name}", tuple(cmd)))
     report = benchmark.cli() + ["report", *(str(out / r.name) for r in ROWS),
                                 "--labels", ",".join(r.label for r in ROWS), "--out", str(out / "report")]
@@ -151,10 +146,8 @@ def plan(out: Path, tasks: list[str], sizes: dict[str, Any], workers: int, seed:
     return steps
 
 
-def claims(stats: dict[str, dict[str, Any]]) -> list[Any]:
+def claims(stats: dict[str, dict[str, Any]]) -> list[Claim]:
     """The orderings the paper claims (Sec. 4, Table 2), over its seven rows (the misleading row is ours)."""
-    from collabvla.eval.orderings import Claim
-
     label = {r.name: r.label for r in ROWS}
     pairs = zip(SR_CHAIN[:-1], SR_CHAIN[1:], strict=True)
     chain = [Claim(f"SR: {label[a]} > {label[b]}", "sr", a, (b,)) for a, b in pairs]
@@ -169,8 +162,6 @@ def claims(stats: dict[str, dict[str, Any]]) -> list[Any]:
 
 def orderings(out: Path, replicates: int, seed: int) -> dict[str, Any]:
     """``orderings.json``'s content from the rows' ``OUT/<row>/results.json``."""
-    from collabvla.eval.orderings import combine, evaluate, row_stats
-
     results = {r.name: json.loads((out / r.name / "results.json").read_text()) for r in ROWS}
     stats = row_stats(results, replicates, seed)
     verdicts = [evaluate(c, stats) for c in claims(stats)]

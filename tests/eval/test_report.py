@@ -145,7 +145,7 @@ def test_metrics_and_report_stay_light():
     """The metrics and the report never pull in the simulator or torch (they run anywhere)."""
     code = (
         "import sys, collabvla.eval.metrics, collabvla.eval.report, collabvla.eval.judge;"
-        "import collabvla.eval.report_cli;"
+        "import collabvla.eval.report_cli, collabvla.eval.intervals, collabvla.eval.orderings;"
         "heavy = [m for m in ('torch', 'mani_skill', 'sapien', 'transformers') if m in sys.modules];"
         "print(','.join(heavy))"
     )
