@@ -85,10 +85,13 @@ def test_from_benchmark_reuses_its_demos_and_stage_0(tmp_path):
 
 def test_dry_run_prints_every_step_and_writes_nothing(tmp_path, capsys):
     out = tmp_path / "t2"
-    assert main(["table2", "--dry-run", "--minutes", "0.1", "--task", *TASKS, "--out", str(out)]) == 0
+    argv = ["table2", "--dry-run", "--minutes", "0.1", "--task", *TASKS, "--out", str(out), "--max-steps", "7"]
+    assert main(argv) == 0
     printed = capsys.readouterr().out
     for name in _plan(out):
         assert f"[{name}] " in printed, name
+    evals = [ln for ln in printed.splitlines() if ln.startswith("[eval_")]
+    assert len(evals) == 8 and all(ln.endswith("--max-steps 7") for ln in evals)
     assert "8 rows on 2 families" in printed and not out.exists()
 
 
@@ -187,7 +190,7 @@ def test_bad_flags_are_one_line_and_exit_2(tmp_path, capsys, argv, message):
 def test_table2_smallest_budget_runs_end_to_end_and_resumes(tmp_path):
     out = tmp_path / "t2"
     cmd = [sys.executable, "-m", "collabvla.cli", "table2", "--minutes", "0.1", "--task", "open_close_drawer",
-           "--demos", "3", "--episodes", "1", "--bootstrap", "100", "--out", str(out)]
+           "--demos", "3", "--episodes", "1", "--max-steps", "40", "--bootstrap", "100", "--out", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     for row in table2.ROWS:

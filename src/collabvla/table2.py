@@ -84,6 +84,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--bootstrap", type=positive_int, default=1000, help="bootstrap replicates of the Time/Dream intervals"
     )
+    parser.add_argument(
+        "--max-steps", type=positive_int, default=None, help="cap control steps per evaluation episode (smoke tests)"
+    )
 
 
 def plan_sizes(minutes: float, demos: int | None = None, episodes: int | None = None) -> dict[str, Any]:
@@ -99,8 +102,9 @@ def checkpoints(out: Path) -> dict[str, Path]:
 
 
 def plan(out: Path, tasks: list[str], sizes: dict[str, Any], workers: int, seed: int, threads: str,
-         source: Path | None = None) -> list[Step]:
-    """Every step of the run, in order. ``source``: a benchmark run whose demos and stage 0 are reused."""
+         source: Path | None = None, max_steps: int | None = None) -> list[Step]:
+    """Every step of the run, in order. ``source``: a benchmark run whose demos and stage 0 are reused;
+    ``max_steps``: a cap on each evaluation episode's control steps (smoke tests)."""
     if source is None:
         steps = benchmark.collect_steps(out, tasks, sizes["demos"], workers, seed)
         roots = benchmark.data_roots(out, tasks)
@@ -139,7 +143,8 @@ def plan(out: Path, tasks: list[str], sizes: dict[str, Any], workers: int, seed:
     for row in ROWS:
         cmd = benchmark.eval_command(final[row.model], tasks, VARIANT, sizes["episodes"], row.human, workers,
                                      out / row.name, row.name)
-        steps.append(Step(f"eval_{row.name}", tuple(cmd)))
+        cap = ["--max-steps", str(max_steps)] if max_steps else []
+        steps.append(Step(f"eval_{row.name}", tuple(cmd + cap)))
     report = benchmark.cli() + ["report", *(str(out / r.name) for r in ROWS),
                                 "--labels", ",".join(r.label for r in ROWS), "--out", str(out / "report")]
     steps.append(Step("report", tuple(report)))
@@ -241,7 +246,7 @@ def run(args: argparse.Namespace) -> int:
     )
     threads = str(choose_threads(idle_cpus()))
     steps = Steps(out, "table2", args.dry_run)
-    steps.execute(plan(out, tasks, sizes, args.workers, args.seed, threads, args.from_benchmark))
+    steps.execute(plan(out, tasks, sizes, args.workers, args.seed, threads, args.from_benchmark, args.max_steps))
     if args.dry_run:
         return 0
     return finish(out, args.bootstrap, args.seed, start)
