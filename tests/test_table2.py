@@ -133,7 +133,8 @@ def test_a_rerun_skips_finished_steps_and_an_interrupted_training_resumes(tmp_pa
     argv = ["table2", "--minutes", "0.1", "--task", *TASKS, "--out", str(out), "--bootstrap", "50"]
     assert main(argv) == 0
     names = [p.stem for p in (out / "steps").glob("*.json")]
-    assert len(ran) == len(names) == 2 + 1 + 9 + 8 + 1  # collections, stage 0, trainings, evaluations, report
+    assert len(names) == 2 + 1 + 9 + 8 and "report" not in names  # collections, stage 0, trainings, evaluations
+    assert len(ran) == len(names) + 1 and ran[-1][3] == "report"  # the report runs every time, unrecorded
     assert sorted(a for _, _, a in copied) == ["no_ask", "no_ref", "no_tuning"]
     found = json.loads((out / "orderings.json").read_text())
     holds = {c["claim"]: c["holds"] for c in found["claims"]}
@@ -154,7 +155,7 @@ def test_a_rerun_skips_finished_steps_and_an_interrupted_training_resumes(tmp_pa
     (out / "train" / "no_film" / "stage1" / "checkpoints" / "step-5").mkdir(parents=True)
     ran.clear()
     assert main(argv) == 0
-    assert [c[4:6] for c in ran] == [["--stage", "1"]] and "--resume" in ran[0]
+    assert [c[3] for c in ran] == ["train", "report"] and ran[0][4:6] == ["--stage", "1"] and "--resume" in ran[0]
     again = capsys.readouterr().out
     assert all(f"[{n}] done already, skipped" in again for n in names if n != "stage1_no_film")
 
@@ -203,4 +204,4 @@ def test_table2_smallest_budget_runs_end_to_end_and_resumes(tmp_path):
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
     assert again.returncode == 0, again.stderr[-3000:]
     names = [p.stem for p in (out / "steps").glob("*.json")]
-    assert len(names) == 21 and all(f"[{n}] done already, skipped" in again.stdout for n in names)
+    assert len(names) == 20 and all(f"[{n}] done already, skipped" in again.stdout for n in names)

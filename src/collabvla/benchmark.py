@@ -203,7 +203,8 @@ def run(args: argparse.Namespace) -> int:
         if not args.dry_run:
             merged = merged_results(model, runs)
             atomic_write_json(out / model / "results.json", merged, indent=2, end="\n")
-    steps.run("report", cli() + ["report", *(str(out / m) for m in MODELS), "--out", str(out / "report")])
+    steps.run("report", cli() + ["report", *(str(out / m) for m in MODELS), "--out", str(out / "report")],
+              record=False)  # cheap, and it must read the results of a step that ran again
     if args.dry_run:
         return 0
     summary = summary_table(out, tasks)

@@ -3,10 +3,11 @@
 A recipe is a list of :class:`Step`: an ordinary ``collabvla`` command line, or an *ablation copy* (a trained
 checkpoint saved again with one of the paper's ablations switched on, e.g. No-Ask: the same weights, asking off).
 :class:`Steps` runs them in order, printing each before it runs (so a recipe is also a recipe to copy), and
-records every finished command in ``OUT/steps/<name>.json``; a rerun skips a step whose record holds the same
-command (:func:`stable_command`: how to continue, how fast and whether to draw bars are not part of it), and an
-interrupted collection or training resumes, because :func:`train_command` and the collection steps add
-``--resume`` when their folder already holds work. ``dry_run`` prints the plan and runs nothing.
+records every finished command in ``OUT/steps/<name>.json``. A rerun skips a step whose record holds the same
+command (:func:`stable_command`: how to continue, how fast and whether to draw bars are not part of it); an
+``always`` step (the report) runs every time. An interrupted collection or training resumes, because
+:func:`train_command` and the collection steps add ``--resume`` when their folder already holds work.
+``dry_run`` prints the plan and runs nothing.
 """
 
 from __future__ import annotations
@@ -50,11 +51,14 @@ class AblationCopy:
 
 @dataclass(frozen=True)
 class Step:
-    """One step of a recipe: a CLI command ``cmd``, or (``cmd`` empty) an ablation ``copy``."""
+    """One step of a recipe: a CLI command ``cmd``, or (``cmd`` empty) an ablation ``copy``. ``always``: a cheap
+    command that reads what the steps before it wrote (the report), run every time and never recorded, so that
+    it never shows results older than a step that ran again."""
 
     name: str
     cmd: tuple[str, ...] = ()
     copy: AblationCopy | None = None
+    always: bool = False
 
     def __post_init__(self) -> None:
         if bool(self.cmd) == (self.copy is not None):
@@ -93,9 +97,10 @@ class Steps:
         except json.JSONDecodeError:
             return False
 
-    def run(self, name: str, cmd: Sequence[str]) -> None:
+    def run(self, name: str, cmd: Sequence[str], record: bool = True) -> None:
+        """Run ``cmd`` unless its record says it finished; ``record=False``: run it every time, record nothing."""
         cmd = list(cmd)
-        if self.done(name, cmd):
+        if record and self.done(name, cmd):
             print(f"\n[{name}] done already, skipped: {shlex.join(cmd)}", flush=True)
             return
         print(f"\n[{name}] $ {shlex.join(cmd)}", flush=True)
@@ -105,8 +110,9 @@ class Steps:
         code = self.runner(cmd)
         if code != 0:
             raise SystemExit(f"{self.prog}: step {name!r} failed (exit {code}): {shlex.join(cmd)}")
-        record = {"cmd": stable_command(cmd), "seconds": round(time.monotonic() - start, 1)}
-        atomic_write_json(self.records / f"{name}.json", record, indent=2, end="\n")
+        if record:
+            done = {"cmd": stable_command(cmd), "seconds": round(time.monotonic() - start, 1)}
+            atomic_write_json(self.records / f"{name}.json", done, indent=2, end="\n")
 
     def copy(self, name: str, copy: AblationCopy) -> None:
         """An ablation copy: cheap, so made again on every run (it is never recorded)."""
@@ -120,7 +126,7 @@ class Steps:
             if step.copy is not None:
                 self.copy(step.name, step.copy)
             else:
-                self.run(step.name, step.cmd)
+                self.run(step.name, step.cmd, record=not step.always)
 
 
 def stable_command(cmd: Sequence[str]) -> list[str]:

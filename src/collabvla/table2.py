@@ -147,7 +147,7 @@ def plan(out: Path, tasks: list[str], sizes: dict[str, Any], workers: int, seed:
         steps.append(Step(f"eval_{row.name}", tuple(cmd + cap)))
     report = benchmark.cli() + ["report", *(str(out / r.name) for r in ROWS),
                                 "--labels", ",".join(r.label for r in ROWS), "--out", str(out / "report")]
-    steps.append(Step("report", tuple(report)))
+    steps.append(Step("report", tuple(report), always=True))
     return steps
 
 
