@@ -15,7 +15,9 @@ The whole recipe, each step an ordinary CLI command printed before it runs:
 A step that finished is skipped when the benchmark runs again with the same command (its record is in
 ``OUT/steps/``), and an interrupted collection or training resumes where it stopped: an interrupted benchmark
 resumes. ``--minutes`` names the nominal budget on a quiet 2-core machine; like the quickstart's it fixes the
-work (demos, steps, episodes), never the wall time.
+work (demos, steps, episodes), never the wall time. The step machinery (printing, records, skipping, resuming)
+is ``collabvla.steps``; ``collabvla table2`` runs this recipe for every row of Table 2 (its pieces below:
+``collect_steps``, ``stage0_args``, ``stage1_args``, ``stage2_args``, ``eval_command``).
 """
 
 from __future__ import annotations
