@@ -152,6 +152,26 @@ def test_several_roots_pool_the_statistics(root, tmp_path):
     assert count == open_dataset(root)[0].num_frames + open_dataset(other)[0].num_frames
 
 
+def test_given_statistics_replace_the_pooled_ones(root, tmp_path):
+    """A model trained on several datasets, checked on one of them, reads it in its own units (open loop)."""
+    other = write_scene_dataset(tmp_path / "other", [(40, "basic"), (41, "where")])
+    pooled = stage_dataset(scene_config(), [root, other], 1)
+    alone = stage_dataset(scene_config(), [other], 1)
+    given = stage_dataset(scene_config(), [other], 1, norm_stats=pooled.norm_stats)
+    assert given.norm_stats == pooled.norm_stats != alone.norm_stats
+    action = NormStats.from_dict(pooled.norm_stats["action"])
+    ds, episodes = open_dataset(other)
+    first = given.demos[0]
+    raw = np.asarray(next(e for e in episodes if e.index == first.index).columns[ds.action_key], np.float32)
+    demo = next(d for d in pooled.demos if d.key == first.key)
+    np.testing.assert_allclose(first.actions, action.normalize(raw.reshape(len(raw), -1)), atol=1e-6)
+    np.testing.assert_allclose(first.actions, demo.actions, atol=1e-6)
+    with pytest.raises(ValueError, match="'action' statistics"):
+        bad = {"action": {**pooled.norm_stats["action"], "min": [0.0], "max": [1.0], "mean": [0.0], "std": [1.0]},
+               "proprio": pooled.norm_stats["proprio"]}
+        stage_dataset(scene_config(), [other], 1, norm_stats=bad)
+
+
 def test_bad_inputs_give_clear_errors(root, tmp_path):
     cfg = scene_config()
     with pytest.raises(ValueError, match="config.proprio_dim"):

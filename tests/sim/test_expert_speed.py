@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from collabvla.sim.experts import ScriptedExpert
-from collabvla.sim.experts_fetch import DRAWER_MAX_SPEED, FetchDrawerExpert, FetchPickPlaceExpert
+from collabvla.sim.experts_fetch import FETCH_MAX_SPEED, FetchDrawerExpert, FetchPickPlaceExpert
 from collabvla.sim.experts_panda import MAX_SPEED, PickPlaceExpert
 
 
@@ -14,7 +14,10 @@ def _expert(cls):
     return object.__new__(cls)  # compose_action reads only class attributes (no env needed)
 
 
-@pytest.mark.parametrize("cls, cap", [(PickPlaceExpert, MAX_SPEED), (FetchDrawerExpert, DRAWER_MAX_SPEED)])
+@pytest.mark.parametrize(
+    "cls, cap",
+    [(PickPlaceExpert, MAX_SPEED), (FetchDrawerExpert, FETCH_MAX_SPEED), (FetchPickPlaceExpert, FETCH_MAX_SPEED)],
+)
 def test_capped_expert_caps_the_step_and_keeps_the_direction(cls, cap):
     expert = _expert(cls)
     assert expert.max_speed == cap == 0.03
@@ -29,6 +32,9 @@ def test_capped_expert_caps_the_step_and_keeps_the_direction(cls, cap):
 
 
 def test_uncapped_expert_is_bounded_only_by_the_action_range():
-    expert = _expert(FetchPickPlaceExpert)
+    class Uncapped(ScriptedExpert):
+        pass
+
+    expert = _expert(Uncapped)
     assert ScriptedExpert.max_speed is None and expert.max_speed is None
     np.testing.assert_allclose(expert.compose_action(np.array([0.3, -0.05, 0.0]), 1.0), [1.0, -0.5, 0.0, 1.0])

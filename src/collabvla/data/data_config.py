@@ -54,6 +54,8 @@ class DataConfig:
     image_shift: random shift of the imitation rows' training frames, in pixels (``augment``; 0: off).
     action_frames: extra demo frames per stage-1 sample whose chunks train only the DiT through its conv observation
         memory, without the VLM (``CollabVLA._frames_loss``; 0: off; needs ``observation_encoder="conv"``).
+    balance_families: draw every task family's frames equally often (stage-1 samples, the extra action frames,
+        stage-2 manipulation samples) instead of in proportion to its frame count (``mixture.family_weights``).
     """
 
     goal_ratios: tuple[tuple[str, float], ...] = (("text_goal", 0.4), ("goal_image", 0.3), ("interleaved", 0.3))
@@ -76,6 +78,7 @@ class DataConfig:
     camera: str | None = None
     image_shift: int = 0
     action_frames: int = 0
+    balance_families: bool = False
 
     def __post_init__(self) -> None:
         for name in ("goal_ratios", "stage2_mix", "general_mix", "reflection_weights"):

@@ -278,15 +278,22 @@ def _failures(episode: Episode) -> np.ndarray | None:
 
 
 def load_demos(
-    roots: list[Path], image_size: int, proprio_dim: int, action_dim: int, camera: str | None = None
+    roots: list[Path],
+    image_size: int,
+    proprio_dim: int,
+    action_dim: int,
+    camera: str | None = None,
+    stats: dict[str, NormStats] | None = None,
 ) -> tuple[list[Demo], dict[str, NormStats]]:
-    """Every episode of ``roots`` as ``Demo``s, normalised with the statistics pooled over the roots.
+    """Every episode of ``roots`` as ``Demo``s, normalised with the statistics pooled over the roots, or with
+    ``stats`` (``{"action", "proprio"}``) when given: a trained model's own, so that a subset of its training data
+    is read in the units the model was trained in.
 
     Raises ``ValueError`` naming the dataset and the field when its action or proprio size differs from the
     config's (``config.action_dim`` / ``config.proprio_dim``) or it has no camera.
     """
     opened = [(root, *open_dataset(root)) for root in roots]
-    stats: dict[str, list[NormStats]] = {"action": [], "proprio": []}
+    found: dict[str, list[NormStats]] = {"action": [], "proprio": []}
     for root, ds, _ in opened:
         a, p = ds.norm_stats[ds.action_key], ds.norm_stats[ds.state_key]
         if a.dim != action_dim:
@@ -300,9 +307,14 @@ def load_demos(
             )
         if not ds.camera_keys:
             raise ValueError(f"{root}: no camera feature (dtype video or image) in meta/info.json")
-        stats["action"].append(a)
-        stats["proprio"].append(p)
-    pooled = {k: pool_norm_stats(v) for k, v in stats.items()}
+        found["action"].append(a)
+        found["proprio"].append(p)
+    pooled = {k: pool_norm_stats(v) for k, v in found.items()}
+    if stats is not None:
+        for key in ("action", "proprio"):
+            if key not in stats or stats[key].dim != pooled[key].dim:
+                raise ValueError(f"stats: expected {key!r} statistics of {pooled[key].dim} dims")
+        pooled = {"action": stats["action"], "proprio": stats["proprio"]}
     demos: list[Demo] = []
     for root, ds, episodes in opened:
         cam = camera if camera in ds.camera_keys else ds.camera_keys[0]

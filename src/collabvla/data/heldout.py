@@ -23,10 +23,19 @@ if TYPE_CHECKING:  # pragma: no cover
 
 
 def heldout_split(
-    config: CollabVLAConfig, roots: Sequence[str | Path], *, data: DataConfig | None = None, seed: int = 0
+    config: CollabVLAConfig,
+    roots: Sequence[str | Path],
+    *,
+    data: DataConfig | None = None,
+    seed: int = 0,
+    norm_stats: dict | None = None,
 ) -> StageDataset:
-    """The held-out ContextReflection evaluation set (``data.heldout_samples`` samples); see the docstring."""
-    return build_dataset(config, roots, 2, split="heldout", data=data or DataConfig(), seed=seed, only_reflection=True)
+    """The held-out ContextReflection evaluation set (``data.heldout_samples`` samples); see the docstring.
+    ``norm_stats``: normalise with these (a trained model's) instead of the statistics pooled over ``roots``."""
+    return build_dataset(
+        config, roots, 2, split="heldout", data=data or DataConfig(), seed=seed, only_reflection=True,
+        norm_stats=norm_stats,
+    )
 
 
 __all__ = ["SPLITS", "episode_identity", "heldout_identities", "heldout_score", "heldout_split", "split_indices"]

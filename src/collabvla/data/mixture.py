@@ -39,6 +39,7 @@ from collabvla.data.demos import Context, Demo, Recipe, load_demos
 from collabvla.data.dialogue import dialogue_samples, read_turns
 from collabvla.data.keypoint_targets import subgoal_keypoints
 from collabvla.data.llava import LlavaItem, load_llava_jsonl
+from collabvla.data.norm_stats import NormStats
 from collabvla.data.rationales import frame_rationale, hides_answer
 from collabvla.data.scene_labels import frame_objects, stage0_recipes
 from collabvla.data.scene_qa import caption_recipes, scene_qa_recipes
@@ -68,6 +69,7 @@ class StageDataset(torch.utils.data.Dataset):
         image_shift: int = 0,
         action_frames: int = 0,
         dialogue_samples: list[Sample] | None = None,
+        balance_families: bool = False,
     ) -> None:
         self.stage, self.split = stage, split
         self.image_shift = image_shift if split == "train" else 0
@@ -76,6 +78,11 @@ class StageDataset(torch.utils.data.Dataset):
         self.frame_pool = [
             (d, t) for d, demo in enumerate(demos) if demo.imitable for t in range(demo.length) if not demo.ask[t]
         ] if self.action_frames else []
+        # balanced: each family's frames are drawn as often in all as any other family's (``family_weights``)
+        self.frame_weights = (
+            torch.as_tensor(family_weights([demos[d].family for d, _ in self.frame_pool]))
+            if balance_families and self.frame_pool else None
+        )
         self.demos, self.recipes, self.llava_items = demos, recipes, llava_items
         self.dialogue_samples = dialogue_samples or []
         self.norm_stats = norm_stats
@@ -159,7 +166,10 @@ class StageDataset(torch.utils.data.Dataset):
         images (M, S, S, 3) uint8, proprio (M, P), action chunks (M, k, A), the keypoint targets (M, 2, 3) of
         ``subgoal_keypoints``, each image randomly shifted (and its targets with it), and what the goal reader
         reads at each frame (M,) (``prompts.reader_goal``: the instruction and the answers given before it)."""
-        picks = torch.randint(0, len(self.frame_pool), (self.action_frames,)).tolist()
+        if self.frame_weights is None:
+            picks = torch.randint(0, len(self.frame_pool), (self.action_frames,)).tolist()
+        else:
+            picks = torch.multinomial(self.frame_weights, self.action_frames, replacement=True).tolist()
         images, proprio, chunks, keypoints, goals = [], [], [], [], []
         for i in picks:
             d, t = self.frame_pool[i]
@@ -175,6 +185,31 @@ class StageDataset(torch.utils.data.Dataset):
 
 
 # ---------------------------------------------------------------------------------------------- recipes
+def family_weights(families: Sequence[str]) -> np.ndarray:
+    """Sampling weights (summing to 1) of items labelled by ``families`` under which every family is drawn
+    equally often: 1 / (number of families x that family's item count). Our choice (``DataConfig.
+    balance_families``; the paper does not say how its mixture weighs tasks): a family whose demos are short
+    (Fetch's pick_item, ~18 frames) is otherwise drawn a third as often as a long one (a Panda place, ~45)."""
+    counts = Counter(families)
+    return np.array([1.0 / (len(counts) * counts[f]) for f in families], dtype=np.float64)
+
+
+def balanced(recipes: list[Recipe], demos: Sequence[Demo], rng: np.random.Generator) -> list[Recipe]:
+    """``recipes`` with each family's upsampled to the largest family's count: all of a family's recipes, then
+    random repeats of them (without replacement first), so an epoch holds every family equally often."""
+    groups: dict[str, list[Recipe]] = {}
+    for r in recipes:
+        groups.setdefault(demos[r.demo].family, []).append(r)
+    if len(groups) < 2:
+        return recipes
+    size = max(len(g) for g in groups.values())
+    out: list[Recipe] = []
+    for group in groups.values():
+        whole, rest = divmod(size, len(group))
+        out += group * whole + [group[int(j)] for j in rng.choice(len(group), size=rest, replace=False)]
+    return out
+
+
 def manipulation_recipe(
     ctx: Context, d: int, t: int, goal: G.GoalChoice, rng: np.random.Generator, source: str
 ) -> Recipe:
@@ -211,7 +246,7 @@ def stage1_recipes(ctx: Context, config: CollabVLAConfig, rng: np.random.Generat
                 d, demo, t, rng, ratios, ctx.data.interleave_mention_prob, ctx.data.goal_image_final_prob
             )
             out.append(manipulation_recipe(ctx, d, t, goal, rng, goal.kind))
-    return out
+    return balanced(out, ctx.demos, rng) if ctx.data.balance_families else out
 
 
 def manipulation_recipes(ctx: Context, config: CollabVLAConfig, n: int, rng: np.random.Generator) -> list[Recipe]:
@@ -219,7 +254,11 @@ def manipulation_recipes(ctx: Context, config: CollabVLAConfig, n: int, rng: np.
     frames = [(d, t) for d, demo in enumerate(ctx.demos) if demo.imitable for t in range(demo.length)]
     if not frames or n <= 0:
         return []
-    picks = rng.choice(len(frames), size=n, replace=n > len(frames))
+    if ctx.data.balance_families:
+        p = family_weights([ctx.demos[d].family for d, _ in frames])
+        picks = rng.choice(len(frames), size=n, replace=True, p=p)
+    else:
+        picks = rng.choice(len(frames), size=n, replace=n > len(frames))
     out = []
     for j in picks:
         d, t = frames[int(j)]
@@ -305,6 +344,7 @@ def build_dataset(
     data: DataConfig = DataConfig(),
     seed: int = 0,
     only_reflection: bool = False,
+    norm_stats: dict | None = None,
 ) -> StageDataset:
     """``stage_dataset``; ``only_reflection`` keeps only the Context Reflection corpus (the held-out set)."""
     if stage not in (0, 1, 2):
@@ -313,8 +353,9 @@ def build_dataset(
         roots = [roots]
     if not roots:
         raise ValueError("roots: expected at least one dataset folder")
+    given = None if norm_stats is None else {k: NormStats.from_dict(norm_stats[k]) for k in ("action", "proprio")}
     all_demos, stats = load_demos(
-        [Path(r) for r in roots], config.image_size, config.proprio_dim, config.action_dim, data.camera
+        [Path(r) for r in roots], config.image_size, config.proprio_dim, config.action_dim, data.camera, given
     )
     keep = split_indices(all_demos, split, data.heldout_fraction, data.heldout_min_episodes)
     demos = [all_demos[i] for i in keep]
@@ -370,6 +411,7 @@ def build_dataset(
         image_shift=data.image_shift,
         action_frames=data.action_frames,
         dialogue_samples=dialogue,
+        balance_families=data.balance_families,
     )
 
 
@@ -381,10 +423,12 @@ def stage_dataset(
     split: str = "train",
     data: DataConfig = DataConfig(),
     seed: int = 0,
+    norm_stats: dict | None = None,
 ) -> StageDataset:
     """The samples of training ``stage`` (0, 1 or 2) from the LeRobot datasets at ``roots``; see the module doc.
 
     ``split="train"`` excludes the held-out episodes (``heldout``); ``split="heldout"`` has only them. The same
-    arguments give the same samples in the same order.
+    arguments give the same samples in the same order. Actions and proprio are normalised with the statistics
+    pooled over ``roots``, or with ``norm_stats`` (a trained model's ``CollabVLA.norm_stats``) when given.
     """
-    return build_dataset(config, roots, stage, split=split, data=data, seed=seed)
+    return build_dataset(config, roots, stage, split=split, data=data, seed=seed, norm_stats=norm_stats)

@@ -56,7 +56,7 @@ def evaluate_context_reflection(
     threshold, threshold_source = resolve_ask_threshold(
         model.config.ask_threshold, model.ask_calibration, ask_threshold
     )
-    refl_set = heldout_split(model.config, roots, seed=seed)
+    refl_set = heldout_split(model.config, roots, seed=seed, norm_stats=model.norm_stats)
     n = min(len(refl_set), max_samples)
     labels, asks, predictions, references = [], [], [], []
     for i in tqdm(range(n), desc="context reflection", disable=not progress):
@@ -75,7 +75,7 @@ def evaluate_context_reflection(
     if judge is not None and n:
         out["judge"] = judge.mean_score(predictions, references)
 
-    qa_set = stage_dataset(model.config, roots, 2, split="heldout", seed=seed)
+    qa_set = stage_dataset(model.config, roots, 2, split="heldout", seed=seed, norm_stats=model.norm_stats)
     qa_idx = [i for i, r in enumerate(qa_set.recipes) if r.source == SCENE_QA_SOURCE][:max_questions]
     answers, truths = [], []
     for i in tqdm(qa_idx, desc="scene questions", disable=not progress):
@@ -123,7 +123,9 @@ def heldout_ask_scores(
     from collabvla.data.heldout import heldout_split
 
     model.eval()
-    refl_set = heldout_split(model.config, roots, data=DataConfig(heldout_samples=samples), seed=seed)
+    refl_set = heldout_split(
+        model.config, roots, data=DataConfig(heldout_samples=samples), seed=seed, norm_stats=model.norm_stats
+    )
     scores, labels = [], []
     for i in tqdm(range(len(refl_set)), desc="ask scores", disable=not progress):
         sample = refl_set[i]

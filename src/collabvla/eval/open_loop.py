@@ -67,7 +67,9 @@ def evaluate_open_loop(
     if max_samples < 1 or batch_size < 1:
         raise ValueError(f"max_samples and batch_size must be positive, got {max_samples}, {batch_size}")
     model.eval()
-    heldout = stage_dataset(model.config, roots, 1, split="heldout", seed=seed)
+    # The model's own statistics: on a subset of its training data the pooled ones would differ (other units).
+    stats = model.norm_stats
+    heldout = stage_dataset(model.config, roots, 1, split="heldout", seed=seed, norm_stats=stats)
     if len(heldout) == 0:
         raise ValueError("the held-out split has no successful demo frames to compare with (collect more episodes)")
     rng = np.random.default_rng(seed)
@@ -83,7 +85,9 @@ def evaluate_open_loop(
     pred, gt, prop = np.concatenate(preds), np.concatenate(gts), np.concatenate(proprio)
 
     sensitivity = _sensitivity(model, chosen[:batch_size], seed)
-    train_prop, train_act = _proprio_and_actions(stage_dataset(model.config, roots, 1, split="train", seed=seed))
+    train_prop, train_act = _proprio_and_actions(stage_dataset(
+        model.config, roots, 1, split="train", seed=seed, norm_stats=stats
+    ))
     nearest = ((prop[:, None] - train_prop[None]) ** 2).sum(-1).argmin(1)
     mean_chunk = np.broadcast_to(train_act.mean(0), gt.shape)
     return {

@@ -40,12 +40,16 @@ PLACE_CLEARANCE = 0.012  # release height of an item's bottom above the surface 
 ROUND_PLACE_CLEARANCE = 0.002
 APPROACH_CLEARANCE = 0.03  # the open fingertips pass this far over the top of the item they go down to
 FETCH_NOISE_SCALE = 0.5  # of run_expert's action noise, on the motion dimensions (module docstring)
+FETCH_MAX_SPEED = 0.03  # top tool-centre-point speed of every Fetch expert, metres per control step
 
 
 class FetchPickPlaceExpert(ScriptedExpert):
     """Solves ``lifted``, ``near`` and ``on`` subgoals by top-down pick and place (module docstring)."""
 
     noise_mask = (FETCH_NOISE_SCALE, FETCH_NOISE_SCALE, FETCH_NOISE_SCALE, 0.0)
+    # Top speed, metres per control step, as the Panda experts and the drawer: uncapped, a pick_item demo was
+    # 12 steps, its reach to the item one or two saturated steps (docs/sim.md, "Expert speed").
+    max_speed = FETCH_MAX_SPEED
 
     def grasp_point(self, name: str) -> np.ndarray:
         p = self.env.object_position(name)
@@ -145,16 +149,13 @@ def _prep(relation: str) -> str:
     return {"on": "on", "near": "near", "in": "in"}.get(relation, "to")
 
 
-DRAWER_MAX_SPEED = 0.03
-
-
 class FetchDrawerExpert(ScriptedExpert):
     """Opens or closes drawers by their knob: pinch it from above, pull it out (-x) or push it in (+x)."""
 
     noise_mask = (FETCH_NOISE_SCALE, FETCH_NOISE_SCALE, FETCH_NOISE_SCALE, 0.0)
     # Top speed, metres per control step: uncapped, the reach to the knob was one or two saturated steps, too few
     # frames for a policy to learn the approach from (docs/sim.md, "Expert speed").
-    max_speed = DRAWER_MAX_SPEED
+    max_speed = FETCH_MAX_SPEED
 
     pull_margin = 0.01  # go this much past the target opening (the joint's limits stop the drawer)
     # Pinch the knob this far above its centre: the palm (3 cm above the tool centre point, 8 cm deep along x)
