@@ -45,7 +45,8 @@ STEPS = {0: 8.0, 1: 28.0, 2: 10.0}  # optimiser steps per nominal minute, per st
 # reads the frame through the conv reader, sees 8 extra demo frames per sample (batch 8: 64 per step), trains
 # alone on them for the first WARMUP_FRACTION of its steps, with its condition gated shut at first, a keypoint
 # label from simulator state on those frames, and the goal reader, through which the human's answer reaches the
-# reader ("A goal reader: the answer steers the arm").
+# reader ("A goal reader: the answer steers the arm"); every family's frames drawn equally often, whatever the
+# length of its demos (``DataConfig.balance_families``).
 STAGE1_BATCH_SIZE = "8"
 STAGE1_SETTINGS = (
     "model.action_expert.observation_encoder=conv",
@@ -54,6 +55,7 @@ STAGE1_SETTINGS = (
     "data.image_shift=2",
     "model.loss.keypoints=5",
     "model.action_expert.goal_reader=true",
+    "data.balance_families=true",
 )
 WARMUP_FRACTION = 0.75
 EPISODES_PER_MINUTE = 0.067  # eval episodes per family and variant (10 at 150 minutes)
