@@ -128,3 +128,22 @@ def test_no_ask_models_never_ask_whatever_the_threshold(monkeypatch):
 def test_policy_config_refuses_a_threshold_outside_the_unit_interval():
     with pytest.raises(ValueError, match="ask_threshold"):
         PolicyConfig(ask_threshold=1.5)
+
+
+
+def test_a_stage1_checkpoint_asks_only_when_given_a_threshold(monkeypatch, tmp_path):
+    """Stage 1 does not train L_ask (eq. 8): its untrained head asked at almost every step, so what stage 1 writes
+    does not ask by default; an explicit threshold still makes it ask; stage 2's checkpoints and models built in
+    code (ask_head_trained None) ask at their threshold."""
+    from collabvla.train.stages import fresh_model
+
+    config = CollabVLAConfig.preset("tiny", max_reflection_tokens=2, ask_threshold=P)
+    for stage, asks_by_default in ((1, False), (2, True)):
+        model = fresh_model(config, stage)
+        loaded = CollabVLA.from_pretrained(model.save_pretrained(tmp_path / f"stage{stage}"))
+        assert loaded.ask_head_trained is (stage == 2)
+        assert CollabPolicy(loaded).asks is asks_by_default
+        assert _asked(loaded, monkeypatch) is asks_by_default
+        assert _asked(loaded, monkeypatch, PolicyConfig(ask_threshold=P))
+    built = CollabVLA(config)
+    assert built.ask_head_trained is None and CollabPolicy(built).asks

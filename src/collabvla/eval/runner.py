@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import sys
 import time
 import traceback
 from collections.abc import Iterator
@@ -326,7 +327,11 @@ def evaluate(
 ) -> dict[str, Any]:
     """Evaluate a checkpoint; writes ``results.json`` (schema in docs/metrics.md) and ``episodes.jsonl``."""
     checkpoint, out = str(checkpoint), Path(out_dir)
-    return _run(checkpoint, _asking(checkpoint), config, out, {out: config.ask_threshold}, progress)[out][0]
+    asking = _asking(checkpoint)
+    if asking.model_config.use_ask and not asking.asks(config.ask_threshold):
+        print(f"{checkpoint}: its ask head is untrained (a stage-1 checkpoint): asking is off; give --ask-threshold "
+              "to ask anyway", file=sys.stderr)
+    return _run(checkpoint, asking, config, out, {out: config.ask_threshold}, progress)[out][0]
 
 
 def evaluate_ask_thresholds(
@@ -365,15 +370,23 @@ class _Asking:
 
     model_config: CollabVLAConfig
     calibration: Any  # collabvla.calibration.AskCalibration | None
+    ask_head_trained: bool | None = None  # meta.json's (``CollabVLA.ask_head_trained``)
+
+    def asks(self, override: float | None) -> bool:
+        """Whether its episodes may ask (``CollabPolicy.asks``: not with an untrained head, unless a threshold is
+        given)."""
+        return self.model_config.use_ask and (self.ask_head_trained is not False or override is not None)
 
 
 def _asking(checkpoint: str) -> _Asking:
     from collabvla.calibration import load_ask_calibration
-    from collabvla.model.collabvla import WEIGHTS_FILE
+    from collabvla.model.collabvla import META_FILE, WEIGHTS_FILE
 
     folder = Path(checkpoint)
     model_config = CollabVLAConfig.from_json((folder / "config.json").read_text())
-    return _Asking(model_config, load_ask_calibration(folder, folder / WEIGHTS_FILE))
+    meta = folder / META_FILE
+    trained = json.loads(meta.read_text()).get("ask_head_trained") if meta.is_file() else None
+    return _Asking(model_config, load_ask_calibration(folder, folder / WEIGHTS_FILE), trained)
 
 
 def _run(
@@ -413,10 +426,10 @@ def _run(
         for stream in streams.values():
             stream.close()
     out: dict[Path, tuple[dict[str, Any], list[EpisodeLog]]] = {}
-    name, collaborative = config.name or Path(checkpoint).name, asking.model_config.use_ask
+    name = config.name or Path(checkpoint).name
     for folder, threshold in groups.items():
         group = sorted(logs[folder], key=lambda lg: (config.tasks.index(lg.task), lg.seed))
-        results = results_from_episodes(name, group, collaborative=collaborative)
+        results = results_from_episodes(name, group, collaborative=asking.asks(threshold))
         results["checkpoint"] = checkpoint
         results["eval_config"] = asdict(replace(config, ask_threshold=threshold))
         results["ask_threshold"] = _ask_threshold(asking, threshold)
@@ -431,6 +444,8 @@ def _ask_threshold(asking: _Asking, override: float | None) -> dict[str, Any]:
 
     value, source = resolve_ask_threshold(asking.model_config.ask_threshold, asking.calibration, override)
     out: dict[str, Any] = {"value": value, "source": source}
+    if asking.model_config.use_ask and not asking.asks(override):
+        out["asking"] = "off: the checkpoint says its ask head is untrained (stage 1); --ask-threshold asks anyway"
     if asking.calibration is not None:
         out["calibration"] = asking.calibration.to_dict()
     return out

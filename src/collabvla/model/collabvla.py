@@ -137,6 +137,9 @@ class CollabVLA(nn.Module):
         # The checkpoint's calibrated ask threshold (`collabvla calibrate`; collabvla.calibration), read by
         # from_pretrained and used by CollabPolicy. save_pretrained never writes it: new weights need a new one.
         self.ask_calibration: AskCalibration | None = None
+        # Whether L_ask (eq. 8) has trained the ask head: False for what stages 0 and 1 write, True for stage 2's,
+        # None for a model built in code. CollabPolicy does not ask with an untrained head by default.
+        self.ask_head_trained: bool | None = None
         self.stage = 0
         self.set_stage(1)
 
@@ -683,6 +686,8 @@ class CollabVLA(nn.Module):
                 "base_vocab_size": self.base_vocab_size,
                 "norm_stats": self.norm_stats,
             }
+            if self.ask_head_trained is not None:
+                meta["ask_head_trained"] = self.ask_head_trained
             (tmp / META_FILE).write_text(json.dumps(meta, indent=2))
         return target
 
@@ -737,6 +742,7 @@ class CollabVLA(nn.Module):
         state.update({k: own[k] for k in own if k.startswith(LOCALISATION_PREFIX) and k not in state})
         model.load_state_dict(state, strict=not config.backbone.pretrained_path)
         model.norm_stats = meta.get("norm_stats")
+        model.ask_head_trained = meta.get("ask_head_trained")
         model.ask_calibration = calibration
         return model
 

@@ -7,7 +7,9 @@ One ``step(Observation)`` per control step:
 3. the ask head reads the pooled reflection; it asks when ``p(ask) >= ask_threshold`` (``PolicyConfig.ask_threshold``,
    else the checkpoint's calibrated one, else the config's; ``collabvla.calibration``); if a human is there, the
    reflection (the question) goes to ``human.answer``; the reply is appended to the goal as
-   ``<HumanTip>...</HumanTip>`` (a visual cue becomes one more goal image) and a second pass runs;
+   ``<HumanTip>...</HumanTip>`` (a visual cue becomes one more goal image) and a second pass runs. A stage-1
+   checkpoint asks only when given a threshold: stage 1 does not train L_ask (eq. 8), and its untrained head
+   asked at almost every step, each answer piling up in the goal (``asks``);
 4. the K ``[ACT]`` queries are filled in one parallel forward, and the DiT samples the action chunk conditioned
    on them (cross-attention) and on the reflection embedding (FiLM);
 5. the similarity-weighted ensemble (eq. 9) blends the chunk with cached predictions of the same timesteps.
@@ -79,6 +81,11 @@ class CollabPolicy:
         self.ask_threshold, self.ask_threshold_source = resolve_ask_threshold(
             model.config.ask_threshold, model.ask_calibration, self.config.ask_threshold
         )
+        # whether the loop asks: the config's question triggering, except with an ask head that a checkpoint says is
+        # untrained (stages 0-1; L_ask belongs to stage 2), unless a threshold is given explicitly
+        self.asks = model.config.use_ask and (
+            model.ask_head_trained is not False or self.config.ask_threshold is not None
+        )
         # the env steps between two calls: the ensemble's clock, and the [PAST] gap the model was trained on
         self.execute_steps = resolve_execute_steps(model.config, self.config.execute_steps)
 
@@ -135,7 +142,7 @@ class CollabPolicy:
         if reflect:
             state, refl = self._reflect(past, now, proprio, timing)
             prob = self.model.ask_probability(refl.pooled)
-            if self.model.config.use_ask and prob >= self.ask_threshold:
+            if self.asks and prob >= self.ask_threshold:
                 asked, question = True, refl.text or FALLBACK_QUESTION
                 st.num_asks += 1
                 reply = self._ask(question, obs.image, timing)

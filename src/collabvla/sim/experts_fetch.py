@@ -7,6 +7,8 @@ Fetch's action has Panda's layout (``collabvla.sim.fetch``), so these experts us
   ambiguous "which" episodes) -> above the item -> down -> close -> lift -> (ask where, ambiguous "where"
   episodes) -> then by relation: ``lifted`` holds the item up (or, when a later subgoal follows, puts it back
   where it was), ``near`` sets it down beside the target on the freest side, ``on`` sets it on the target's top.
+  The fingers go down opened as wide as the neighbours allow (``grasp_opening``): a finger coming down 6 mm
+  beside a tower knocked it over.
 * :class:`FetchDrawerExpert` (``open_close_drawer``): (ask which drawer) -> above the knob's outer half ->
   down (without noise) -> close on the knob -> pull it out along -x (open) or push it in along +x (close)
   -> let go -> up.
@@ -30,6 +32,10 @@ from collabvla.sim.fetch import CARRY_HEIGHT, FETCH_REGION
 
 # Fetch's fingers open to 2 x 5 cm at +1, wider than the gaps between items: the expert opens to 2 x 3.5 cm.
 GRIPPER_OPEN = 0.5
+FINGER_RANGE = (-0.01, 0.05)  # each finger's offset from the centre (m) at gripper -1 and +1 (fetch.py)
+FINGER_THICKNESS = 0.012  # a finger's width along y, outward of its pad (a 6 mm gap still touched, fetch_experts_slow)
+FINGER_MARGIN = 0.005  # kept between a finger's outer face and a neighbour when the opening is narrowed
+GRASP_MARGIN = 0.008  # the narrowest opening still leaves this between each pad and the item
 ABOVE = 0.08  # approach height above a grasp or place point (m)
 FINGER_REACH = 0.031  # the fingertips reach this far below the tool centre point (Fetch's finger mesh)
 MIN_GRASP_Z = 0.038  # so the tool centre point never goes lower than this (fingertips just above the table)
@@ -66,15 +72,35 @@ class FetchPickPlaceExpert(ScriptedExpert):
         tops = [self.env.object_top_z(n) for n in self.env.actors if n != item]
         return max(tops, default=0.0) + FINGER_REACH + 0.02
 
+    def grasp_opening(self, item: str) -> float:
+        """The gripper command to go down to ``item`` with: ``GRIPPER_OPEN``, or narrower where a neighbour stands
+        within the open fingers' reach along y (a finger coming down beside a tower knocks it over), but never
+        narrower than the item's own half-width plus ``GRASP_MARGIN``."""
+        env = self.env
+        p, half = env.object_position(item), env.half_extents(item)
+        lo, hi = FINGER_RANGE
+        widest = lo + (GRIPPER_OPEN + 1) / 2 * (hi - lo)  # each finger's offset at GRIPPER_OPEN
+        reach = widest
+        for name in env.actors:
+            if name == item:
+                continue
+            q, r = env.object_position(name), float(max(env.half_extents(name)[:2]))
+            if abs(q[0] - p[0]) >= r + half[0] + FINGER_THICKNESS:  # not beside the fingers along x
+                continue
+            reach = min(reach, abs(q[1] - p[1]) - r - FINGER_THICKNESS - FINGER_MARGIN)
+        offset = float(np.clip(reach, min(half[1] + GRASP_MARGIN, widest), widest))
+        return float(2 * (offset - lo) / (hi - lo) - 1)
+
     def pick(self, item: str, index: int):
         plan = f"pick up the {item}"
         g = self.grasp_point(item)
+        opening = self.grasp_opening(item)
         # approach from above at a height that clears the other objects (a tower, say) and the item itself (a
         # can is 8 cm tall: sweeping in 1 cm over its top, a noisy step tips it over), then go straight down
         own = self.env.object_top_z(item) + FINGER_REACH + APPROACH_CLEARANCE
-        yield Move(np.array([g[0], g[1], max(g[2] + ABOVE, own, self.clear_z(item))]), GRIPPER_OPEN, plan, index,
+        yield Move(np.array([g[0], g[1], max(g[2] + ABOVE, own, self.clear_z(item))]), opening, plan, index,
                    tol=0.012, max_steps=30)
-        yield Move(self.grasp_point(item), GRIPPER_OPEN, plan, index, tol=0.008, max_steps=15)
+        yield Move(self.grasp_point(item), opening, plan, index, tol=0.008, max_steps=15)
         yield Hold(GRIPPER_CLOSED, 4, plan, index)
         g = self.grasp_point(item)
         yield Move(np.array([g[0], g[1], self.carry_z(item)]), GRIPPER_CLOSED, plan, index, tol=0.02,

@@ -129,6 +129,7 @@ def prepare_model(
         if model.norm_stats is None:
             model.norm_stats = norm_stats
     model.set_stage(stage)
+    model.ask_head_trained = stage == 2  # what this stage's checkpoint will say (stage 2 trains L_ask)
     return model
 
 
@@ -145,6 +146,7 @@ def fresh_model(
     model = CollabVLA(config)
     model.norm_stats = norm_stats
     model.set_stage(stage)
+    model.ask_head_trained = stage == 2
     return model
 
 
