@@ -431,6 +431,13 @@ def resolve_ask_threshold(
     return float(config_threshold), "config"
 
 
+def may_ask(use_ask: bool, ask_head_trained: bool | None, threshold_given: bool) -> bool:
+    """Whether a policy asks at all: the config's question triggering (``use_ask``), except with an ask head its
+    checkpoint says is untrained (``ask_head_trained`` False: stages 0-1, since L_ask belongs to stage 2), unless
+    a threshold is given explicitly."""
+    return use_ask and (ask_head_trained is not False or threshold_given)
+
+
 __all__ = [
     "CALIBRATION_FILE",
     "AskCalibration",
@@ -446,6 +453,7 @@ __all__ = [
     "conformal_rank",
     "file_sha256",
     "load_ask_calibration",
+    "may_ask",
     "measure_coverage",
     "min_calibration_cases",
     "render_calibration_table",

@@ -288,3 +288,18 @@ def test_eval_injects_the_drops_into_the_policy_and_counts_asks_after_them(monke
 def test_bad_fault_values_are_refused():
     with pytest.raises(ValueError, match="fault: expected one of"):
         EvalConfig(tasks=("stack_block",), fault="explode")
+
+
+def test_results_say_when_an_untrained_ask_head_kept_the_episodes_from_asking():
+    from collabvla.eval.runner import _ask_threshold, _Asking
+
+    config = CollabVLAConfig.preset("tiny")
+    stage1 = _Asking(config, None, ask_head_trained=False)
+    assert not stage1.asks(None) and stage1.asks(0.5)  # an explicit threshold asks anyway
+    assert "untrained" in _ask_threshold(stage1, None)["asking"]
+    assert "asking" not in _ask_threshold(stage1, 0.5)
+    for trained in (True, None):  # stage 2's checkpoints, and folders written before the key existed
+        assert _Asking(config, None, ask_head_trained=trained).asks(None)
+        assert "asking" not in _ask_threshold(_Asking(config, None, ask_head_trained=trained), None)
+    no_ask = _Asking(config.with_ablation("no_ask"), None, ask_head_trained=True)
+    assert not no_ask.asks(0.5) and "asking" not in _ask_threshold(no_ask, None)

@@ -373,9 +373,10 @@ class _Asking:
     ask_head_trained: bool | None = None  # meta.json's (``CollabVLA.ask_head_trained``)
 
     def asks(self, override: float | None) -> bool:
-        """Whether its episodes may ask (``CollabPolicy.asks``: not with an untrained head, unless a threshold is
-        given)."""
-        return self.model_config.use_ask and (self.ask_head_trained is not False or override is not None)
+        """Whether its episodes ask at all (``collabvla.calibration.may_ask``, as ``CollabPolicy.asks``)."""
+        from collabvla.calibration import may_ask
+
+        return may_ask(self.model_config.use_ask, self.ask_head_trained, override is not None)
 
 
 def _asking(checkpoint: str) -> _Asking:

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from collabvla.calibration import resolve_ask_threshold
+from collabvla.calibration import may_ask, resolve_ask_threshold
 from collabvla.data.norm_stats import NormStats
 from collabvla.model.collabvla import CollabVLA
 from collabvla.model.processor import check_image, check_vector
@@ -81,11 +81,7 @@ class CollabPolicy:
         self.ask_threshold, self.ask_threshold_source = resolve_ask_threshold(
             model.config.ask_threshold, model.ask_calibration, self.config.ask_threshold
         )
-        # whether the loop asks: the config's question triggering, except with an ask head that a checkpoint says is
-        # untrained (stages 0-1; L_ask belongs to stage 2), unless a threshold is given explicitly
-        self.asks = model.config.use_ask and (
-            model.ask_head_trained is not False or self.config.ask_threshold is not None
-        )
+        self.asks = may_ask(model.config.use_ask, model.ask_head_trained, self.config.ask_threshold is not None)
         # the env steps between two calls: the ensemble's clock, and the [PAST] gap the model was trained on
         self.execute_steps = resolve_execute_steps(model.config, self.config.execute_steps)
 
