@@ -25,6 +25,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "collabvla.eval.calibrate_cli",
         "calibrate the ask threshold (split conformal): ask in >= 1 - ε of the cases that need it",
     ),
+    "convert-backbone": (
+        "collabvla.model.convert_cli",
+        "convert an InternVL2.5 release folder (InternVLChatModel) into transformers' native layout",
+    ),
     "report": ("collabvla.eval.report_cli", "render Table 2-style reports from results.json files"),
     "serve": ("collabvla.serving.cli", "serve a checkpoint over the openpi websocket protocol"),
     "run": ("collabvla.policy.run_cli", "run one episode in Collab-Sim, printing reflections and questions"),

@@ -240,6 +240,16 @@ def add_video(parser: argparse.ArgumentParser, default: bool | None = False) -> 
     )
 
 
+def add_dtype(parser: argparse.ArgumentParser, help: str | None = None) -> None:
+    """``--dtype float32|bfloat16``: the model's parameter and compute dtype (``CollabVLAConfig.dtype``)."""
+    from collabvla.config import DTYPES
+
+    parser.add_argument(
+        "--dtype", default=None, choices=DTYPES,
+        help=help or "build the model in this dtype, casting the checkpoint's weights (default: the checkpoint's)",
+    )
+
+
 def add_quiet(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 

@@ -17,6 +17,8 @@ from typing import Any, Literal
 from collabvla.errors import ConfigError
 
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
+DTYPES = ("float32", "bfloat16")  # the model's parameter and compute dtype (CollabVLAConfig.dtype)
+ATTN_IMPLEMENTATIONS = ("eager", "sdpa", "flash_attention_2")
 OBSERVATION_ENCODERS = ("patches", "conv")
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 
@@ -70,6 +72,18 @@ class BackboneConfig:
     train_embeddings: bool = False
     image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
     image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    # transformers' attention kernel for the vision tower and the LM: "sdpa" (PyTorch's fused attention, every
+    # device), "eager", or "flash_attention_2" (GPU only, needs the flash-attn package).
+    attn_implementation: str = "sdpa"
+    # Recompute the LM's decoder layers in the backward pass instead of keeping their activations (training only;
+    # what a full-size stage 1 or 2 on one GPU needs). The routing of the gated experts is re-entered for the
+    # recomputation (experts.py), so results equal those without it.
+    gradient_checkpointing: bool = False
+
+    def __post_init__(self) -> None:
+        if self.attn_implementation not in ATTN_IMPLEMENTATIONS:
+            raise ConfigError(f"backbone.attn_implementation: expected one of {ATTN_IMPLEMENTATIONS}, "
+                              f"got {self.attn_implementation!r}")
 
 
 @dataclass(frozen=True)
@@ -211,6 +225,9 @@ class CollabVLAConfig:
     # back the [PAST] frame o^{t-1} (eq. 1: the policy's previous step) is: the training samples pair [NOW] with
     # the frame this many steps earlier, and `collabvla eval` / `run` / `serve` execute this many by default.
     execute_steps: int = 4
+    # Parameter and compute dtype: "float32" (CPU default) or "bfloat16" (the paper's size on a GPU). In bfloat16 the
+    # ask head stays in float32, and every loss and the diffusion sampler's state are computed in float32.
+    dtype: str = "float32"
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     lora: LoRAConfig = field(default_factory=LoRAConfig)
     action_expert: ActionExpertConfig = field(default_factory=ActionExpertConfig)
@@ -240,6 +257,8 @@ class CollabVLAConfig:
                 f"config.image_size={self.image_size} must be a multiple of patch_size={patch} whose patch grid "
                 f"is divisible by {round(1 / self.backbone.downsample_ratio)} (the pixel-shuffle factor)"
             )
+        if self.dtype not in DTYPES:
+            raise ConfigError(f"config.dtype: expected one of {DTYPES}, got {self.dtype!r}")
         if not 0.0 < self.ask_threshold < 1.0:
             raise ConfigError(f"config.ask_threshold must be in (0, 1), got {self.ask_threshold}")
         if self.ablation not in ABLATIONS:
@@ -325,6 +344,15 @@ class CollabVLAConfig:
         return cls.from_dict(json.loads(text))
 
 
+def torch_dtype(name: str):
+    """The ``torch.dtype`` of a ``CollabVLAConfig.dtype`` name."""
+    import torch  # the config module itself stays importable without torch
+
+    if name not in DTYPES:
+        raise ConfigError(f"dtype: expected one of {DTYPES}, got {name!r}")
+    return getattr(torch, name)
+
+
 def config_diff(expected: dict, found: dict, prefix: str = "") -> str:
     """``"a.b: expected X, found Y; ..."`` for the fields where two (nested) config dicts differ."""
     out = []
@@ -396,11 +424,12 @@ def _internvl2_5_4b() -> CollabVLAConfig:
     """InternVL2.5-4B: InternViT-300M-448px-V2_5 + Qwen2.5-3B-Instruct (values of its config.json).
 
     Needs ``backbone.pretrained_path`` pointing at a local folder in transformers' native InternVL layout
-    (``InternVLForConditionalGeneration``; convert the original checkpoint with transformers'
-    ``convert_internvl_weights_to_hf.py`` if needed). Nothing is ever fetched from a hub.
+    (``InternVLForConditionalGeneration``; convert the original release once with ``collabvla convert-backbone``).
+    Nothing is ever fetched from a hub. Built in bfloat16 (``--dtype float32`` to override).
     """
     return CollabVLAConfig(
         name="internvl2_5_4b",
+        dtype="bfloat16",
         image_size=448,
         num_act_queries=8,
         chunk_size=16,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
 from collabvla import CollabVLA
 from collabvla.cli import main
@@ -80,3 +81,16 @@ def test_no_tuning_stops_after_stage1(capsys, tmp_path, scene_data, config_file)
     argv2 = ["train", "--stage", "2", "--out", str(tmp_path / "s2"), "--init", str(s1 / "model")]
     assert main([*argv2, "--data", str(scene_data), "--steps", "1"]) == 2
     assert "'no_tuning' ablation has no stage 2" in _error_line(capsys)
+
+
+def test_dtype_flag_trains_in_bfloat16_and_stage_2_casts_a_float32_init(tmp_path, scene_data, config_file):
+    common = ["--data", str(scene_data), "--batch-size", "2", "--quiet", "--warmup-steps", "1", "--steps", "1"]
+    s1 = tmp_path / "s1"
+    assert main(["train", "--stage", "1", "--out", str(s1), "--config", str(config_file), *common]) == 0
+    s2 = tmp_path / "s2"
+    argv = ["train", "--stage", "2", "--out", str(s2), "--init", str(s1 / "model"), "--dtype", "bfloat16", *common]
+    assert main(argv) == 0
+    model = CollabVLA.from_pretrained(s2 / "model")
+    assert model.config.dtype == "bfloat16" and model.dtype == torch.bfloat16
+    assert model.ask_head.net[1].weight.dtype == torch.float32
+    assert json.loads((s2 / "run_config.json").read_text())["model"]["dtype"] == "bfloat16"

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from collabvla.cli_args import (
+    add_dtype,
     add_fault,
     add_human,
     add_human_timeout,
@@ -64,6 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="torch threads per worker (default 1; the held-out modes: torch's own default)",
     )
     add_quiet(parser)
+    add_dtype(parser)
     add_llm(parser)
     parser.add_argument(
         "--ask-threshold",
@@ -197,6 +199,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
             max_steps=s["max_steps"],
             ask_threshold=s["ask_threshold"],
             fault=s["fault"],
+            dtype=args.dtype,
         )
     except ValueError as exc:
         sys.stderr.write(f"{PROG}: error: {exc}\n")
@@ -241,7 +244,7 @@ def _load_model(args: argparse.Namespace):
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    return CollabVLA.from_pretrained(args.checkpoint)
+    return CollabVLA.from_pretrained(args.checkpoint, dtype=args.dtype)
 
 
 def _context_reflection(args: argparse.Namespace) -> int:

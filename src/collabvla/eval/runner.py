@@ -63,6 +63,7 @@ class EvalConfig:
     ask_threshold: float | None = None  # PolicyConfig.ask_threshold (None: the calibrated one, else the config's)
     # an injected fault in the policy's executed actions (collabvla.sim.faults: "drop", "drop2"); None: none
     fault: str | None = None
+    dtype: str | None = None  # the model's dtype (CollabVLAConfig.dtype); None: the checkpoint's
 
     def __post_init__(self) -> None:
         from collabvla.sim.names import TASKS
@@ -125,7 +126,7 @@ def load_worker(checkpoint: str | os.PathLike, config: EvalConfig, out_dir: str 
     torch.set_num_threads(config.threads)
     from collabvla.model.collabvla import CollabVLA
 
-    model = CollabVLA.from_pretrained(str(checkpoint)).eval()
+    model = CollabVLA.from_pretrained(str(checkpoint), dtype=config.dtype).eval()
     _WORKER = EvalWorker(str(checkpoint), config, Path(out_dir), model)
     return _WORKER
 

@@ -223,7 +223,7 @@ class ActionExpert(nn.Module):
         as one token when built with ``proprio_dim``); ignored when the memory is off. ``points``: ``"conv"``
         only, the pixels' keypoints when already located (``locate``), which are then not read again; ``goal``:
         with the goal reader, the goal code (``encode_goal``) the pixels are read under."""
-        latent = self.memory_in(latent_actions)
+        latent = self.memory_in(latent_actions.to(self.dtype))
         if self.memory_gate is not None:
             latent = torch.tanh(self.memory_gate) * latent
         memory = latent + self.memory_pos[None, : latent_actions.shape[1]]
@@ -247,12 +247,17 @@ class ActionExpert(nn.Module):
             obs = self.observation_in(observation.to(memory.dtype)) + self.observation_pos[None]
         return torch.cat([memory, obs], dim=1)
 
+    @property
+    def dtype(self) -> torch.dtype:
+        """The DiT's compute dtype (its parameters')."""
+        return self.action_in.weight.dtype
+
     def locate(self, pixels: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
         """The conv reader's keypoints (B, C, 2) of [NOW] pixels (B, 3, S, S) (``KeypointEncoder.locate``), under
         the goal code ``goal`` with the goal reader."""
         if not self.reads_pixels:
             raise ValueError("locate: needs action_expert.observation_encoder='conv' with the observation memory")
-        return self.keypoints.locate(pixels, goal)
+        return self.keypoints.locate(pixels.to(self.dtype), None if goal is None else goal.to(self.dtype))
 
     def denoise(
         self,
@@ -262,13 +267,17 @@ class ActionExpert(nn.Module):
         reflection: torch.Tensor | None,
     ) -> torch.Tensor:
         """The prediction (B*R, k, action_dim) of ``prediction_type`` for noisy chunks (B*R, k, action_dim) given
-        their chunks' built ``memory`` (B, M, d) (see ``memory``), R noisy copies per chunk (R = 1 when sampling)."""
-        d = self.config.hidden_size
-        x = self.action_in(noisy_actions) + self.action_pos[None]
-        x = x + self.time_mlp(timestep_embedding(timesteps, d))[:, None, :]
+        their chunks' built ``memory`` (B, M, d) (see ``memory``), R noisy copies per chunk (R = 1 when sampling).
+
+        The chunks and the prediction are float32 whatever the model's dtype: the diffusion state and L_diff stay
+        in float32, the DiT computes in its own dtype in between."""
+        d, dtype = self.config.hidden_size, self.dtype
+        x = self.action_in(noisy_actions.to(dtype)) + self.action_pos[None]
+        x = x + self.time_mlp(timestep_embedding(timesteps, d).to(dtype))[:, None, :]
+        reflection = None if reflection is None else reflection.to(dtype)
         for block in self.blocks:
             x = block(x, memory, reflection)
-        return self.action_out(self.norm_out(x))
+        return self.action_out(self.norm_out(x)).float()
 
     def forward(
         self,
@@ -327,6 +336,7 @@ class ActionExpert(nn.Module):
         ``points``, ``goal``: as in ``memory``.
         """
         scheduler = self.training_scheduler()
+        actions = actions.float()  # L_diff in float32 (``denoise``)
         b, r = actions.shape[0], self.config.noise_samples
         if noise is None:
             shape = (b, r, *actions.shape[1:])
@@ -375,9 +385,8 @@ class ActionExpert(nn.Module):
             raise ValueError(f"noise_scale: must be >= 0, got {noise_scale}")
         scheduler = self.sampling_scheduler(num_steps)
         b = latent_actions.shape[0]
-        dtype = self.action_in.weight.dtype
         x = torch.randn((b, self.chunk_size, self.action_dim), generator=generator, dtype=torch.float32)
-        x = (x * noise_scale).to(device=latent_actions.device, dtype=dtype)
+        x = (x * noise_scale).to(latent_actions.device)  # the diffusion state stays float32 (``denoise``)
         memory = self.memory(latent_actions, observation, proprio, goal=goal)  # once, reused by every denoising step
         for t in scheduler.timesteps:
             eps = self.denoise(x, t.expand(b).to(x.device), memory, reflection)

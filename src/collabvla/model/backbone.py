@@ -14,8 +14,9 @@ import torch
 from torch import nn
 from transformers import InternVLConfig, InternVLForConditionalGeneration, InternVLVisionConfig, Qwen2Config
 
-from collabvla.config import BackboneConfig, CollabVLAConfig
+from collabvla.config import BackboneConfig, CollabVLAConfig, torch_dtype
 from collabvla.errors import CheckpointError
+from collabvla.model.convert import is_original_layout
 
 
 def internvl_config(config: CollabVLAConfig, vocab_size: int) -> InternVLConfig:
@@ -51,18 +52,28 @@ def internvl_config(config: CollabVLAConfig, vocab_size: int) -> InternVLConfig:
 
 
 def build_backbone(config: CollabVLAConfig, vocab_size: int) -> InternVLForConditionalGeneration:
-    """Load the backbone from ``config.backbone.pretrained_path`` or build it randomly from the config."""
-    path = config.backbone.pretrained_path
+    """Load the backbone from ``config.backbone.pretrained_path`` or build it randomly from the config, in
+    ``config.dtype`` with ``backbone.attn_implementation`` (a 4B checkpoint is read straight into bfloat16, never
+    through a float32 copy). Gradient checkpointing is switched on by ``CollabVLA`` (it needs the experts)."""
+    b = config.backbone
+    path = b.pretrained_path
     if path is None:
-        return InternVLForConditionalGeneration(internvl_config(config, vocab_size))
+        hf_config = internvl_config(config, vocab_size)
+        hf_config._attn_implementation = b.attn_implementation  # propagates to the vision and text configs
+        return InternVLForConditionalGeneration(hf_config).to(torch_dtype(config.dtype))
     folder = Path(path)
+    if is_original_layout(folder):
+        raise CheckpointError(
+            f"backbone.pretrained_path={path!r} is InternVL's original release layout (InternVLChatModel); convert "
+            f"it once into transformers' native layout: collabvla convert-backbone {path} DST, then use DST"
+        )
     if not (folder / "config.json").is_file():
         raise CheckpointError(
             f"backbone.pretrained_path={path!r}: no config.json there; expected a local InternVL checkpoint in "
             "transformers' native layout (InternVLForConditionalGeneration)"
         )
     return InternVLForConditionalGeneration.from_pretrained(
-        folder, local_files_only=True, dtype=torch.float32
+        folder, local_files_only=True, dtype=torch_dtype(config.dtype), attn_implementation=b.attn_implementation
     )
 
 

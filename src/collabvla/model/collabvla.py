@@ -17,6 +17,7 @@ module.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from dataclasses import dataclass, field
@@ -31,12 +32,20 @@ from torch import nn
 from transformers import DynamicCache
 
 from collabvla.calibration import AskCalibration, load_ask_calibration
-from collabvla.config import CollabVLAConfig, config_diff
+from collabvla.config import CollabVLAConfig, config_diff, torch_dtype
 from collabvla.errors import CheckpointError, InputError
 from collabvla.io import atomic_folder
 from collabvla.model.action_expert import ActionExpert
 from collabvla.model.backbone import TokenTable, build_backbone, patches_per_image, tokens_per_image
-from collabvla.model.experts import CONTROL, REFLECTION, SHARED, RoutingContext, inject_gated_lora, routing
+from collabvla.model.experts import (
+    CONTROL,
+    REFLECTION,
+    SHARED,
+    RoutingContext,
+    checkpoint_contexts,
+    inject_gated_lora,
+    routing,
+)
 from collabvla.model.heads import LOCALISATION_CLASSES, ActQueries, AskHead, LocalisationHead, ProprioEncoder
 from collabvla.model.observation_encoder import keypoint_loss
 from collabvla.model.processor import IGNORE_INDEX, CollabProcessor, Sample
@@ -140,6 +149,14 @@ class CollabVLA(nn.Module):
         # Whether L_ask (eq. 8) has trained the ask head: False for what stages 0 and 1 write, True for stage 2's,
         # None for a model built in code. CollabPolicy does not ask with an untrained head by default.
         self.ask_head_trained: bool | None = None
+        self.to(torch_dtype(config.dtype))  # what we added is built in float32; the backbone already is in dtype
+        # q^t is a probability compared with a threshold, and stage 0's head a loss over every patch: both float32
+        self.ask_head.float()
+        self.localisation_head.float()
+        if config.backbone.gradient_checkpointing:
+            self.backbone.activation_checkpointing_enable(
+                activation_checkpointing_kwargs={"use_reentrant": False, "context_fn": checkpoint_contexts}
+            )
         self.stage = 0
         self.set_stage(1)
 
@@ -229,13 +246,19 @@ class CollabVLA(nn.Module):
             feats = pixel_values.new_zeros(0, self.processor.tokens_per_image, self.hidden_size)
             patches = pixel_values.new_zeros(0, self.num_patches, self.backbone.config.vision_config.hidden_size)
         else:
-            out = self.backbone.model.get_image_features(pixel_values=pixel_values.to(self.device))
+            pixels = pixel_values.to(device=self.device, dtype=self.dtype)
+            out = self.backbone.model.get_image_features(pixel_values=pixels)
             feats, patches = out.pooler_output, out.last_hidden_state[:, -self.num_patches :]
         return (feats, patches) if with_patches else feats
 
     @property
     def device(self) -> torch.device:
         return self.act_queries.embedding.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The compute dtype (``config.dtype``); the ask head alone stays in float32."""
+        return self.act_queries.embedding.dtype
 
     def embed(self, input_ids: torch.Tensor, image_features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         """Token embeddings with image slots, the proprio slot and the [ACT] slots filled in."""
@@ -392,7 +415,7 @@ class CollabVLA(nn.Module):
             return diff, diff.new_zeros(())
         if "frame_keypoints" not in batch:
             raise InputError("batch: loss.keypoints > 0 needs 'frame_keypoints' (the extra frames' keypoint targets)")
-        return diff, keypoint_loss(points, batch["frame_keypoints"].to(dev))
+        return diff, keypoint_loss(points.float(), batch["frame_keypoints"].to(dev).float())
 
     def goal_code(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor | None:
         """The goal reader's code (B, goal_reader_dim) of goal-reader token ids and mask (B, L)
@@ -698,12 +721,16 @@ class CollabVLA(nn.Module):
         *,
         expect_config: CollabVLAConfig | None = None,
         with_calibration: bool = True,
+        dtype: str | None = None,
     ) -> CollabVLA:
         """Load a folder written by ``save_pretrained``; never half-loads (errors name the file and problem).
 
         An ``ask_calibration.json`` in the folder (``collabvla calibrate``) becomes ``model.ask_calibration``; one
         made for other weights raises ``CheckpointError``. ``with_calibration=False`` leaves it unread (``None``),
         as ``collabvla calibrate`` does before it writes a new one.
+
+        ``dtype`` ("float32" / "bfloat16"; ``CollabVLAConfig.dtype``) builds the model in that dtype whatever the
+        checkpoint was saved in (default: the saved config's, or ``expect_config``'s); the weights are cast on load.
         """
         folder = Path(directory)
         if not folder.is_dir():
@@ -716,6 +743,9 @@ class CollabVLA(nn.Module):
             meta = json.loads((folder / META_FILE).read_text())
         except (json.JSONDecodeError, ValueError) as exc:
             raise CheckpointError(f"checkpoint {str(folder)!r}: unreadable {CONFIG_FILE}/{META_FILE}: {exc}") from None
+        dtype = dtype or (expect_config.dtype if expect_config is not None else None)
+        if dtype is not None and dtype != config.dtype:
+            config = dataclasses.replace(config, dtype=dtype)
         if expect_config is not None and config != expect_config:
             diff = config_diff(expect_config.to_dict(), config.to_dict())
             raise CheckpointError(f"checkpoint {str(folder)!r} has another config: {diff}")

@@ -68,6 +68,21 @@ def routing(ctx: RoutingContext) -> Iterator[RoutingContext]:
         _ROUTING.reset(token)
 
 
+def checkpoint_contexts() -> tuple[contextlib.AbstractContextManager, contextlib.AbstractContextManager]:
+    """``context_fn`` of ``torch.utils.checkpoint`` (non-reentrant) for the gated decoder layers.
+
+    Gradient checkpointing re-runs a layer's ``forward`` in the backward pass, after ``routing(ctx)`` has exited
+    and after later layers moved ``ctx.current``. This takes the routing as it is when the layer first runs (its
+    gate already computed by ``_gate_hook``, which stays outside the checkpoint) and re-enters it for the
+    recomputation, so the recomputed layer mixes its experts exactly as the original forward did.
+    """
+    ctx = _ROUTING.get()
+    if ctx is None:
+        return contextlib.nullcontext(), contextlib.nullcontext()
+    frozen = RoutingContext(ctx.mode, ctx.context_mask, dict(ctx.lambdas), ctx.current)
+    return contextlib.nullcontext(), routing(frozen)
+
+
 class LoRA(nn.Module):
     """One low-rank expert ``alpha * B A`` (A: r x d_in, B: d_out x r; B starts at zero)."""
 

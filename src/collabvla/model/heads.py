@@ -52,7 +52,7 @@ class AskHead(nn.Module):
 
     def forward(self, pooled_reflection: torch.Tensor) -> torch.Tensor:
         """Ask logits (B,) from pooled reflection states (B, d); the input is detached here."""
-        return self.net(pooled_reflection.detach()).squeeze(-1)
+        return self.net(pooled_reflection.detach().to(self.net[1].weight.dtype)).squeeze(-1)
 
 
 class LocalisationHead(nn.Module):

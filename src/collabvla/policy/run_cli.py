@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from collabvla.cli_args import (
+    add_dtype,
     add_human,
     add_human_timeout,
     add_llm,
@@ -48,6 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="actions executed per chunk (default: the checkpoint's config.execute_steps, its [PAST] gap)",
     )
     parser.add_argument("--max-steps", type=positive_int, default=None, help="cap on control steps (default: none)")
+    add_dtype(parser)
     parser.add_argument(
         "--ask-threshold",
         type=probability,
@@ -76,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
             llm_url=args.llm_url,
             llm_model=args.llm_model,
             ask_threshold=args.ask_threshold,
+            dtype=args.dtype,
         )
     except ValueError as exc:
         return usage_error(PROG, str(exc))

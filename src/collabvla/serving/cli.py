@@ -9,7 +9,7 @@ import os
 import sys
 from pathlib import Path
 
-from collabvla.cli_args import non_negative_float, port, positive_float, positive_int
+from collabvla.cli_args import add_dtype, non_negative_float, port, positive_float, positive_int
 
 API_KEY_ENV = "COLLABVLA_API_KEY"
 
@@ -36,6 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="inference threads sharing the model (default 1: requests queue in order)",
     )
     parser.add_argument("--threads", type=positive_int, default=1, help="torch intra-op threads (default 1)")
+    add_dtype(parser)
     parser.add_argument(
         "--drain-timeout",
         type=non_negative_float,
@@ -87,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     try:
-        model = CollabVLA.from_pretrained(checkpoint)
+        model = CollabVLA.from_pretrained(checkpoint, dtype=args.dtype)
     except ValueError as exc:  # the project's CheckpointError is a ValueError naming what is wrong
         return _fail(str(exc))
     model.eval()

@@ -26,7 +26,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from collabvla.cli_args import add_ablation, add_quiet
+from collabvla.cli_args import add_ablation, add_dtype, add_quiet
 from collabvla.cli_args import non_negative_int as _non_negative_int
 from collabvla.cli_args import positive_float as _positive_float
 from collabvla.cli_args import positive_int as _positive_int
@@ -80,6 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default=None, help="model preset (stage 1 default: tiny)")
     parser.add_argument("--config", default=None, metavar="FILE", help="model config JSON (instead of --preset)")
     add_ablation(parser, None)
+    add_dtype(parser, "the model's parameter dtype (model.dtype; default float32; a checkpoint's weights are cast)")
     parser.add_argument(
         "--init", default=None, metavar="CKPT", help="start from this model checkpoint (stage 2: required)"
     )
@@ -314,6 +315,8 @@ def _model_config(
         if args.backbone is not None:
             config = with_backbone(config, args.backbone)
         config = apply_overrides(config, overrides, prefix="model")
+    if args.dtype is not None:  # also on resume and --init: the weights are cast on load (CollabVLA.from_pretrained)
+        config = dataclasses.replace(config, dtype=args.dtype)
     check_stage(config, stage)
     return config
 
@@ -396,6 +399,7 @@ def _matching_config(
     if wanted is None and not overrides:
         return saved
     wanted = apply_overrides(_with_dims(wanted or saved, dims_of(saved)), overrides, prefix="model")
+    saved = dataclasses.replace(saved, dtype=wanted.dtype)  # a dtype is a cast on load, not another model
     if wanted != saved:
         raise CheckpointError(
             f"checkpoint {str(checkpoint)!r} has another config than the flags ask for: "
