@@ -169,7 +169,7 @@ def test_state_does_not_leak_between_episodes(live_model):
     reused = [policy.step(_obs(live_model.config, i)) for i in range(3)]
     fresh, _ = _run(live_model, PolicyConfig())
     _same(reused, fresh, atol=0)
-    assert policy.stats == {"steps": 3, "asks": 0, "reflections": 3}
+    assert policy.stats == {"steps": 3, "asks": 0, "reflections": 3, "control_steps": 0, "stalls": 0}
 
 
 def test_policies_in_threads_keep_their_own_state(live_model):

@@ -52,3 +52,20 @@ def test_tip_alone_is_an_answer_and_reset_alone_is_a_reset() -> None:
     assert decode_request(msgpack_numpy.packb({"tip_point": [3, 4]}), SPEC, LIMIT).kind == "answer"
     req = decode_request(msgpack_numpy.packb({"reset": True, "prompt": "go"}), SPEC, LIMIT)
     assert req.kind == "reset" and req.reset
+
+
+def test_real_time_chunking_keys_decode_and_are_checked() -> None:
+    committed = np.full((3, SPEC.action_dim), 0.2, np.float32)
+    msg = observation(executed_actions=2, committed_actions=committed, frozen_steps=2)
+    req = decode_request(msgpack_numpy.packb(msg), SPEC, LIMIT)
+    assert req.executed_actions == 2 and req.frozen_steps == 2
+    np.testing.assert_array_equal(req.committed_actions, committed)
+    bad = [({"executed_actions": -1}, "executed_actions"), ({"executed_actions": True}, "executed_actions"),
+           ({"committed_actions": np.zeros((3, 2))}, "committed_actions"),
+           ({"committed_actions": np.zeros((SPEC.chunk_size + 1, SPEC.action_dim))}, "committed_actions"),
+           ({"committed_actions": committed, "frozen_steps": 4}, "frozen_steps"),
+           ({"frozen_steps": 1}, "frozen_steps")]
+    for extra, field in bad:
+        with pytest.raises(ProtocolError) as info:
+            decode_request(msgpack_numpy.packb(observation(**extra)), SPEC, LIMIT)
+        assert (info.value.code, info.value.field) == ("bad_value", field)

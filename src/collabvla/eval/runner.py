@@ -210,10 +210,11 @@ def run_episode(
         instruction = obs["instruction"]
         policy.reset(instruction)
         frames: list[np.ndarray] = []
-        done = False
+        done, ran = False, None
         while not done:
             tip = on_frame(instruction, obs["image"]) if on_frame is not None else None
-            res = policy.step(_observation(obs, tip))
+            res = policy.step(_observation(obs, tip, ran))  # ``ran``: the policy's clock, from what really ran
+            ran = 0
             max_ask = max(max_ask, float(res.ask_probability))
             if on_step is not None:
                 on_step(policy.stats["steps"], res)
@@ -229,6 +230,7 @@ def run_episode(
                 if inject is not None:
                     action = inject(action, bool(action[-1] < 0) and env.unwrapped.carried_object() is not None)
                 obs, _, terminated, truncated, info = env.step(action)
+                ran += 1
                 if cfg.video:
                     frames.append(_caption(env.render(), res.reflection, res.question, res.human_reply))
                 if terminated or truncated or (cfg.max_steps is not None and info["elapsed_steps"] >= cfg.max_steps):
@@ -272,19 +274,21 @@ def _injector(fault: str | None, seed: int) -> DropInjector | None:
     return DropInjector.for_fault(fault, np.random.default_rng([int(seed), FAULT_SEED]))
 
 
-def _observation(obs: dict, tip: Any):
-    """The policy's observation of an env observation, with a volunteered ``HumanReply`` tip if any."""
+def _observation(obs: dict, tip: Any, executed: int | None = None):
+    """The policy's observation of an env observation, with a volunteered ``HumanReply`` tip if any and the
+    number of actions that ran since the last one (``Observation.executed_actions``)."""
     from collabvla.policy.human import CUE_ONLY_TIP
     from collabvla.policy.types import Observation
 
     if tip is None:
-        return Observation(image=obs["image"], proprio=obs["proprio"])
+        return Observation(image=obs["image"], proprio=obs["proprio"], executed_actions=executed)
     marked = tip.draw(obs["image"])
     return Observation(
         image=obs["image"],
         proprio=obs["proprio"],
         goal_images=() if marked is None else (marked,),
         human_tip=tip.text or CUE_ONLY_TIP,
+        executed_actions=executed,
     )
 
 

@@ -375,20 +375,70 @@ class ActionExpert(nn.Module):
         proprio: torch.Tensor | None = None,
         noise_scale: float = 1.0,
         goal: torch.Tensor | None = None,
+        prefix: torch.Tensor | None = None,
+        prefix_weights: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """An action chunk (B, k, action_dim) in normalised units, from Gaussian noise by DDIM (``goal``: as in
         ``memory``).
 
         ``noise_scale`` multiplies the initial noise x_T (1: the sampler as trained; 0: every call starts from
-        the same x_T = 0, so the chunk is a deterministic function of the conditioning, as a regressor's is)."""
+        the same x_T = 0, so the chunk is a deterministic function of the conditioning, as a regressor's is).
+
+        ``prefix`` (B, n, action_dim), n <= k, with ``prefix_weights`` (n,) in [0, 1]: inpainting for real-time
+        chunking (``policy.rtc``). At every denoising step the predicted clean chunk x0 is pulled towards the
+        prefix row by row, x0 <- w x0_prefix + (1 - w) x0, before the DDIM update, so later steps denoise a chunk
+        consistent with it; rows of weight 1 (the committed actions) are the prefix exactly in the result."""
         if noise_scale < 0:
             raise ValueError(f"noise_scale: must be >= 0, got {noise_scale}")
         scheduler = self.sampling_scheduler(num_steps)
         b = latent_actions.shape[0]
         x = torch.randn((b, self.chunk_size, self.action_dim), generator=generator, dtype=torch.float32)
         x = (x * noise_scale).to(latent_actions.device)  # the diffusion state stays float32 (``denoise``)
+        guide = None if prefix is None else self._inpainting(prefix, prefix_weights, x)
         memory = self.memory(latent_actions, observation, proprio, goal=goal)  # once, reused by every denoising step
         for t in scheduler.timesteps:
-            eps = self.denoise(x, t.expand(b).to(x.device), memory, reflection)
-            x = scheduler.step(eps, t, x).prev_sample
+            out = self.denoise(x, t.expand(b).to(x.device), memory, reflection)
+            if guide is not None:
+                out = self._pull_towards(out, t, x, scheduler, *guide)
+            x = scheduler.step(out, t, x).prev_sample
+        if guide is not None:  # committed rows exactly (the last step's x0 already is, up to float rounding)
+            target, weight = guide
+            x = torch.where(weight >= 1.0, target, x)
         return x.clamp(-1.0, 1.0)
+
+    def _inpainting(
+        self, prefix: torch.Tensor, weights: torch.Tensor | None, like: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(target chunk (B, k, a), row weights (1, k, 1)) of a prefix: rows past the prefix weigh 0."""
+        b, k, a = like.shape
+        n = prefix.shape[1]
+        if prefix.ndim != 3 or prefix.shape[0] != b or prefix.shape[2] != a or n > k:
+            raise ValueError(f"prefix: expected ({b}, <= {k}, {a}), got {tuple(prefix.shape)}")
+        w = torch.ones(n) if weights is None else torch.as_tensor(weights, dtype=torch.float32).flatten()
+        if w.shape[0] != n or bool((w < 0).any() or (w > 1).any()):
+            raise ValueError(f"prefix_weights: expected {n} weights in [0, 1], got {tuple(w.shape)}")
+        target = like.new_zeros(b, k, a)
+        target[:, :n] = prefix.to(like)
+        weight = like.new_zeros(1, k, 1)
+        weight[0, :n, 0] = w.to(like)
+        return target, weight
+
+    def _pull_towards(
+        self, out: torch.Tensor, t: torch.Tensor, x: torch.Tensor, scheduler: DDIMScheduler,
+        target: torch.Tensor, weight: torch.Tensor,
+    ) -> torch.Tensor:
+        """The DiT's output with its implied clean chunk x0 moved towards ``target`` by ``weight`` (any
+        ``prediction_type``: x0 is read from the output and the output rebuilt from the new x0)."""
+        alpha = scheduler.alphas_cumprod[int(t)].to(x)
+        a, s = alpha.sqrt(), (1 - alpha).sqrt()
+        kind = self.config.prediction_type
+        if kind == "sample":
+            return weight * target + (1 - weight) * out
+        if kind == "epsilon":
+            x0 = (x - s * out) / a
+            x0 = weight * target + (1 - weight) * x0
+            return (x - a * x0) / s
+        x0 = a * x - s * out  # v-prediction: v = a eps - s x0, x = a x0 + s eps
+        x0 = weight * target + (1 - weight) * x0
+        eps = (x - a * x0) / s
+        return a * eps - s * x0

@@ -8,6 +8,8 @@ checkpoint in transformers' layout) or builds a randomly initialised one from th
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -51,6 +53,17 @@ def internvl_config(config: CollabVLAConfig, vocab_size: int) -> InternVLConfig:
     )
 
 
+@contextlib.contextmanager
+def default_dtype(dtype: torch.dtype) -> Iterator[None]:
+    """Build modules with floating-point parameters of ``dtype`` (torch's default dtype, restored after)."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(previous)
+
+
 def build_backbone(config: CollabVLAConfig, vocab_size: int) -> InternVLForConditionalGeneration:
     """Load the backbone from ``config.backbone.pretrained_path`` or build it randomly from the config, in
     ``config.dtype`` with ``backbone.attn_implementation`` (a 4B checkpoint is read straight into bfloat16, never
@@ -60,7 +73,8 @@ def build_backbone(config: CollabVLAConfig, vocab_size: int) -> InternVLForCondi
     if path is None:
         hf_config = internvl_config(config, vocab_size)
         hf_config._attn_implementation = b.attn_implementation  # propagates to the vision and text configs
-        return InternVLForConditionalGeneration(hf_config).to(torch_dtype(config.dtype))
+        with default_dtype(torch_dtype(config.dtype)):  # allocated in dtype: a 4B model never exists in float32
+            return InternVLForConditionalGeneration(hf_config)
     folder = Path(path)
     if is_original_layout(folder):
         raise CheckpointError(

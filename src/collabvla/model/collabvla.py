@@ -626,12 +626,16 @@ class CollabVLA(nn.Module):
         proprio: torch.Tensor | None = None,
         noise_scale: float = 1.0,
         goal_text: str | None = None,
+        prefix: torch.Tensor | None = None,
+        prefix_weights: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """An action chunk (k, action_dim), normalised, from the DiT conditioned on z and the reflection.
         ``observation``: the current frame as the observation memory reads it (``observation_input``: its patch
         features (num_patches, d_vision) or its pixels (3, S, S)); ``proprio`` (proprio_dim,), normalised, which
         the conv memory also reads; ``noise_scale``: the sampler's initial noise (``ActionExpert.sample``);
-        ``goal_text``: what the goal reader reads (``prompts.reader_goal``), required when the model has one."""
+        ``goal_text``: what the goal reader reads (``prompts.reader_goal``), required when the model has one;
+        ``prefix`` (n, action_dim), normalised, and ``prefix_weights`` (n,): the inpainted start of the chunk
+        (real-time chunking; ``ActionExpert.sample``)."""
         goal = None
         if self.action_expert.reads_goal:
             if goal_text is None:
@@ -642,7 +646,8 @@ class CollabVLA(nn.Module):
         state = None if proprio is None else torch.as_tensor(proprio, dtype=torch.float32, device=self.device)[None]
         return self.action_expert.sample(
             latent[None], film, generator=generator, num_steps=num_steps, observation=obs, proprio=state,
-            noise_scale=noise_scale, goal=goal,
+            noise_scale=noise_scale, goal=goal, prefix=None if prefix is None else prefix[None].to(self.device),
+            prefix_weights=prefix_weights,
         )[0]
 
     @torch.no_grad()

@@ -28,8 +28,21 @@ class PolicyConfig:
     # Ask when p(ask) >= this. None: the checkpoint's calibrated threshold (`collabvla calibrate`), else the model
     # config's ask_threshold (collabvla.calibration.resolve_ask_threshold); a number here wins over both.
     ask_threshold: float | None = None
+    # select_action's execution (policy/rtc.py): "off" computes each chunk when the last one's execute_steps ran;
+    # "naive" computes the next one in a background thread while the current one runs; "rtc" also inpaints it to
+    # agree with the actions that run meanwhile (real-time chunking). The ensemble is not applied in async modes.
+    async_chunks: str = "off"
+    # Simulation: each chunk becomes available exactly this many control steps after its observation (None: when
+    # the background thread is done, in real time).
+    simulated_delay: int | None = None
 
     def __post_init__(self) -> None:
+        from collabvla.policy.rtc import ASYNC_MODES
+
+        if self.async_chunks not in ASYNC_MODES:
+            raise ValueError(f"async_chunks must be one of {ASYNC_MODES}, got {self.async_chunks!r}")
+        if self.simulated_delay is not None and self.simulated_delay < 0:
+            raise ValueError(f"simulated_delay must be >= 0 or None, got {self.simulated_delay}")
         if self.reflect_every < 1:
             raise ValueError(f"reflect_every must be >= 1, got {self.reflect_every}")
         if self.execute_steps is not None and self.execute_steps < 1:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import threading
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,6 +38,7 @@ from collabvla.model.processor import check_image, check_vector
 from collabvla.policy.config import PolicyConfig, resolve_execute_steps
 from collabvla.policy.ensemble import ActionEnsemble
 from collabvla.policy.human import CUE_ONLY_TIP, HumanReply
+from collabvla.policy.rtc import ActionQueue, rtc_weights
 from collabvla.policy.types import Human, Observation, StepResult
 from collabvla.prompts import reader_goal
 
@@ -84,6 +86,8 @@ class CollabPolicy:
         self.asks = may_ask(model.config.use_ask, model.ask_head_trained, self.config.ask_threshold is not None)
         # the env steps between two calls: the ensemble's clock, and the [PAST] gap the model was trained on
         self.execute_steps = resolve_execute_steps(model.config, self.config.execute_steps)
+        self._queue = ActionQueue(self)  # select_action's chunks (policy/rtc.py)
+        self._gap_warned = False
 
     # ------------------------------------------------------------------ episode
     def reset(self, instruction: str, goal_images: tuple[np.ndarray, ...] | list[np.ndarray] = ()) -> None:
@@ -91,6 +95,7 @@ class CollabPolicy:
         if not isinstance(instruction, str) or (not instruction.strip() and not goal_images):
             raise ValueError("instruction: expected a non-empty string (or goal images)")
         goals = [check_image(g, f"goal_images[{i}]") for i, g in enumerate(goal_images)]
+        self._queue.reset()  # waits for a chunk still being computed (outside the lock: that thread takes it)
         with self._lock:
             self._state = _EpisodeState(instruction=instruction.strip(), goal_images=goals)
             self._ensemble.reset()
@@ -98,23 +103,75 @@ class CollabPolicy:
             if goals:
                 self._state.goal_features = self._encode(goals)
 
+    def close(self) -> None:
+        """Wait for a chunk still being computed in the background (``async_chunks``); the policy stays usable."""
+        self._queue.close()
+
     @property
     def stats(self) -> dict[str, int]:
-        """Counts of the current episode: steps, asks, reflections decoded."""
+        """Counts of the current episode: steps, asks, reflections decoded, and (``select_action``) control steps
+        and stalls (steps that waited for a chunk)."""
         st = self._state
-        return {"steps": st.step, "asks": st.num_asks, "reflections": st.num_reflections}
+        return {"steps": st.step, "asks": st.num_asks, "reflections": st.num_reflections,
+                "control_steps": self._queue.clock, "stalls": self._queue.stalls}
 
-    # ------------------------------------------------------------------ one step
-    @torch.no_grad()
-    def step(self, obs: Observation) -> StepResult:
+    @property
+    def delay_estimate(self) -> int:
+        """The measured inference delay in control steps (``select_action`` with ``async_chunks``)."""
+        return self._queue.delay_estimate
+
+    @property
+    def last_result(self) -> StepResult | None:
+        """The ``StepResult`` of the chunk ``select_action`` hands out from (reflection, asks, timing)."""
+        return self._queue.last_result
+
+    # ------------------------------------------------------------------ one action, one chunk, one step
+    def select_action(self, obs: Observation) -> np.ndarray:
+        """The action to execute now (robot units, (action_dim,)): one call per control step; the policy counts
+        the actions that ran and computes chunks as ``PolicyConfig.async_chunks`` says (``policy.rtc``)."""
         self._validate(obs)
-        with self._lock:
-            return self._step(obs)
+        return self._queue.next(obs)
 
-    def _step(self, obs: Observation) -> StepResult:
+    def predict_action_chunk(self, obs: Observation) -> np.ndarray:
+        """The action chunk (chunk_size, action_dim) for ``obs`` (``step(obs).actions``)."""
+        return self.step(obs).actions
+
+    @torch.no_grad()
+    def step(self, obs: Observation, *, committed: np.ndarray | None = None, frozen: int = 0) -> StepResult:
+        """One reflect-ask/act step. ``committed`` (n, action_dim), robot units: the previous chunk's actions that
+        have not run yet, aligned with the new chunk's steps, to inpaint (real-time chunking, ``policy.rtc``): the
+        first ``frozen`` are reproduced exactly, the rest pull the new chunk with decaying weights."""
+        self._validate(obs)
+        prefix = self._prefix(committed, frozen)
+        with self._lock:
+            return self._step(obs, prefix)
+
+    def _prefix(
+        self, committed: np.ndarray | None, frozen: int
+    ) -> tuple[torch.Tensor, np.ndarray, np.ndarray] | None:
+        """(normalised target, its RTC weights, the frozen rows in robot units) of ``step``'s committed actions."""
+        if committed is None:
+            if frozen:
+                raise ValueError("frozen: needs the committed actions")
+            return None
+        a = np.asarray(committed, dtype=np.float32)
+        k, dim = self.model.config.chunk_size, self.model.config.action_dim
+        if a.ndim != 2 or a.shape[1] != dim or not 1 <= a.shape[0] or not np.isfinite(a).all():
+            raise ValueError(f"committed: expected finite (n, {dim}) actions, got shape {a.shape}")
+        a = a[:k]
+        if not 0 <= frozen <= a.shape[0]:
+            raise ValueError(f"frozen: expected 0..{a.shape[0]} (the committed rows), got {frozen}")
+        normalised = self._action_stats.normalize(a) if self._action_stats else a
+        return torch.as_tensor(np.clip(normalised, -1.0, 1.0)), rtc_weights(frozen, a.shape[0]), a[:frozen]
+
+    def _step(self, obs: Observation, prefix: tuple[torch.Tensor, np.ndarray, np.ndarray] | None = None) -> StepResult:
         st, cfg = self._state, self.config
         if not st.instruction and not st.goal_images and not obs.goal_images:
             raise ValueError("instruction: call reset(instruction) before step()")
+        if st.step > 0:  # the clock: how many actions of the last chunk ran before this frame
+            executed = self.execute_steps if obs.executed_actions is None else obs.executed_actions
+            self._check_gap(executed)
+            st.time += executed
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
         pixels = self.model.processor.pixels([obs.image])
@@ -159,19 +216,22 @@ class CollabPolicy:
             st.latent, st.pooled, self._generator, cfg.diffusion_steps,
             None if observation is None else observation[0], proprio, noise_scale=cfg.noise_scale,
             goal_text=reader_goal(st.instruction, " ".join(st.tips) or None),
+            prefix=None if prefix is None else prefix[0], prefix_weights=None if prefix is None else prefix[1],
         )
         actions = actions.float().cpu().numpy()
         timing["dit"] = time.perf_counter() - t
         t = time.perf_counter()
-        if cfg.ensemble:
+        if cfg.ensemble and cfg.async_chunks == "off":  # async chunks are joined by RTC, not blended
             actions = self._ensemble(actions, st.time)
         timing["ensemble"] = time.perf_counter() - t
         st.past_features, st.past_image = now, obs.image
         st.step += 1
-        st.time += self.execute_steps
         timing["total"] = time.perf_counter() - t0
+        actions = self._unnormalise(actions)
+        if prefix is not None:  # the committed rows as given, bit for bit (the sampler matched them in [-1, 1])
+            actions[: len(prefix[2])] = prefix[2]
         return StepResult(
-            actions=self._unnormalise(actions),
+            actions=actions,
             reflection=st.reflection_text,
             asked=asked,
             question=question,
@@ -234,9 +294,24 @@ class CollabPolicy:
         feats = self._encode([image])
         st.goal_features = feats if st.goal_features is None else torch.cat([st.goal_features, feats])
 
+    def _check_gap(self, executed: int) -> None:
+        """Warn once when the [PAST] frame is not as far back as in the checkpoint's training samples."""
+        trained = self.model.config.execute_steps
+        if executed != trained and not self._gap_warned and self.config.async_chunks == "off":
+            self._gap_warned = True
+            warnings.warn(
+                f"{executed} actions ran between two steps, but this checkpoint was trained with [PAST] {trained} "
+                f"env steps before [NOW] (config.execute_steps={trained}): its [PAST] frame now means something "
+                "else (select_action keeps the two equal)",
+                stacklevel=3,
+            )
+
     def _validate(self, obs: Observation) -> None:
         if not isinstance(obs, Observation):
             raise ValueError(f"obs: expected an Observation, got {type(obs).__name__}")
+        n = obs.executed_actions
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0):
+            raise ValueError(f"executed_actions: expected an int >= 0 or None, got {n!r}")
         check_image(obs.image, "image")
         check_vector(obs.proprio, "proprio", self.model.config.proprio_dim)
         for i, g in enumerate(obs.goal_images):

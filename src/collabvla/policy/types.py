@@ -15,13 +15,16 @@ class Observation:
     ``image`` is the current RGB frame (H x W x 3, uint8); ``proprio`` the robot state (float vector of the
     config's ``proprio_dim``). ``goal_images`` are optional images of the multimodal goal (each H x W x 3
     uint8); ``human_tip`` an optional hint the human volunteers this step. The policy keeps the past frame
-    itself, so an observation never carries it.
+    itself, so an observation never carries it. ``executed_actions``: how many actions of the chunk the previous
+    ``step`` returned ran before this frame (the policy's clock: the ensemble's timesteps and the ``[PAST]`` gap);
+    None: the policy's ``execute_steps``. ``select_action`` fills it in itself.
     """
 
     image: np.ndarray
     proprio: np.ndarray
     goal_images: tuple[np.ndarray, ...] = ()
     human_tip: str | None = None
+    executed_actions: int | None = None
 
 
 @dataclass

@@ -26,7 +26,8 @@ WRIST_IMAGE_KEY = "observation/wrist_image"
 STATE_KEY = "observation/state"
 PROMPT_KEY = "prompt"
 ALIASES = {"image": IMAGE_KEY, "proprio": STATE_KEY, "instruction": PROMPT_KEY}
-OUR_KEYS = ("goal_images", "human_tip", "tip_point", "tip_box", "reset", "request_id")
+OUR_KEYS = ("goal_images", "human_tip", "tip_point", "tip_box", "reset", "request_id", "executed_actions",
+            "committed_actions", "frozen_steps")
 KNOWN_KEYS = frozenset((IMAGE_KEY, WRIST_IMAGE_KEY, STATE_KEY, PROMPT_KEY, *ALIASES, *OUR_KEYS))
 MAX_GOAL_IMAGES = 8
 MAX_TEXT_CHARS = 4000
@@ -86,6 +87,11 @@ class Request:
     cue: VisualCue | None = None
     reset: bool = False
     request_id: str | int | None = None
+    # the client's execution clock and real-time chunking (policy/rtc.py): how many actions of the last chunk ran,
+    # the last chunk's actions that will run while this one is computed, and how many of them surely will
+    executed_actions: int | None = None
+    committed_actions: np.ndarray | None = None
+    frozen_steps: int = 0
 
     @property
     def kind(self) -> Literal["step", "answer", "reset"]:
@@ -137,6 +143,7 @@ def decode_request(message: bytes | str, spec: ObservationSpec, max_bytes: int) 
         req.cue = VisualCue("point", _coords(raw["tip_point"], "tip_point", 2))
     if raw.get("tip_box") is not None:
         req.cue = VisualCue("box", _coords(raw["tip_box"], "tip_box", 4))
+    _chunking(raw, req, spec)
     if "reset" in raw:
         if not isinstance(raw["reset"], bool):
             raise ProtocolError("bad_value", f"expected true or false, got {type(raw['reset']).__name__}", "reset")
@@ -181,6 +188,32 @@ def _state(value: Any, spec: ObservationSpec) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise ProtocolError("bad_state", "contains NaN or inf", STATE_KEY)
     return arr
+
+
+def _count(value: Any, field: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+        raise ProtocolError("bad_value", f"expected an int >= 0, got {value!r}", field)
+    return int(value)
+
+
+def _chunking(raw: dict[str, Any], req: Request, spec: ObservationSpec) -> None:
+    """``executed_actions``, ``committed_actions`` and ``frozen_steps`` (real-time chunking on the client side)."""
+    if raw.get("executed_actions") is not None:
+        req.executed_actions = _count(raw["executed_actions"], "executed_actions")
+    if raw.get("committed_actions") is not None:
+        arr = np.asarray(raw["committed_actions"]) if isinstance(raw["committed_actions"], list | np.ndarray) else None
+        if (arr is None or arr.dtype.kind not in "fiu" or arr.ndim != 2 or arr.shape[1] != spec.action_dim
+                or not 1 <= arr.shape[0] <= spec.chunk_size or not np.isfinite(arr).all()):
+            got = f"{arr.dtype} {tuple(arr.shape)}" if arr is not None else type(raw["committed_actions"]).__name__
+            raise ProtocolError("bad_value", f"expected finite (n <= {spec.chunk_size}, {spec.action_dim}) actions, "
+                                f"got {got}", "committed_actions")
+        req.committed_actions = arr.astype(np.float32)
+    if raw.get("frozen_steps") is not None:
+        req.frozen_steps = _count(raw["frozen_steps"], "frozen_steps")
+        n = 0 if req.committed_actions is None else len(req.committed_actions)
+        if req.frozen_steps > n:
+            raise ProtocolError("bad_value", f"{req.frozen_steps} frozen steps but {n} committed actions",
+                                "frozen_steps")
 
 
 def _text(value: Any, field: str) -> str:

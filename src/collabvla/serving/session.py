@@ -29,7 +29,7 @@ class PolicyLike(Protocol):
 
     def reset(self, instruction: str, goal_images: tuple[np.ndarray, ...] = ()) -> None: ...
 
-    def step(self, obs: Observation) -> StepResult: ...
+    def step(self, obs: Observation, *, committed: np.ndarray | None = None, frozen: int = 0) -> StepResult: ...
 
 
 @dataclass
@@ -68,9 +68,13 @@ class Session:
         marked = () if req.cue is None else (_draw_cue(frame.image, req.cue),)
         tip = req.human_tip if req.human_tip or req.cue is None else CUE_ONLY_TIP
         # the policy appends given goal images to the episode's goals: only the new marked frame is passed
-        obs = Observation(image=frame.image, proprio=frame.proprio, goal_images=marked, human_tip=tip)
+        obs = Observation(image=frame.image, proprio=frame.proprio, goal_images=marked, human_tip=tip,
+                          executed_actions=req.executed_actions)
         start = time.perf_counter()
-        result = self.policy.step(obs)
+        if req.committed_actions is None:
+            result = self.policy.step(obs)
+        else:  # the client runs its chunks asynchronously: this one is inpainted to continue the last (RTC)
+            result = self.policy.step(obs, committed=req.committed_actions, frozen=req.frozen_steps)
         infer_s = time.perf_counter() - start
         self.last_frame = frame
         self.step_index += 1
