@@ -128,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=20, help="optimizer steps per measurement")
     parser.add_argument("--warmup", type=int, default=3, help="first steps left out of samples/s")
     parser.add_argument("--batch-size", type=int, default=8, help="per process")
+    parser.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--stage", type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument("--out", default=None, help=argparse.SUPPRESS)
@@ -162,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['stage']:>5} {r['procs']:>5} {r['global_batch']:>12} {r['samples_per_s']:>10.1f} "
             f"{r['steps_per_s']:>8.2f} {r['peak_mb']:>12.0f}"
         )
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
     return 0
 
 

@@ -122,9 +122,9 @@ class CollabVLA(nn.Module):
         d = text_cfg.hidden_size
         self.hidden_size = d
         embed = self.language_model.embed_tokens
-        self.tokens = TokenTable(
-            d, base_vocab_size, len(tokenizer) - base_vocab_size, embed.weight.detach().std().item()
-        )
+        # the new rows start at the pretrained rows' scale (on the meta device, where nothing has values: 0.02)
+        embed_std = 0.02 if embed.weight.is_meta else embed.weight.detach().float().std().item()
+        self.tokens = TokenTable(d, base_vocab_size, len(tokenizer) - base_vocab_size, embed_std)
         self.gates = inject_gated_lora(self.language_model.layers, d, config.lora)
         self.proprio_encoder = ProprioEncoder(config.proprio_dim, d)
         self.act_queries = ActQueries(config.num_act_queries, d)
