@@ -303,3 +303,81 @@ def test_results_say_when_an_untrained_ask_head_kept_the_episodes_from_asking():
         assert "asking" not in _ask_threshold(_Asking(config, None, ask_head_trained=trained), None)
     no_ask = _Asking(config.with_ablation("no_ask"), None, ask_head_trained=True)
     assert not no_ask.asks(0.5) and "asking" not in _ask_threshold(no_ask, None)
+
+
+def _n_step_env(size: int, n: int, received: list):
+    """A fake env that records every action and ends its episode, successfully, after ``n`` steps."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    class Env:
+        unwrapped = SimpleNamespace(hidden_script=SimpleNamespace(ambiguity=None), carried_object=lambda: None)
+
+        def __init__(self):
+            self.t = 0
+
+        def frame(self):
+            rng = np.random.default_rng(self.t)
+            return {"image": rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+                    "proprio": rng.normal(size=12).astype(np.float32), "instruction": "go"}
+
+        def reset(self, seed):
+            self.t = 0
+            return self.frame(), {}
+
+        def step(self, action):
+            received.append(np.array(action))
+            self.t += 1
+            done = self.t >= n
+            return self.frame(), 0.0, done, False, {"success": done, "subgoal_fraction": float(done),
+                                                    "elapsed_steps": self.t}
+
+    return Env()
+
+
+def test_simulated_delays_run_one_action_per_step_and_measure_the_boundary_jerk(monkeypatch, tmp_path):
+    import numpy as np
+
+    import collabvla.sim as sim
+    from collabvla.eval.metrics import results_from_episodes
+    from collabvla.eval.runner import EpisodeJob, EvalWorker, run_episode
+
+    config = CollabVLAConfig.preset("tiny", proprio_dim=12, max_reflection_tokens=2)
+    torch.manual_seed(0)
+    model = CollabVLA(config)
+    received: list = []
+    monkeypatch.setattr(sim, "make", lambda task, **kw: _n_step_env(config.image_size, 20, received))
+    logs, actions = {}, {}
+    for mode, delay in ((None, None), ("off", 0), ("off", 2), ("naive", 2), ("rtc", 2)):
+        received.clear()
+        cfg = EvalConfig(tasks=("open_close_drawer",), variant="basic", ensemble=False, async_chunks=mode, delay=delay)
+        logs[mode, delay] = run_episode(EvalWorker("untrained", cfg, tmp_path, model),
+                                        EpisodeJob("open_close_drawer", 0, 100_000))
+        actions[mode, delay] = np.stack(received)
+        assert logs[mode, delay].error is None, logs[mode, delay].error
+    # delay 0 through select_action is the classic loop, action for action
+    np.testing.assert_array_equal(actions["off", 0], actions[None, None])
+    assert logs[None, None].boundary_jerk is None and logs["off", 0].boundary_jerk is not None
+    # synchronous execution under a delay holds still while each chunk is computed: 2 held steps per chunk
+    held = actions["off", 2]
+    assert logs["off", 2].control_steps == 20 and (np.abs(held[:, :3]).sum(1) == 0).sum() >= 2 * 3
+    for mode in ("naive", "rtc"):  # asynchronous: never held, no stalls
+        assert (np.abs(actions[mode, 2][:, :3]).sum(1) > 0).all() and logs[mode, 2].stalls == 0
+    results = results_from_episodes("m", [logs["rtc", 2]], collaborative=True)
+    assert results["execution"]["async_chunks"] == "rtc" and results["execution"]["delay"] == 2
+    assert results["execution"]["boundary_jerk"] == logs["rtc", 2].boundary_jerk
+    with pytest.raises(ValueError, match="needs a delay"):
+        EvalConfig(tasks=("open_close_drawer",), async_chunks="rtc")
+
+
+def test_boundary_jerk_is_the_second_difference_at_chunk_starts():
+    import numpy as np
+
+    from collabvla.eval.metrics import boundary_jerk
+
+    smooth = [np.array([0.1 * t, 0, 0, 1]) for t in range(8)]  # constant acceleration: no jerk
+    assert boundary_jerk(smooth, [0, 4]) == pytest.approx(0.0)
+    jump = [np.array([0.1, 0, 0, 1])] * 4 + [np.array([-0.1, 0, 0, 1])] * 4
+    assert boundary_jerk(jump, [0, 4]) == pytest.approx(0.2)
+    assert boundary_jerk(jump, [0, 1]) is None

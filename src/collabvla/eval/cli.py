@@ -23,6 +23,7 @@ from collabvla.cli_args import (
     add_variant,
     add_video,
     non_negative_float,
+    non_negative_int,
     positive_int,
     probabilities,
     probability,
@@ -49,6 +50,8 @@ CLOSED_LOOP: dict[str, object] = {
     "ask_threshold": None,  # None: the checkpoint's calibrated threshold, else its config's
     "ask_thresholds": None,  # a sweep: the same episodes once per threshold (eval.ask_sweep)
     "fault": None,  # an injected fault in the policy's actions (sim.faults)
+    "async_chunks": None,  # one action per step through select_action: off / naive / rtc (policy/rtc.py)
+    "delay": None,  # control steps each chunk takes (simulated inference delay); None: none, chunks in place
 }
 # Flags a mode uses besides --checkpoint, --out, --seed, --threads and --quiet (the rest of CLOSED_LOOP it refuses).
 MODE_USES = {"open_loop": set(), "context_reflection": {"llm_url", "llm_model", "ask_threshold"}}
@@ -92,6 +95,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="scale of the DiT sampler's initial noise (default 1; 0: deterministic chunks)")
     loop.add_argument("--no-ensemble", action="store_const", const=True, default=None,
                       help="execute each chunk as sampled, without the similarity-weighted ensemble (eq. 9)")
+    loop.add_argument("--async-chunks", choices=("off", "naive", "rtc"), default=None,
+                      help="with --delay: off (the robot waits for each chunk), naive (the next chunk is computed "
+                      "while the current one runs) or rtc (and inpainted to continue it); docs/runtime.md")
+    loop.add_argument("--delay", type=non_negative_int, default=None,
+                      help="a simulated inference delay: each chunk takes this many control steps (default: none)")
     add_video(loop, default=None)
     loop.add_argument("--name", default=None, help="model name in the results (default: checkpoint folder)")
     loop.add_argument("--max-steps", type=positive_int, help="cap control steps per episode (smoke tests)")
@@ -200,6 +208,8 @@ def _closed_loop(args: argparse.Namespace) -> int:
             ask_threshold=s["ask_threshold"],
             fault=s["fault"],
             dtype=args.dtype,
+            async_chunks=s["async_chunks"],
+            delay=s["delay"],
         )
     except ValueError as exc:
         sys.stderr.write(f"{PROG}: error: {exc}\n")

@@ -69,6 +69,13 @@ class EpisodeLog:
     fault: str | None = None
     faults_injected: int = 0
     asks_after_faults: int | None = None
+    # a run under a simulated inference delay (``collabvla eval --delay D --async-chunks M``): the mode, the delay,
+    # the control steps the episode took, the mean jerk at chunk boundaries (``boundary_jerk``) and the stalls
+    async_chunks: str | None = None
+    delay: int | None = None
+    control_steps: int | None = None
+    boundary_jerk: float | None = None
+    stalls: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.task, str) or not self.task:
@@ -228,7 +235,39 @@ def results_from_episodes(model: str, logs: Sequence[EpisodeLog], collaborative:
     }
     if any(log.fault is not None for log in logs):
         out["faults"] = fault_summary(logs)
+    if any(log.delay is not None for log in logs):
+        out["execution"] = execution_summary(logs)
     return out
+
+
+def boundary_jerk(actions: Sequence[np.ndarray], boundaries: Sequence[int], dims: int = 3) -> float | None:
+    """The mean jerk at chunk boundaries: ``||a_b - 2 a_{b-1} + a_{b-2}||`` over the first ``dims`` (motion)
+    dimensions of the executed actions, at each index ``b >= 2`` where a new chunk's first action ran. The actions
+    are end-effector displacements per step (velocities), so this second difference is the change of acceleration
+    per step: a chunk that continues the last one smoothly scores near 0, a jump scores high. None without
+    boundaries past the first two steps."""
+    a = np.asarray(actions, dtype=np.float64)
+    values = [float(np.linalg.norm(a[b, :dims] - 2 * a[b - 1, :dims] + a[b - 2, :dims]))
+              for b in boundaries if 2 <= b < len(a)]
+    return float(np.mean(values)) if values else None
+
+
+def execution_summary(logs: Sequence[EpisodeLog]) -> dict[str, Any]:
+    """SR, control steps and boundary jerk of episodes run under a simulated delay (docs/metrics.md, "execution")."""
+    _require_logs(logs, "execution_summary")
+    modes = sorted({(log.async_chunks, log.delay) for log in logs}, key=str)
+    if len(modes) != 1:
+        raise ValueError(f"execution_summary: expected one (async_chunks, delay), got {modes}")
+    jerks = [log.boundary_jerk for log in logs if log.boundary_jerk is not None]
+    return {
+        "async_chunks": modes[0][0],
+        "delay": modes[0][1],
+        "episodes": len(logs),
+        "sr": success_rate(logs),
+        "control_steps": float(np.mean([log.control_steps or 0 for log in logs])),
+        "boundary_jerk": float(np.mean(jerks)) if jerks else None,
+        "stalls": int(sum(log.stalls or 0 for log in logs)),
+    }
 
 
 def fault_summary(logs: Sequence[EpisodeLog]) -> dict[str, Any]:

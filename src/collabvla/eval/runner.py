@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from collabvla.config import CollabVLAConfig
-from collabvla.eval.metrics import EpisodeLog, results_from_episodes
+from collabvla.eval.metrics import EpisodeLog, boundary_jerk, results_from_episodes
 from collabvla.io import atomic_write_json
 from collabvla.policy.config import resolve_execute_steps
 from collabvla.policy.human import HUMANS, make_human
@@ -64,6 +64,12 @@ class EvalConfig:
     # an injected fault in the policy's executed actions (collabvla.sim.faults: "drop", "drop2"); None: none
     fault: str | None = None
     dtype: str | None = None  # the model's dtype (CollabVLAConfig.dtype); None: the checkpoint's
+    # A simulated inference delay (control steps per chunk) and how chunks run under it (policy/rtc.py): "off", the
+    # robot holds still while each chunk is computed; "naive" / "rtc", the next chunk is computed while the current
+    # one runs. None / None: the classic loop, each chunk computed in place (no delay). Episodes then run through
+    # ``select_action``, and their logs carry the boundary jerk (``metrics.boundary_jerk``).
+    async_chunks: str | None = None
+    delay: int | None = None
 
     def __post_init__(self) -> None:
         from collabvla.sim.names import TASKS
@@ -91,6 +97,19 @@ class EvalConfig:
         if self.ask_threshold is not None and not 0.0 <= self.ask_threshold <= 1.0:
             raise ValueError(f"ask_threshold: expected a number in [0, 1] or None, got {self.ask_threshold}")
         check_fault(self.fault)
+        from collabvla.policy.rtc import ASYNC_MODES
+
+        if self.async_chunks is not None and self.async_chunks not in ASYNC_MODES:
+            raise ValueError(f"async_chunks: expected one of {ASYNC_MODES}, got {self.async_chunks!r}")
+        if self.delay is not None and self.delay < 0:
+            raise ValueError(f"delay: expected >= 0, got {self.delay}")
+        if self.async_chunks not in (None, "off") and self.delay is None:
+            raise ValueError("async_chunks: needs a delay (--delay D, in control steps; 0 for none)")
+
+    @property
+    def per_step(self) -> bool:
+        """Whether episodes run one action per control step (``select_action``), under a simulated delay."""
+        return self.delay is not None or self.async_chunks not in (None, "off")
 
 
 @dataclass(frozen=True)
@@ -174,6 +193,9 @@ def run_episode(
     log = dict(reflections=[], questions=[], replies=[])
     success, frac, asks, max_ask = False, 0.0, 0, 0.0
     inject, asks_after = None, 0
+    execution: dict[str, Any] = {}
+    if cfg.per_step:  # recorded even when the episode crashes
+        execution = {"async_chunks": cfg.async_chunks or "off", "delay": cfg.delay or 0}
     video_path, candidates = None, None
     try:
         import collabvla.sim as sim
@@ -195,6 +217,7 @@ def run_episode(
         obs, info = env.reset(seed=job.seed, **({"options": {"extra_steps": extra}} if extra else {}))
         script = env.unwrapped.hidden_script
         candidates = len(script.ambiguity.candidates) if script.ambiguity is not None else None
+        per_step = cfg.per_step
         policy = CollabPolicy(
             worker.model,
             human=human if human is not None else _make_human(worker, script),
@@ -205,37 +228,74 @@ def run_episode(
                 noise_scale=cfg.noise_scale,
                 ensemble=cfg.ensemble,
                 ask_threshold=cfg.ask_threshold if job.ask_threshold is None else job.ask_threshold,
+                async_chunks=cfg.async_chunks or "off",
+                simulated_delay=cfg.delay if per_step and (cfg.async_chunks or "off") != "off" else None,
             ),
         )
         instruction = obs["instruction"]
         policy.reset(instruction)
         frames: list[np.ndarray] = []
+        executed: list[np.ndarray] = []  # every action sent to the env (per-step runs: the boundary jerk)
+        boundaries: list[int] = []  # indices into ``executed`` where a new chunk's first action ran
         done, ran = False, None
-        while not done:
-            tip = on_frame(instruction, obs["image"]) if on_frame is not None else None
-            res = policy.step(_observation(obs, tip, ran))  # ``ran``: the policy's clock, from what really ran
-            ran = 0
+
+        def record(res) -> None:
+            nonlocal max_ask, asks_after, asks
             max_ask = max(max_ask, float(res.ask_probability))
             if on_step is not None:
                 on_step(policy.stats["steps"], res)
             if res.reflection and (not log["reflections"] or log["reflections"][-1] != res.reflection):
                 log["reflections"].append(res.reflection)
             if res.asked:
+                asks += 1  # also what a crashed episode's log counts
                 log["questions"].append(res.question or "")
                 log["replies"].append(res.human_reply)
                 if inject is not None and inject.done:
                     asks_after += 1
+
+        def execute(action: np.ndarray, res) -> bool:
+            """Send one action to the env; whether the episode is over."""
+            nonlocal obs, info
+            action = np.clip(action, -1.0, 1.0)
+            if inject is not None:
+                action = inject(action, bool(action[-1] < 0) and env.unwrapped.carried_object() is not None)
+            obs, _, terminated, truncated, info = env.step(action)
+            executed.append(np.asarray(action, np.float32))
+            if cfg.video:
+                frames.append(_caption(env.render(), res.reflection, res.question, res.human_reply))
+            capped = cfg.max_steps is not None and info["elapsed_steps"] >= cfg.max_steps
+            return bool(terminated or truncated or capped)
+
+        while not done and not per_step:
+            tip = on_frame(instruction, obs["image"]) if on_frame is not None else None
+            res = policy.step(_observation(obs, tip, ran))  # ``ran``: the policy's clock, from what really ran
+            record(res)
+            ran = 0
             for action in res.actions[: policy.execute_steps]:
-                action = np.clip(action, -1.0, 1.0)
-                if inject is not None:
-                    action = inject(action, bool(action[-1] < 0) and env.unwrapped.carried_object() is not None)
-                obs, _, terminated, truncated, info = env.step(action)
                 ran += 1
-                if cfg.video:
-                    frames.append(_caption(env.render(), res.reflection, res.question, res.human_reply))
-                if terminated or truncated or (cfg.max_steps is not None and info["elapsed_steps"] >= cfg.max_steps):
+                if execute(action, res):
                     done = True
                     break
+        last = None
+        while not done and per_step:  # one action per control step, under a simulated inference delay
+            tip = on_frame(instruction, obs["image"]) if on_frame is not None else None
+            action = policy.select_action(_observation(obs, tip))
+            res = policy.last_result
+            if res is not last:  # a new chunk: its first action runs now
+                record(res)
+                if policy.config.async_chunks == "off" and last is not None:  # the robot waits for the chunk
+                    for _ in range(cfg.delay or 0):
+                        if execute(_hold(executed[-1]), res):
+                            done = True
+                            break
+                boundaries.append(len(executed))
+                last = res
+            if not done and execute(action, res):
+                done = True
+        if per_step:
+            policy.close()  # no chunk left computing in the background
+            execution.update(control_steps=len(executed), boundary_jerk=boundary_jerk(executed, boundaries),
+                             stalls=policy.stats["stalls"])
         success, frac = bool(info["success"]), float(info["subgoal_fraction"])
         asks = policy.stats["asks"]
         if cfg.video and frames:
@@ -264,7 +324,15 @@ def run_episode(
         fault=cfg.fault,
         faults_injected=0 if inject is None else inject.injected,
         asks_after_faults=asks_after if inject is not None and inject.done else None,
+        **execution,
     )
+
+
+def _hold(action: np.ndarray) -> np.ndarray:
+    """The action that keeps the robot still: no end-effector motion, the gripper as it was (``[dx, dy, dz, g]``)."""
+    out = np.zeros_like(action)
+    out[-1] = action[-1]
+    return out
 
 
 def _injector(fault: str | None, seed: int) -> DropInjector | None:
