@@ -17,7 +17,10 @@ from typing import Any, Literal
 from collabvla.errors import ConfigError
 
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
-DTYPES = ("float32", "bfloat16")  # the model's parameter and compute dtype (CollabVLAConfig.dtype)
+DTYPES = ("float32", "bfloat16")
+# The action head (CollabVLAConfig.action_head): "dit", the paper's diffusion transformer sampled by DDIM; "flow",
+# the same transformer trained by conditional flow matching and integrated by Euler steps (pi0's head).
+ACTION_HEADS = ("dit", "flow")  # the model's parameter and compute dtype (CollabVLAConfig.dtype)
 ATTN_IMPLEMENTATIONS = ("eager", "sdpa", "flash_attention_2")
 OBSERVATION_ENCODERS = ("patches", "conv")
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
@@ -114,7 +117,8 @@ class ActionExpertConfig:
     mlp_ratio: float = 4.0
     use_film: bool = True  # False: the No-FiLM ablation
     train_timesteps: int = 100  # DDPM training schedule length
-    inference_steps: int = 10  # DDIM sampling steps
+    inference_steps: int = 10  # DDIM sampling steps (action_head "dit")
+    flow_steps: int = 10  # Euler integration steps (action_head "flow")
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: Literal["epsilon", "sample", "v_prediction"] = "sample"  # L_diff's target (action_expert.py)
     # Also cross-attend to the current frame's vision-tower patch features (our addition for models trained from
@@ -145,6 +149,8 @@ class ActionExpertConfig:
                               f"{self.goal_reader_dim}")
         if self.noise_samples < 1:
             raise ConfigError(f"action_expert.noise_samples: must be >= 1, got {self.noise_samples}")
+        if self.flow_steps < 1:
+            raise ConfigError(f"action_expert.flow_steps: must be >= 1, got {self.flow_steps}")
         if self.observation_encoder not in OBSERVATION_ENCODERS:
             raise ConfigError(
                 f"action_expert.observation_encoder: expected one of {OBSERVATION_ENCODERS}, "
@@ -228,6 +234,8 @@ class CollabVLAConfig:
     # Parameter and compute dtype: "float32" (CPU default) or "bfloat16" (the paper's size on a GPU). In bfloat16 the
     # ask head stays in float32, and every loss and the diffusion sampler's state are computed in float32.
     dtype: str = "float32"
+    # "dit" (the paper's) or "flow" (pi0-style flow matching on the same transformer; model/action_expert.py)
+    action_head: str = "dit"
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     lora: LoRAConfig = field(default_factory=LoRAConfig)
     action_expert: ActionExpertConfig = field(default_factory=ActionExpertConfig)
@@ -257,6 +265,8 @@ class CollabVLAConfig:
                 f"config.image_size={self.image_size} must be a multiple of patch_size={patch} whose patch grid "
                 f"is divisible by {round(1 / self.backbone.downsample_ratio)} (the pixel-shuffle factor)"
             )
+        if self.action_head not in ACTION_HEADS:
+            raise ConfigError(f"config.action_head: expected one of {ACTION_HEADS}, got {self.action_head!r}")
         if self.dtype not in DTYPES:
             raise ConfigError(f"config.dtype: expected one of {DTYPES}, got {self.dtype!r}")
         if not 0.0 < self.ask_threshold < 1.0:

@@ -29,6 +29,13 @@ condition comes in only as far as their L_diff opens the gates.
 
 Schedules and samplers are diffusers': DDPM for training (many timesteps), DDIM for sampling (few steps).
 Schedulers hold per-call state, so one is created per sampling call and never kept on the module.
+
+The flow head (``CollabVLAConfig.action_head="flow"``, pi0's action head; Black et al. 2024): the same transformer,
+reading the same memory, predicts a velocity field instead, trained by conditional flow matching and integrated by
+Euler steps. With openpi's convention, tau = 1 is noise and tau = 0 the chunk: x_tau = tau eps + (1 - tau) a, the
+target is u = eps - a, tau ~ Beta(1.5, 1) scaled into [0.001, 1] (pi0 weights the noisier times up), and sampling
+runs x <- x - v / N from tau = 1 down to 0 in N = ``flow_steps`` steps from a seeded x_1 ~ N(0, I), so a fixed seed
+gives a fixed chunk. The time enters the same sinusoidal embedding as the DiT's, scaled to ``train_timesteps``.
 """
 
 from __future__ import annotations
@@ -157,9 +164,13 @@ class ActionExpert(nn.Module):
         num_observation_tokens: int = 0,
         observation_dim: int | None = None,
         proprio_dim: int | None = None,
+        head: str = "dit",
     ):
         super().__init__()
+        if head not in ("dit", "flow"):
+            raise ValueError(f"head: expected 'dit' or 'flow', got {head!r}")
         self.config = config
+        self.head = head
         self.action_dim, self.chunk_size = action_dim, chunk_size
         d = config.hidden_size
         self.action_in = nn.Linear(action_dim, d)
@@ -335,8 +346,11 @@ class ActionExpert(nn.Module):
         so that multi-process runs draw what one process would); otherwise they are drawn from ``generator``.
         ``points``, ``goal``: as in ``memory``.
         """
-        scheduler = self.training_scheduler()
         actions = actions.float()  # L_diff in float32 (``denoise``)
+        if self.head == "flow":
+            return self._flow_loss(actions, latent_actions, reflection, generator, noise, timesteps, observation,
+                                   proprio, points, goal)
+        scheduler = self.training_scheduler()
         b, r = actions.shape[0], self.config.noise_samples
         if noise is None:
             shape = (b, r, *actions.shape[1:])
@@ -363,6 +377,58 @@ class ActionExpert(nn.Module):
         else:
             target = scheduler.get_velocity(actions, noise, t)
         return F.mse_loss(pred, target)
+
+    def flow_times(self, timesteps: torch.Tensor) -> torch.Tensor:
+        """Flow times tau in [0.001, 1] from integer timesteps in [0, train_timesteps): the inverse CDF of
+        Beta(1.5, 1) at the step's quantile, so the trainer's per-sample timesteps (drawn uniformly, the same in
+        every process) give pi0's time distribution."""
+        u = (timesteps.float() + 0.5) / self.config.train_timesteps
+        return u.pow(1.0 / 1.5) * 0.999 + 0.001
+
+    def _flow_loss(
+        self, actions: torch.Tensor, latent_actions: torch.Tensor, reflection: torch.Tensor | None,
+        generator: torch.Generator | None, noise: torch.Tensor | None, timesteps: torch.Tensor | None,
+        observation: torch.Tensor | None, proprio: torch.Tensor | None, points: torch.Tensor | None,
+        goal: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """Conditional flow matching: MSE between the predicted velocity at x_tau and eps - a (``noise_samples``
+        noisy copies per chunk, as ``loss``)."""
+        b, r = actions.shape[0], self.config.noise_samples
+        if noise is None:
+            noise = torch.randn((b, r, *actions.shape[1:]), generator=generator, device=actions.device)
+        if timesteps is None:
+            timesteps = torch.randint(0, self.config.train_timesteps, (b, r), generator=generator,
+                                      device=actions.device)
+        noise = noise.to(device=actions.device, dtype=actions.dtype).reshape(b * r, *actions.shape[1:])
+        tau = self.flow_times(timesteps.to(actions.device).reshape(b * r))
+        memory = self.memory(latent_actions, observation, proprio, points, goal)
+        if r > 1:
+            actions = actions.repeat_interleave(r, dim=0)
+            reflection = None if reflection is None else reflection.repeat_interleave(r, dim=0)
+        t = tau[:, None, None]
+        x = t * noise + (1 - t) * actions
+        v = self.denoise(x, tau * self.config.train_timesteps, memory, reflection)
+        return F.mse_loss(v, noise - actions)
+
+    @torch.no_grad()
+    def _flow_sample(
+        self, x: torch.Tensor, memory: torch.Tensor, reflection: torch.Tensor | None, num_steps: int | None,
+        guide: tuple[torch.Tensor, torch.Tensor] | None,
+    ) -> torch.Tensor:
+        """Euler integration of the velocity field from tau = 1 (x, noise) to 0; ``guide``: RTC's inpainting, on the
+        clean chunk the velocity implies, x0 = x - tau v."""
+        n = num_steps or self.config.flow_steps
+        b = x.shape[0]
+        for i in range(n):
+            tau = 1.0 - i / n
+            t = torch.full((b,), tau * self.config.train_timesteps, device=x.device)
+            v = self.denoise(x, t, memory, reflection)
+            if guide is not None:
+                target, weight = guide
+                x0 = x - tau * v
+                v = (x - (weight * target + (1 - weight) * x0)) / tau
+            x = x - v / n
+        return x
 
     @torch.no_grad()
     def sample(
@@ -396,6 +462,11 @@ class ActionExpert(nn.Module):
         x = (x * noise_scale).to(latent_actions.device)  # the diffusion state stays float32 (``denoise``)
         guide = None if prefix is None else self._inpainting(prefix, prefix_weights, x)
         memory = self.memory(latent_actions, observation, proprio, goal=goal)  # once, reused by every denoising step
+        if self.head == "flow":
+            x = self._flow_sample(x, memory, reflection, num_steps, guide)
+            if guide is not None:
+                x = torch.where(guide[1] >= 1.0, guide[0], x)
+            return x.clamp(-1.0, 1.0)
         for t in scheduler.timesteps:
             out = self.denoise(x, t.expand(b).to(x.device), memory, reflection)
             if guide is not None:

@@ -141,6 +141,7 @@ class CollabVLA(nn.Module):
             num_observation_tokens=self.num_patches,
             observation_dim=vision_size,
             proprio_dim=config.proprio_dim,
+            head=config.action_head,
         )
         self.norm_stats: dict[str, Any] | None = None  # action/proprio normalisation, saved with the weights
         # The checkpoint's calibrated ask threshold (`collabvla calibrate`; collabvla.calibration), read by
