@@ -211,6 +211,19 @@ ABLATION_SWITCHES: dict[str, tuple[tuple[str, Any, Any], ...]] = {
     "no_moe": (("lora.experts", "dual", "shared"), NO_ASKING),
     "no_mg": (("multimodal_goals", True, False),),
 }
+# The paper's baselines (Sec. 4, Table 2) as rows of ours: each is its switches, set by ``with_baseline``. "pi0" is
+# a plain VLA with pi0's flow head reading the VLM: one fine-tuned LoRA (no MoE), no reflection, no ask head, no
+# FiLM from a reflection (its action module takes none); "pi0_collab" adds what the paper adds to its Collab
+# variants, "fine-tune them on our training data and add an ask head; reflections are prompted from the LM head,
+# and the action modules are unchanged": stage 2's reflection tuning and the ask head, the action head still
+# without FiLM. OpenVLA's rows need its token head (action_head="tokens"), which is not built yet.
+BASELINES = ("none", "pi0", "pi0_collab")
+PLANNED_BASELINES = ("openvla", "openvla_collab")
+_PI0 = (("action_head", "flow"), ("action_expert.use_film", False), ("lora.experts", "shared"))
+BASELINE_SWITCHES: dict[str, tuple[tuple[str, Any], ...]] = {
+    "pi0": (*_PI0, ("reflect", False), ("use_ask", False), ("stage2", False)),
+    "pi0_collab": _PI0,
+}
 # every distinct switch, once
 _SWITCHES: tuple[tuple[str, Any, Any], ...] = tuple(dict.fromkeys(s for ss in ABLATION_SWITCHES.values() for s in ss))
 
@@ -247,6 +260,10 @@ class CollabVLAConfig:
     stage2: bool = True  # False: No-Tuning (stage 1 only)
     reflection_data: bool = True  # False: No-Ref (stage 2 without Context Reflection data)
     multimodal_goals: bool = True  # False: No-MG (text goals only)
+    # A baseline of Table 2 (BASELINES; ``with_baseline``), and its switch that no ablation has: False, no reflection
+    # is trained (stage-1 samples carry none) or decoded (the [ACT] queries follow the prompt at once).
+    baseline: str = "none"
+    reflect: bool = True
 
     def __post_init__(self) -> None:
         for name in ("image_size", "proprio_dim", "action_dim", "chunk_size", "num_act_queries", "execute_steps"):
@@ -293,7 +310,23 @@ class CollabVLAConfig:
         return next((name for name, ss in ABLATION_SWITCHES.items() if {p for p, _, _ in ss} == off), None)
 
     def _check_ablation_label(self) -> None:
-        """``ablation`` must name the ablation whose switches are off, and only those ("none": every switch on)."""
+        """``ablation`` must name the ablation whose switches are off, and only those ("none": every switch on); a
+        baseline config carries no ablation and must hold its baseline's switches."""
+        if self.baseline not in BASELINES:
+            hint = (" (needs OpenVLA's token head, action_head='tokens', not built yet)"
+                    if self.baseline in PLANNED_BASELINES else "")
+            raise ConfigError(f"unknown baseline {self.baseline!r}{hint}; valid: {', '.join(BASELINES)}")
+        if self.baseline != "none":
+            wrong = [f"{path}={_get_path(self, path)!r} (expected {value!r})"
+                     for path, value in BASELINE_SWITCHES[self.baseline] if _get_path(self, path) != value]
+            if self.ablation != "none" or wrong:
+                raise ConfigError(
+                    f"config.baseline={self.baseline!r}: " + ("; ".join(wrong) or f"carries ablation {self.ablation!r}")
+                    + ": build it with config.with_baseline(name) (--baseline NAME), one baseline and no ablation"
+                )
+            return
+        if not self.reflect:
+            raise ConfigError("config.reflect=False is a plain baseline's switch: use config.with_baseline('pi0')")
         if self.ablation_from_switches() == self.ablation:
             return
         switches = ", ".join(self.switches_off()) or "every switch on"
@@ -336,6 +369,30 @@ class CollabVLAConfig:
         for path, _, off in ABLATION_SWITCHES.get(ablation, ()):  # switches are shared (use_ask): off last
             assign_path(data, path.split("."), off)
         data["ablation"] = ablation
+        return CollabVLAConfig.from_dict(data)
+
+    def with_baseline(self, baseline: str) -> CollabVLAConfig:
+        """The same config as one of the paper's baselines (Sec. 4; ``BASELINES``): its switches set, on a config
+        that carries no ablation ("none" turns the baseline switches back to CollabVLA's)."""
+        if baseline in PLANNED_BASELINES:
+            raise ConfigError(f"baseline {baseline!r}: needs OpenVLA's token head (action_head='tokens'), not built "
+                              "yet; valid: " + ", ".join(BASELINES))
+        if baseline not in BASELINES:
+            raise ConfigError(f"unknown baseline {baseline!r}; valid: {', '.join(BASELINES)}")
+        if self.ablation != "none":
+            raise ConfigError(f"with_baseline({baseline!r}): this config carries the {self.ablation!r} ablation; a "
+                              "baseline row is built from CollabVLA's config")
+        data = self.to_dict()
+        defaults = CollabVLAConfig().to_dict()
+        for path, _ in {p: v for ss in BASELINE_SWITCHES.values() for p, v in ss}.items():
+            parts = path.split(".")
+            value = defaults
+            for part in parts:
+                value = value[part]
+            assign_path(data, parts, value)  # CollabVLA's value first, then the baseline's
+        for path, value in BASELINE_SWITCHES.get(baseline, ()):
+            assign_path(data, path.split("."), value)
+        data["baseline"] = baseline
         return CollabVLAConfig.from_dict(data)
 
     # ------------------------------------------------------------------ (de)serialisation

@@ -94,3 +94,25 @@ def test_dtype_flag_trains_in_bfloat16_and_stage_2_casts_a_float32_init(tmp_path
     assert model.config.dtype == "bfloat16" and model.dtype == torch.bfloat16
     assert model.ask_head.net[1].weight.dtype == torch.float32
     assert json.loads((s2 / "run_config.json").read_text())["model"]["dtype"] == "bfloat16"
+
+
+def test_baselines_train_as_their_rows(capsys, tmp_path, scene_data, config_file):
+    from collabvla.data.mixture import stage_dataset
+
+    common = ["--data", str(scene_data), "--batch-size", "2", "--quiet", "--warmup-steps", "1", "--steps", "1"]
+    pi0 = tmp_path / "pi0"
+    assert main(["train", "--stage", "1", "--out", str(pi0), "--config", str(config_file), "--baseline", "pi0",
+                 *common]) == 0
+    model = CollabVLA.from_pretrained(pi0 / "model")
+    assert model.config.baseline == "pi0" and model.config.action_head == "flow"
+    assert all(s.reflection == "" for s in stage_dataset(model.config, [scene_data], 1))  # nothing to reflect
+    argv2 = ["train", "--stage", "2", "--out", str(tmp_path / "pi0-s2"), "--init", str(pi0 / "model"), *common]
+    assert main(argv2) == 2 and "'pi0' baseline has no stage 2" in _error_line(capsys)
+    collab = tmp_path / "collab"
+    assert main(["train", "--stage", "1", "--out", str(collab), "--config", str(config_file), "--baseline",
+                 "pi0_collab", *common]) == 0
+    assert main(["train", "--stage", "2", "--out", str(tmp_path / "collab-s2"), "--init", str(collab / "model"),
+                 *common]) == 0
+    assert CollabVLA.from_pretrained(tmp_path / "collab-s2" / "model").config.baseline == "pi0_collab"
+    assert main(["train", "--stage", "1", "--out", str(tmp_path / "x"), "--baseline", "openvla", *common]) == 2
+    assert "token head" in _error_line(capsys)

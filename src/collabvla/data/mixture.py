@@ -23,6 +23,7 @@ for DataLoader workers.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
@@ -379,6 +380,8 @@ def build_dataset(
             )
     elif stage == 1:
         recipes = stage1_recipes(ctx, config, rng)
+        if not config.reflect:  # a plain baseline (pi0): actions from the prompt, no reflection to learn
+            recipes = [dataclasses.replace(r, reflection="") for r in recipes]
     else:
         frames = sum(d.length for d in demos)
         n = data.heldout_samples if only_reflection else max(1, int(round(data.stage2_scale * frames)))

@@ -583,6 +583,8 @@ class CollabVLA(nn.Module):
     def decode_reflection(self, state: DecodeState, max_tokens: int | None = None) -> Reflection:
         """Greedy decoding until the first [ACT] token id (compared as ids) or ``max_tokens``."""
         limit = self.config.max_reflection_tokens if max_tokens is None else max_tokens
+        if not self.config.reflect:  # a plain baseline decodes no reflection: [ACT] follows the prompt
+            limit = 0
         act_id, eos_id = self.processor.act_id, self.tokenizer.eos_token_id
         before = state.last_hidden
         tokens: list[int] = []

@@ -80,6 +80,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default=None, help="model preset (stage 1 default: tiny)")
     parser.add_argument("--config", default=None, metavar="FILE", help="model config JSON (instead of --preset)")
     add_ablation(parser, None)
+    from collabvla.config import BASELINES, PLANNED_BASELINES
+
+    parser.add_argument("--baseline", default=None, choices=BASELINES[1:] + PLANNED_BASELINES,
+                        help="one of the paper's baselines as a row of Table 2 (config.with_baseline; docs/model.md)")
     add_dtype(parser, "the model's parameter dtype (model.dtype; default float32; a checkpoint's weights are cast)")
     parser.add_argument(
         "--init", default=None, metavar="CKPT", help="start from this model checkpoint (stage 2: required)"
@@ -341,6 +345,10 @@ def _requested_config(
         config = CollabVLAConfig.preset(args.preset)
     if args.ablation is not None:
         config = (config or default).with_ablation(args.ablation)
+    if args.baseline is not None:
+        if args.ablation is not None:
+            raise ConfigError("--baseline and --ablation: a baseline row carries no ablation; give one of them")
+        config = (config or default).with_baseline(args.baseline)
     return config
 
 

@@ -63,9 +63,9 @@ def check_stage(config: CollabVLAConfig, stage: int) -> None:
     if stage not in STAGES:
         raise ConfigError(f"stage must be 0, 1 or 2, got {stage!r}")
     if stage == 2 and not config.stage2:
+        row = f"the {config.baseline!r} baseline" if config.baseline != "none" else f"the {config.ablation!r} ablation"
         raise ConfigError(
-            f"the {config.ablation!r} ablation has no stage 2 (config.stage2=False): its stage-1 checkpoint "
-            "is the final model"
+            f"{row} has no stage 2 (config.stage2=False): its stage-1 checkpoint is the final model"
         )
 
 
