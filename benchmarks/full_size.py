@@ -32,8 +32,8 @@ import numpy as np
 import torch
 
 from collabvla import CollabPolicy, CollabVLA, CollabVLAConfig, Observation
-from collabvla.model.processor import Sample
 from collabvla.policy.config import PolicyConfig
+from model import _sample as benchmark_sample  # benchmarks/model.py: the same training sample
 
 
 def _rss_gb() -> float:
@@ -65,19 +65,6 @@ def parameter_counts(cfg: CollabVLAConfig) -> dict[str, int]:
         model.set_stage(stage)
         counts[f"trainable_stage{stage}"] = model.num_parameters(trainable_only=True)
     return counts
-
-
-def _sample(cfg: CollabVLAConfig, rng: np.random.Generator) -> Sample:
-    s = cfg.image_size
-    return Sample(
-        image=rng.integers(0, 256, (s, s, 3), dtype=np.uint8),
-        past_image=rng.integers(0, 256, (s, s, 3), dtype=np.uint8),
-        proprio=rng.normal(size=cfg.proprio_dim).astype(np.float32),
-        goal_text="put the red cube on the blue plate",
-        reflection="I see the red cube on the left, next I will grasp it",
-        actions=rng.uniform(-1, 1, (cfg.chunk_size, cfg.action_dim)).astype(np.float32),
-        ask=1.0,
-    )
 
 
 def _sync(device: torch.device) -> None:
@@ -144,7 +131,7 @@ def measure(dtype: str, text_layers: int | None, vision_layers: int | None, trai
     out["rss_after_step_gb"], out["gpu_after_step_gb"] = _rss_gb(), _gpu_gb(dev)
     if train:
         out["batch_size"] = batch_size
-        batch = model.processor.collate([_sample(cfg, rng) for _ in range(batch_size)])
+        batch = model.processor.collate([benchmark_sample(rng, cfg) for _ in range(batch_size)])
         for stage in (1, 2):
             out[f"stage{stage}_step_s"] = _optimiser_steps(model, stage, batch, train_steps)
             out[f"rss_after_stage{stage}_gb"], out[f"gpu_after_stage{stage}_gb"] = _rss_gb(), _gpu_gb(dev)
