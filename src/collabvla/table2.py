@@ -1,6 +1,7 @@
 """``collabvla table2`` (behind ``make table2``): the paper's Table 2, every row trained and evaluated here.
 
-Rows (Sec. 4): CollabVLA, No-MG, No-Ask, No-FiLM, No-Ref, No-MoE, No-Tuning, and CollabVLA asking a misleading
+Rows (Sec. 4): CollabVLA, No-MG, No-Ask, No-FiLM, No-Ref, No-MoE, No-Tuning, the baselines pi0 and pi0-Collab
+(``CollabVLAConfig.with_baseline``; OpenVLA's rows wait for the token head), and CollabVLA asking a misleading
 human. Each trains only what it needs, sharing the rest:
 
 1. collection and stage 0 once, as the benchmark does (``collabvla.benchmark``; or reused from a finished
@@ -10,7 +11,8 @@ human. Each trains only what it needs, sharing the rest:
 3. No-Ask and the misleading row reuse CollabVLA's stage-2 weights (No-Ask: asking off; misleading: the other
    human at evaluation);
 4. No-MG, No-FiLM and No-MoE train both stages themselves: their switch changes stage 1 (text-only goals in its
-   data, no FiLM layers in the DiT, one shared LoRA instead of the Control expert);
+   data, no FiLM layers in the DiT, one shared LoRA instead of the Control expert); so do the baselines, whose
+   action head differs (``--baseline``): pi0 trains stage 1 only (it neither reflects nor asks), pi0-Collab both;
 5. every row ``collabvla eval`` on the same ``mix`` seeds of every family (``OUT/<row>/results.json``), then
    ``collabvla report`` of all eight rows (``OUT/report``: Markdown, LaTeX, plots; Time normalised across all
    rows) and ``OUT/orderings.json``: whether each ordering the paper claims holds here, with every row's numbers
@@ -37,12 +39,13 @@ from collabvla.steps import AblationCopy, Step, Steps, dataset_roots
 
 PROG = "collabvla table2"
 # A Table 2 minute buys what BENCHMARK_SHARE of a benchmark minute buys per run (demos, steps, episodes): the
-# recipe repeats the training (4 stage-1 and 5 stage-2 runs against one each) and evaluates 8 rows. An estimate
+# recipe repeats the training (6 stage-1 and 6 stage-2 runs against one each) and evaluates 10 rows. An estimate
 # from those counts (docs/table2.md, "Budget"), not a measurement: the default sizes each run as the benchmark's 150.
-BENCHMARK_SHARE = 0.4
-DEFAULT_MINUTES = 375.0
+BENCHMARK_SHARE = 0.3
+DEFAULT_MINUTES = 500.0
 VARIANT = "mix"  # the paper's suite: 50/30/20 long-horizon / ambiguous / clutter episodes
-TRAINED = ("collabvla", "no_mg", "no_film", "no_moe")  # the arms that train their own stage 1 (and stage 2)
+TRAINED = ("collabvla", "no_mg", "no_film", "no_moe")  # the ablation arms that train their own stage 1 and 2
+BASELINE_ARMS = ("pi0", "pi0_collab")  # the baselines: their own stage 1, and stage 2 where they reflect
 BENCHMARK_RECORDS = ("collect_mix", "collect_ambiguous", "stage0")  # what --from-benchmark reuses
 BENCHMARK_ONLY = ("stage1", "stage2")  # benchmark step records table2 never writes: a benchmark's OUT
 
@@ -66,9 +69,12 @@ ROWS = (
     Row("no_ref", "No-Ref", "no_ref"),
     Row("no_moe", "No-MoE", "no_moe"),
     Row("no_tuning", "No-Tuning", "no_tuning"),
+    Row("pi0", "pi0", "pi0"),
+    Row("pi0_collab", "pi0-Collab", "pi0_collab"),
     Row("misleading", "CollabVLA + misleading human", "collabvla", "misleading"),
 )
 PAPER_ROWS = tuple(r.name for r in ROWS if r.name != "misleading")  # the rows of the paper's Table 2
+ABLATION_ROWS = tuple(r for r in PAPER_ROWS if r not in BASELINE_ARMS)  # CollabVLA and its ablations
 SR_CHAIN = ("collabvla", "no_mg", "no_ask", "no_film", "no_ref", "no_moe", "no_tuning")  # Sec. 4, on SR
 
 
@@ -96,8 +102,9 @@ def plan_sizes(minutes: float, demos: int | None = None, episodes: int | None = 
 
 def checkpoints(out: Path) -> dict[str, Path]:
     """Where each evaluated model lives: the trained arms' stage 2, No-Ref's stage 2 and the two copies."""
-    found = {arm: out / "train" / arm / "stage2" / "model" for arm in (*TRAINED, "no_ref")}
+    found = {arm: out / "train" / arm / "stage2" / "model" for arm in (*TRAINED, "no_ref", "pi0_collab")}
     found.update({name: out / "models" / name for name in ("no_ask", "no_tuning")})
+    found["pi0"] = out / "train" / "pi0" / "stage1" / "model"  # no stage 2: it neither reflects nor asks
     return found
 
 
@@ -120,11 +127,13 @@ def plan(out: Path, tasks: list[str], sizes: dict[str, Any], workers: int, seed:
     final = checkpoints(out)
 
     def arm(name: str) -> list[Step]:
-        ablation = [] if name == "collabvla" else ["--ablation", name]
-        stage1 = benchmark.stage1_args(roots, backbone, sizes["warmup"]) + ablation
-        return [benchmark.stage_step(f"stage1_{name}", 1, train / name / "stage1", n1, threads, seed, stage1),
-                benchmark.stage_step(f"stage2_{name}", 2, train / name / "stage2", n2, threads, seed,
-                                     benchmark.stage2_args(roots, train / name / "stage1" / "model"))]
+        switch = [] if name == "collabvla" else ["--baseline" if name in BASELINE_ARMS else "--ablation", name]
+        stage1 = benchmark.stage1_args(roots, backbone, sizes["warmup"]) + switch
+        steps = [benchmark.stage_step(f"stage1_{name}", 1, train / name / "stage1", n1, threads, seed, stage1)]
+        if name == "pi0":  # a plain baseline has no stage 2
+            return steps
+        return steps + [benchmark.stage_step(f"stage2_{name}", 2, train / name / "stage2", n2, threads, seed,
+                                             benchmark.stage2_args(roots, train / name / "stage1" / "model"))]
 
     stage1 = train / "collabvla" / "stage1" / "model"
     steps += arm("collabvla")
@@ -138,7 +147,7 @@ def plan(out: Path, tasks: list[str], sizes: dict[str, Any], workers: int, seed:
         benchmark.stage_step("stage2_no_ref", 2, train / "no_ref" / "stage2", n2, threads, seed,
                              benchmark.stage2_args(roots, models / "no_ref_stage1")),
     ]
-    for name in TRAINED[1:]:
+    for name in (*TRAINED[1:], *BASELINE_ARMS):
         steps += arm(name)
     for row in ROWS:
         cmd = benchmark.eval_command(final[row.model], tasks, VARIANT, sizes["episodes"], row.human, workers,
@@ -152,16 +161,19 @@ def plan(out: Path, tasks: list[str], sizes: dict[str, Any], workers: int, seed:
 
 
 def claims(stats: dict[str, dict[str, Any]]) -> list[Claim]:
-    """The orderings the paper claims (Sec. 4, Table 2), over its seven rows (the misleading row is ours)."""
+    """The orderings the paper claims (Sec. 4, Table 2): the SR chain and No-Ask's speed over CollabVLA and its
+    ablations, CollabVLA's SR over the baselines and its Dream over every row that asks (the misleading row is
+    ours)."""
     label = {r.name: r.label for r in ROWS}
     pairs = zip(SR_CHAIN[:-1], SR_CHAIN[1:], strict=True)
     chain = [Claim(f"SR: {label[a]} > {label[b]}", "sr", a, (b,)) for a, b in pairs]
-    others = tuple(r for r in PAPER_ROWS if r != "no_ask")
+    others = tuple(r for r in ABLATION_ROWS if r != "no_ask")
     askers = tuple(r for r in PAPER_ROWS if r != "collabvla" and stats[r]["asks"])
     return [
         *chain,
-        Claim("No-Ask is the fastest (lowest Time)", "time", "no_ask", others),
+        Claim("No-Ask is the fastest (lowest Time) of CollabVLA and its ablations", "time", "no_ask", others),
         Claim("CollabVLA has the lowest Dream among the rows that ask", "dream", "collabvla", askers),
+        Claim("CollabVLA has a higher SR than the baselines", "sr", "collabvla", BASELINE_ARMS),
     ]
 
 
