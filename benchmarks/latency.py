@@ -10,6 +10,10 @@ steps (non-asking: no human) after warm-up, with the per-phase split. Compared a
 * recomputing the [PAST] frame's features instead of reusing the previous [NOW];
 * no KV cache while decoding the reflection.
 
+A last table times the action heads alone at equal chunk size (``config.action_head``): the DiT sampled by DDIM
+and the flow head integrated by Euler steps, each with the model's step count, on the same memory (OpenVLA's
+token head is not built yet).
+
 Targets: a non-asking step within 1.5x the floor when re-reflecting every 4 steps (the mean over
 the steps, so the re-reflecting step counts); parallel [ACT]
 at least 0.6*K x faster than token-by-token; the ensemble under 1% of the step.
@@ -83,6 +87,30 @@ def floor_ms(model: CollabVLA, steps: int, instruction: str) -> float:
     return 1000 * statistics.median(times)
 
 
+def head_ms(model: CollabVLA, head: str, runs: int) -> float:
+    """Median milliseconds of one chunk from the model's action expert rebuilt with ``head`` (same weights)."""
+    from collabvla.model.action_expert import ActionExpert
+
+    e = model.action_expert
+    expert = ActionExpert(e.config, e.action_dim, e.chunk_size, model.config.num_act_queries,
+                          cond_dim=model.hidden_size, num_observation_tokens=e.num_observation_tokens,
+                          observation_dim=model.backbone.config.vision_config.hidden_size,
+                          proprio_dim=model.config.proprio_dim, head=head).eval()
+    expert.load_state_dict(e.state_dict())
+    s = model.config.image_size
+    latent, refl = torch.randn(1, model.config.num_act_queries, model.hidden_size), torch.randn(1, model.hidden_size)
+    pixels = model.observation_input(torch.zeros(1, 3, s, s), model.encode_images(torch.zeros(1, 3, s, s), True)[1])
+    proprio = torch.zeros(1, model.config.proprio_dim)
+    goal = torch.zeros(1, e.config.goal_reader_dim) if e.reads_goal else None
+    times = []
+    for i in range(runs + 3):
+        t = time.perf_counter()
+        expert.sample(latent, refl, torch.Generator().manual_seed(i), observation=pixels, proprio=proprio, goal=goal)
+        if i >= 3:
+            times.append(time.perf_counter() - t)
+    return 1000 * statistics.median(times)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", default=None)
@@ -127,6 +155,13 @@ def main() -> None:
     print(f"| ensemble < 1% of the step | {100 * ens:.2f}% | {ens < 0.01} |")
     print(f"| (info) recomputing [PAST] costs | {past:.2f}x the step | |")
     print(f"| (info) no KV cache makes reflection decoding | {kv:.1f}x slower | |")
+    cfg = model.config.action_expert
+    heads = {"dit": head_ms(model, "dit", args.steps), "flow": head_ms(model, "flow", args.steps)}
+    print(f"\n| action head, chunk {model.config.chunk_size} x {model.config.action_dim} | steps | ms per chunk "
+          "(median) | x DiT |")
+    print("|---|---|---|---|")
+    print(f"| dit (DDIM) | {cfg.inference_steps} | {heads['dit']:.1f} | 1.00 |")
+    print(f"| flow (Euler) | {cfg.flow_steps} | {heads['flow']:.1f} | {heads['flow'] / heads['dit']:.2f} |")
 
 
 if __name__ == "__main__":
