@@ -11,8 +11,9 @@ steps (non-asking: no human) after warm-up, with the per-phase split. Compared a
 * no KV cache while decoding the reflection.
 
 A last table times the action heads alone at equal chunk size (``config.action_head``): the DiT sampled by DDIM
-and the flow head integrated by Euler steps, each with the model's step count, on the same memory (OpenVLA's
-token head is not built yet).
+and the flow head integrated by Euler steps, each with the model's step count, on the same memory, and OpenVLA's
+token head (a model of the same size with ``action_head="tokens"``): after the prompt, its chunk_size x action_dim
+action tokens decoded one at a time through the LM with the KV cache, the prefill left out.
 
 Targets: a non-asking step within 1.5x the floor when re-reflecting every 4 steps (the mean over
 the steps, so the re-reflecting step counts); parallel [ACT]
@@ -111,6 +112,25 @@ def head_ms(model: CollabVLA, head: str, runs: int) -> float:
     return 1000 * statistics.median(times)
 
 
+def tokens_ms(model: CollabVLA, runs: int, instruction: str) -> float:
+    """Median milliseconds of the token head's chunk: [ACT] and k * action_dim action tokens decoded one by one."""
+    import dataclasses
+
+    torch.manual_seed(0)
+    tok = CollabVLA(dataclasses.replace(model.config, action_head="tokens")).eval()
+    o = _observations(tok.config, 1)[0]
+    feats = tok.encode_images(tok.processor.pixels([o.image]))
+    ids = tok.processor.context_ids(instruction, 0)
+    times = []
+    for i in range(runs + 3):
+        state = tok.prefill(ids, torch.cat([feats, feats]), torch.as_tensor(o.proprio))
+        t = time.perf_counter()
+        tok.decode_action_tokens(state)
+        if i >= 3:
+            times.append(time.perf_counter() - t)
+    return 1000 * statistics.median(times)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", default=None)
@@ -156,12 +176,16 @@ def main() -> None:
     print(f"| (info) recomputing [PAST] costs | {past:.2f}x the step | |")
     print(f"| (info) no KV cache makes reflection decoding | {kv:.1f}x slower | |")
     cfg = model.config.action_expert
-    heads = {"dit": head_ms(model, "dit", args.steps), "flow": head_ms(model, "flow", args.steps)}
+    heads = {"dit": head_ms(model, "dit", args.steps), "flow": head_ms(model, "flow", args.steps),
+             "tokens": tokens_ms(model, args.steps, args.instruction)}
     print(f"\n| action head, chunk {model.config.chunk_size} x {model.config.action_dim} | steps | ms per chunk "
           "(median) | x DiT |")
     print("|---|---|---|---|")
     print(f"| dit (DDIM) | {cfg.inference_steps} | {heads['dit']:.1f} | 1.00 |")
     print(f"| flow (Euler) | {cfg.flow_steps} | {heads['flow']:.1f} | {heads['flow'] / heads['dit']:.2f} |")
+    n = model.config.chunk_size * model.config.action_dim
+    print(f"| tokens (OpenVLA, one at a time) | {n + 1} tokens | {heads['tokens']:.1f} | "
+          f"{heads['tokens'] / heads['dit']:.2f} |")
 
 
 if __name__ == "__main__":

@@ -19,8 +19,10 @@ from collabvla.errors import ConfigError
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 DTYPES = ("float32", "bfloat16")
 # The action head (CollabVLAConfig.action_head): "dit", the paper's diffusion transformer sampled by DDIM; "flow",
-# the same transformer trained by conditional flow matching and integrated by Euler steps (pi0's head).
-ACTION_HEADS = ("dit", "flow")  # the model's parameter and compute dtype (CollabVLAConfig.dtype)
+# the same transformer trained by conditional flow matching and integrated by Euler steps (pi0's head); "tokens",
+# every action dimension discretised into action_bins bins emitted one token at a time by the LM head (OpenVLA's;
+# model/action_tokens.py), the DiT unused.
+ACTION_HEADS = ("dit", "flow", "tokens")  # the model's parameter and compute dtype (CollabVLAConfig.dtype)
 ATTN_IMPLEMENTATIONS = ("eager", "sdpa", "flash_attention_2")
 OBSERVATION_ENCODERS = ("patches", "conv")
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
@@ -216,13 +218,18 @@ ABLATION_SWITCHES: dict[str, tuple[tuple[str, Any, Any], ...]] = {
 # FiLM from a reflection (its action module takes none); "pi0_collab" adds what the paper adds to its Collab
 # variants, "fine-tune them on our training data and add an ask head; reflections are prompted from the LM head,
 # and the action modules are unchanged": stage 2's reflection tuning and the ask head, the action head still
-# without FiLM. OpenVLA's rows need its token head (action_head="tokens"), which is not built yet.
-BASELINES = ("none", "pi0", "pi0_collab")
-PLANNED_BASELINES = ("openvla", "openvla_collab")
+# without FiLM. "openvla" decodes its actions as tokens of the LM (action_head="tokens"), one fine-tuned LoRA, no
+# reflection and no ask head; "openvla_collab" is the paper's OpenVLA-Collab, "fine-tuning OpenVLA on our robotic and
+# multimodal data ... and adding only a binary ask head; reflections are decoded with the native LM head".
+BASELINES = ("none", "pi0", "pi0_collab", "openvla", "openvla_collab")
 _PI0 = (("action_head", "flow"), ("action_expert.use_film", False), ("lora.experts", "shared"))
+_OPENVLA = (("action_head", "tokens"), ("action_expert.use_film", False), ("lora.experts", "shared"))
+_PLAIN = (("reflect", False), ("use_ask", False), ("stage2", False))
 BASELINE_SWITCHES: dict[str, tuple[tuple[str, Any], ...]] = {
-    "pi0": (*_PI0, ("reflect", False), ("use_ask", False), ("stage2", False)),
+    "pi0": (*_PI0, *_PLAIN),
     "pi0_collab": _PI0,
+    "openvla": (*_OPENVLA, *_PLAIN),
+    "openvla_collab": _OPENVLA,
 }
 # every distinct switch, once
 _SWITCHES: tuple[tuple[str, Any, Any], ...] = tuple(dict.fromkeys(s for ss in ABLATION_SWITCHES.values() for s in ss))
@@ -249,6 +256,7 @@ class CollabVLAConfig:
     dtype: str = "float32"
     # "dit" (the paper's) or "flow" (pi0-style flow matching on the same transformer; model/action_expert.py)
     action_head: str = "dit"
+    action_bins: int = 256  # action_head "tokens": bins (tokens) per action dimension
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     lora: LoRAConfig = field(default_factory=LoRAConfig)
     action_expert: ActionExpertConfig = field(default_factory=ActionExpertConfig)
@@ -284,6 +292,8 @@ class CollabVLAConfig:
             )
         if self.action_head not in ACTION_HEADS:
             raise ConfigError(f"config.action_head: expected one of {ACTION_HEADS}, got {self.action_head!r}")
+        if not isinstance(self.action_bins, int) or not 2 <= self.action_bins <= 1024:
+            raise ConfigError(f"config.action_bins: expected an int in [2, 1024], got {self.action_bins!r}")
         if self.dtype not in DTYPES:
             raise ConfigError(f"config.dtype: expected one of {DTYPES}, got {self.dtype!r}")
         if not 0.0 < self.ask_threshold < 1.0:
@@ -313,9 +323,7 @@ class CollabVLAConfig:
         """``ablation`` must name the ablation whose switches are off, and only those ("none": every switch on); a
         baseline config carries no ablation and must hold its baseline's switches."""
         if self.baseline not in BASELINES:
-            hint = (" (needs OpenVLA's token head, action_head='tokens', not built yet)"
-                    if self.baseline in PLANNED_BASELINES else "")
-            raise ConfigError(f"unknown baseline {self.baseline!r}{hint}; valid: {', '.join(BASELINES)}")
+            raise ConfigError(f"unknown baseline {self.baseline!r}; valid: {', '.join(BASELINES)}")
         if self.baseline != "none":
             wrong = [f"{path}={_get_path(self, path)!r} (expected {value!r})"
                      for path, value in BASELINE_SWITCHES[self.baseline] if _get_path(self, path) != value]
@@ -374,9 +382,6 @@ class CollabVLAConfig:
     def with_baseline(self, baseline: str) -> CollabVLAConfig:
         """The same config as one of the paper's baselines (Sec. 4; ``BASELINES``): its switches set, on a config
         that carries no ablation ("none" turns the baseline switches back to CollabVLA's)."""
-        if baseline in PLANNED_BASELINES:
-            raise ConfigError(f"baseline {baseline!r}: needs OpenVLA's token head (action_head='tokens'), not built "
-                              "yet; valid: " + ", ".join(BASELINES))
         if baseline not in BASELINES:
             raise ConfigError(f"unknown baseline {baseline!r}; valid: {', '.join(BASELINES)}")
         if self.ablation != "none":

@@ -32,8 +32,8 @@ def test_baseline_switches_and_their_checks():
         assert not c.action_expert.use_film and c.lora.experts == "shared" and c.ablation == "none"
         assert CollabVLAConfig.from_json(c.to_json()) == c
     assert pi0.with_baseline("none") == tiny and pi0.with_baseline("pi0_collab") == collab
-    with pytest.raises(ConfigError, match="token head"):
-        tiny.with_baseline("openvla")
+    with pytest.raises(ConfigError, match="unknown baseline"):
+        tiny.with_baseline("rt2")
     with pytest.raises(ConfigError, match="ablation"):
         tiny.with_ablation("no_film").with_baseline("pi0")
     with pytest.raises(ConfigError, match="with_baseline"):

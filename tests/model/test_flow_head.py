@@ -24,7 +24,9 @@ def flow_expert(**config) -> ActionExpert:
 def test_action_head_is_checked():
     assert CollabVLAConfig.preset("tiny").action_head == "dit"
     with pytest.raises(ConfigError, match="action_head"):
-        CollabVLAConfig.preset("tiny", action_head="tokens")
+        CollabVLAConfig.preset("tiny", action_head="diffusion")
+    with pytest.raises(ConfigError, match="action_bins"):
+        CollabVLAConfig.preset("tiny", action_head="tokens", action_bins=1)
     with pytest.raises(ConfigError, match="flow_steps"):
         ActionExpertConfig(flow_steps=0)
 

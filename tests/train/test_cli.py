@@ -114,5 +114,8 @@ def test_baselines_train_as_their_rows(capsys, tmp_path, scene_data, config_file
     assert main(["train", "--stage", "2", "--out", str(tmp_path / "collab-s2"), "--init", str(collab / "model"),
                  *common]) == 0
     assert CollabVLA.from_pretrained(tmp_path / "collab-s2" / "model").config.baseline == "pi0_collab"
-    assert main(["train", "--stage", "1", "--out", str(tmp_path / "x"), "--baseline", "openvla", *common]) == 2
-    assert "token head" in _error_line(capsys)
+    openvla = tmp_path / "openvla"
+    assert main(["train", "--stage", "1", "--out", str(openvla), "--config", str(config_file), "--baseline", "openvla",
+                 *common]) == 0
+    model = CollabVLA.from_pretrained(openvla / "model")
+    assert model.config.action_head == "tokens" and len(model.norm_stats["action_bins"]) == model.config.action_dim

@@ -403,6 +403,11 @@ def build_dataset(
         ]
         recipes = [recipes[int(j)] for j in rng.permutation(len(recipes))]
     norm = {"action": stats["action"].to_dict(), "proprio": stats["proprio"].to_dict()}
+    if config.action_head == "tokens":  # the token head's bins: the quantiles of this split's (normalised) actions
+        from collabvla.model.action_tokens import quantile_edges
+
+        edges = quantile_edges(np.concatenate([d.actions for d in demos]), config.action_bins)
+        norm["action_bins"] = edges.tolist()
     return StageDataset(
         stage=stage,
         split=split,

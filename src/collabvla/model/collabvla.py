@@ -36,6 +36,7 @@ from collabvla.config import CollabVLAConfig, config_diff, torch_dtype
 from collabvla.errors import CheckpointError, InputError
 from collabvla.io import atomic_folder
 from collabvla.model.action_expert import ActionExpert
+from collabvla.model.action_tokens import action_token_names, from_bins, to_bins, uniform_edges
 from collabvla.model.backbone import TokenTable, build_backbone, patches_per_image, tokens_per_image
 from collabvla.model.experts import (
     CONTROL,
@@ -113,7 +114,8 @@ class CollabVLA(nn.Module):
             base_vocab_size = len(tokenizer)
         elif base_vocab_size is None:
             raise ValueError("base_vocab_size is required with an explicit tokenizer")
-        add_special_tokens(tokenizer)
+        tokens_head = config.action_head == "tokens"
+        add_special_tokens(tokenizer, action_token_names(config.action_bins) if tokens_head else ())
         self.tokenizer = tokenizer
         self.base_vocab_size = base_vocab_size
 
@@ -141,7 +143,7 @@ class CollabVLA(nn.Module):
             num_observation_tokens=self.num_patches,
             observation_dim=vision_size,
             proprio_dim=config.proprio_dim,
-            head=config.action_head,
+            head="dit" if config.action_head == "tokens" else config.action_head,  # the token head leaves it unused
         )
         self.norm_stats: dict[str, Any] | None = None  # action/proprio normalisation, saved with the weights
         # The checkpoint's calibrated ask threshold (`collabvla calibrate`; collabvla.calibration), read by
@@ -213,7 +215,8 @@ class CollabVLA(nn.Module):
             trainable += self.expert_parameters(CONTROL) + self.expert_parameters(REFLECTION)
             trainable += [p for g in self.gates for p in g.parameters()]
         if stage == 1:
-            trainable += list(self.action_expert.parameters()) + list(self.act_queries.parameters())
+            if not self.emits_action_tokens:  # the token head's actions come out of the LM head, not the DiT
+                trainable += list(self.action_expert.parameters()) + list(self.act_queries.parameters())
             trainable += list(self.proprio_encoder.parameters()) + list(self.tokens.parameters())
             trainable += [p for m in self.trained_backbone_parts() for p in m.parameters()]
         elif stage == 2:
@@ -255,6 +258,24 @@ class CollabVLA(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.act_queries.embedding.device
+
+    @property
+    def emits_action_tokens(self) -> bool:
+        """Whether the actions are the LM's tokens (``config.action_head="tokens"``; ``model.action_tokens``)."""
+        return self.config.action_head == "tokens"
+
+    @property
+    def action_bin_edges(self) -> torch.Tensor:
+        """(action_dim, bins + 1) edges of the token head's bins: the training data's (``norm_stats``), else
+        uniform over [-1, 1]."""
+        stored = (self.norm_stats or {}).get("action_bins")
+        edges = uniform_edges(self.config.action_dim, self.config.action_bins) if stored is None else stored
+        return torch.as_tensor(edges, dtype=torch.float64)
+
+    def action_token_ids(self, actions: torch.Tensor) -> torch.Tensor:
+        """The token ids (B, k * action_dim) of normalised chunks (B, k, action_dim), row-major (time, dimension)."""
+        bins = to_bins(actions.detach().cpu(), self.action_bin_edges)
+        return (bins.reshape(actions.shape[0], -1) + self.processor.first_action_token_id).to(self.device)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -315,6 +336,8 @@ class CollabVLA(nn.Module):
         ``frames_only`` (stage 1, ``TrainConfig.action_warmup_steps``): the loss is ``λ_act·L_frames`` alone and the
         VLM does not run, so only the DiT and its pixel reader get gradients; "lang" and "diff" are 0."""
         if frames_only:
+            if self.emits_action_tokens:
+                raise InputError("frames_only: the token head has no DiT to warm up (train.action_warmup_steps=0)")
             if self.stage != 1 or "frame_actions" not in batch:
                 raise InputError("frames_only: a stage-1 batch with extra action frames (data.action_frames > 0)")
             frames, keypoints = self._frames_loss(batch, generator)
@@ -334,6 +357,8 @@ class CollabVLA(nn.Module):
             return {"loss": token_loss + loc, "lang": token_loss, "loc": loc}
         pooled = self.pool_reflection(hidden, ids, labels, batch["context_mask"].to(dev))
         w = self.config.loss
+        if self.emits_action_tokens:
+            return self._token_head_losses(batch, hidden, token_loss, pooled)
         if self.stage == 1:
             latent = self.latent_actions(hidden, ids)
             if "actions" not in batch:
@@ -360,6 +385,39 @@ class CollabVLA(nn.Module):
         keep = ask.new_zeros(()) if keep is None else keep
         total = w.ref * token_loss + w.ask * ask + w.keep_act * keep
         return {"loss": total, "ref": token_loss, "ask": ask, "keep": keep}
+
+    def _action_token_loss(self, batch: dict[str, torch.Tensor], hidden: torch.Tensor) -> torch.Tensor | None:
+        """Cross-entropy of the token head's action tokens (each slot predicted from the position before it), over
+        the rows that imitate (``action_mask``); None when no row does."""
+        if "actions" not in batch:
+            raise InputError("batch: the token head needs 'actions' (the chunk its tokens encode)")
+        dev = self.device
+        slots = batch["action_slots"].to(dev)
+        rows = batch.get("action_mask", torch.ones(slots.shape[0], dtype=torch.bool)).to(dev)
+        if not bool(rows.any()):
+            return None
+        targets = self.action_token_ids(batch["actions"])[rows].reshape(-1)
+        before = torch.roll(slots, shifts=-1, dims=1)  # the position before each slot
+        logits = self.logits(hidden[rows][before[rows]])
+        return F.cross_entropy(logits.float(), targets)
+
+    def _token_head_losses(
+        self, batch: dict[str, torch.Tensor], hidden: torch.Tensor, token_loss: torch.Tensor, pooled: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """The losses of the token head (OpenVLA): its action tokens' cross-entropy takes L_diff's place."""
+        w, dev = self.config.loss, self.device
+        actions = self._action_token_loss(batch, hidden)
+        zero = token_loss.new_zeros(())
+        if self.stage == 1:
+            actions = zero if actions is None else actions
+            total = w.lang * token_loss + w.act * actions
+            return {"loss": total, "lang": token_loss, "diff": actions, "frames": zero, "keypoints": zero}
+        if "ask_label" not in batch:
+            raise InputError("batch: stage 2 needs 'ask_label' (y in {0, 1} for L_ask)")
+        ask = F.binary_cross_entropy_with_logits(self.ask_head(pooled).float(), batch["ask_label"].to(dev).float())
+        keep = zero if actions is None or not w.keep_act else actions
+        return {"loss": w.ref * token_loss + w.ask * ask + w.keep_act * keep, "ref": token_loss, "ask": ask,
+                "keep": keep}
 
     def _keep_actions_loss(
         self,
@@ -452,7 +510,13 @@ class CollabVLA(nn.Module):
         dev = self.device
         ids = batch["input_ids"].to(dev)
         feats, patches = self.encode_images(batch["pixel_values"], with_patches=True)
-        emb = self.embed(ids, feats, batch["proprio"].to(dev))
+        if self.emits_action_tokens and "actions" in batch:  # teacher forcing: the chunk's tokens in their slots
+            slots = batch["action_slots"].to(dev)
+            ids = ids.masked_scatter(slots, self.action_token_ids(batch["actions"]))
+            emb = self.embed(ids, feats, batch["proprio"].to(dev))
+            ids = batch["input_ids"].to(dev)  # the placeholders again: pooling and [ACT] read the prompt's ids
+        else:
+            emb = self.embed(ids, feats, batch["proprio"].to(dev))
         ctx = RoutingContext(self.routing_mode, context_mask=batch["context_mask"].to(dev))
         hidden = self.run_language_model(emb, ctx, attention_mask=batch["attention_mask"].to(dev))
         now_index = self._now_image_index(ids)
@@ -478,6 +542,9 @@ class CollabVLA(nn.Module):
     ) -> torch.Tensor:
         """Action chunks (B, k, action_dim), normalised, sampled after each sample's own reflection text
         (teacher forcing, no decoding): the open-loop check of the action path (``collabvla.eval.open_loop``)."""
+        if self.emits_action_tokens:
+            raise InputError("the open-loop check samples the DiT or the flow head; the token head decodes its "
+                             "actions (closed loop: collabvla eval)")
         hidden, ids, labels, observation, _ = self._teacher_forced_hidden(batch)
         pooled = self.pool_reflection(hidden, ids, labels, batch["context_mask"].to(self.device))
         latent = self.latent_actions(hidden, ids)
@@ -615,6 +682,40 @@ class CollabVLA(nn.Module):
         return torch.cat([self._feed(state, queries[i : i + 1]) for i in range(queries.shape[0])])
 
     @torch.no_grad()
+    def decode_action_tokens(self, state: DecodeState, forced: torch.Tensor | None = None) -> torch.Tensor:
+        """The token head's chunk (k, action_dim), normalised: feed [ACT] after the reflection, then decode the
+        k * action_dim action tokens one at a time, greedily among the bins' tokens (OpenVLA's decoding).
+        ``forced`` (n, action_dim), normalised: the first n rows' tokens are these actions' instead (real-time
+        chunking's committed actions)."""
+        if not self.emits_action_tokens:
+            raise InputError("decode_action_tokens: needs config.action_head='tokens'")
+        p, edges = self.processor, self.action_bin_edges
+        first, bins = p.first_action_token_id, self.config.action_bins
+        given = [] if forced is None else (to_bins(forced.detach().cpu(), edges).reshape(-1) + first).tolist()
+        embed = self.language_model.embed_tokens
+        self._feed(state, self.tokens.embed(torch.tensor([p.act_id], device=self.device), embed))
+        out: list[int] = []
+        for i in range(p.action_token_count):
+            tok = given[i] if i < len(given) else first + int(state.last_logits[first : first + bins].argmax())
+            out.append(tok)
+            if i < p.action_token_count - 1:
+                self._feed(state, self.tokens.embed(torch.tensor([tok], device=self.device), embed))
+        chunk = torch.tensor(out).reshape(self.config.chunk_size, self.config.action_dim) - first
+        return from_bins(chunk, edges).to(self.device)
+
+    @torch.no_grad()
+    def prefill_reflection(
+        self, context_ids: list[int], reflection_ids: list[int], image_features: torch.Tensor, proprio: torch.Tensor
+    ) -> DecodeState:
+        """Prefill the prompt and a known (cached) reflection: the state the token head decodes its actions from
+        between re-reflections."""
+        state = self.prefill(context_ids, image_features, proprio)
+        if reflection_ids:
+            ids = torch.tensor(reflection_ids, device=self.device)
+            self._feed(state, self.tokens.embed(ids, self.language_model.embed_tokens))
+        return state
+
+    @torch.no_grad()
     def ask_probability(self, pooled_reflection: torch.Tensor) -> float:
         return float(torch.sigmoid(self.ask_head(pooled_reflection[None]))[0])
 
@@ -681,6 +782,8 @@ class CollabVLA(nn.Module):
         if not with_actions:
             empty = torch.zeros(0)
             return Prediction(refl.text, prob, empty, empty, refl.pooled)
+        if self.emits_action_tokens:
+            return Prediction(refl.text, prob, self.decode_action_tokens(state), torch.zeros(0), refl.pooled)
         latent = self.act_latents(state)
         observation = self.observation_input(pixels[1:2], patches[1:2])
         now = None if observation is None else observation[0]

@@ -96,6 +96,16 @@ class CollabProcessor:
         self.image_token_id = ids[prompts.IMG_CONTEXT]
         self.proprio_id = ids[prompts.PROPRIO]
         self.pad_id = tokenizer.pad_token_id
+        # the token head (config.action_head="tokens"): the bins' token ids, contiguous, and the slots per chunk
+        self.action_token_count = 0
+        if config.action_head == "tokens":
+            from collabvla.model.action_tokens import action_token_names
+
+            bin_ids = tokenizer.convert_tokens_to_ids(action_token_names(config.action_bins))
+            if bin_ids != list(range(bin_ids[0], bin_ids[0] + config.action_bins)):
+                raise InputError("tokenizer: the action tokens are not contiguous ids")
+            self.first_action_token_id = bin_ids[0]
+            self.action_token_count = config.chunk_size * config.action_dim
 
     # ------------------------------------------------------------------ pixels
     def pixels(self, images: Sequence[np.ndarray]) -> torch.Tensor:
@@ -156,6 +166,14 @@ class CollabProcessor:
         """Target reflection tokens, truncated to ``max_reflection_tokens``."""
         return self._text(reflection, user=True)[: self.config.max_reflection_tokens]
 
+    def _action_slots(self, rows: list[list[int]]) -> torch.Tensor:
+        """(B, L) the positions of each row's action tokens: the last ``action_token_count`` of the row."""
+        length = max(len(r) for r in rows)
+        slots = torch.zeros(len(rows), length, dtype=torch.bool)
+        for b, r in enumerate(rows):
+            slots[b, len(r) - self.action_token_count : len(r)] = True
+        return slots
+
     def decode(self, ids: Sequence[int]) -> str:
         return self.tokenizer.decode(list(ids), skip_special_tokens=True).strip()
 
@@ -189,7 +207,8 @@ class CollabProcessor:
         """
         if not samples:
             raise InputError("batch: no samples")
-        k = self.config.num_act_queries
+        # after [ACT]: the K queries (DiT, flow) or the chunk's action-token slots, filled by the model (tokens)
+        k = self.action_token_count + 1 if self.action_token_count else self.config.num_act_queries
         rows, labels, context_lens, images = [], [], [], []
         for i, s in enumerate(samples):
             self.validate(s, f"samples[{i}]")
@@ -217,6 +236,7 @@ class CollabProcessor:
             "attention_mask": attention,
             "labels": label_t,
             "context_mask": context,
+            **({"action_slots": self._action_slots(rows)} if self.action_token_count else {}),
             "pixel_values": self.pixels(images),
             "proprio": torch.as_tensor(np.stack([np.asarray(s.proprio, np.float32) for s in samples])),
         }

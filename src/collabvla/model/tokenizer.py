@@ -168,14 +168,15 @@ def load_tokenizer(path: str) -> PreTrainedTokenizerBase:
     return AutoTokenizer.from_pretrained(path, local_files_only=True, trust_remote_code=False)
 
 
-def add_special_tokens(tokenizer: PreTrainedTokenizerBase) -> list[int]:
-    """Add ``[NOW] [PAST] [ACT] <HumanTip> </HumanTip>`` and the placeholders that are missing.
+def add_special_tokens(tokenizer: PreTrainedTokenizerBase, extra: tuple[str, ...] | list[str] = ()) -> list[int]:
+    """Add ``[NOW] [PAST] [ACT] <HumanTip> </HumanTip>``, the placeholders and ``extra`` (the token head's action
+    tokens) where missing.
 
     Returns the ids of the tokens that were added (contiguous, at the end of the vocabulary); tokens the
     tokenizer already has (e.g. InternVL's ``<img>``, ``<IMG_CONTEXT>``) are reused as they are.
     """
     vocab = tokenizer.get_vocab()
-    missing = [t for t in SPECIAL_TOKENS if t not in vocab]
+    missing = [t for t in (*SPECIAL_TOKENS, *extra) if t not in vocab]
     if missing:
         tokenizer.add_special_tokens(
             {"additional_special_tokens": missing}, replace_extra_special_tokens=False

@@ -201,10 +201,18 @@ class CollabPolicy:
                 reply = self._ask(question, obs.image, timing)
                 if reply is not None:
                     state, refl = self._reflect(past, now, proprio, timing)  # the second pass
-            t = time.perf_counter()
-            latent = self.model.act_latents(state, parallel=cfg.parallel_act)
-            timing["act"] = time.perf_counter() - t
+            latent = None
+            if not self.model.emits_action_tokens:
+                t = time.perf_counter()
+                latent = self.model.act_latents(state, parallel=cfg.parallel_act)
+                timing["act"] = time.perf_counter() - t
             st.reflection_ids, st.reflection_text, st.pooled, st.latent = refl.token_ids, refl.text, refl.pooled, latent
+        elif self.model.emits_action_tokens:  # the cached reflection, prefilled after the new frame's prompt
+            t = time.perf_counter()
+            state = self.model.prefill_reflection(
+                self._context_ids(), st.reflection_ids, self._features(past, now), proprio
+            )
+            timing["prefill"] = time.perf_counter() - t
         elif cfg.refresh_act_states:
             t = time.perf_counter()
             st.pooled, st.latent = self.model.forward_with_reflection(
@@ -212,14 +220,18 @@ class CollabPolicy:
             )
             timing["act"] = time.perf_counter() - t
         t = time.perf_counter()
-        actions = self.model.sample_actions(
-            st.latent, st.pooled, self._generator, cfg.diffusion_steps,
-            None if observation is None else observation[0], proprio, noise_scale=cfg.noise_scale,
-            goal_text=reader_goal(st.instruction, " ".join(st.tips) or None),
-            prefix=None if prefix is None else prefix[0], prefix_weights=None if prefix is None else prefix[1],
-        )
+        if self.model.emits_action_tokens:  # OpenVLA's head: action tokens one at a time; committed rows forced
+            forced = None if prefix is None or not len(prefix[2]) else prefix[0][: len(prefix[2])]
+            actions = self.model.decode_action_tokens(state, forced)
+        else:
+            actions = self.model.sample_actions(
+                st.latent, st.pooled, self._generator, cfg.diffusion_steps,
+                None if observation is None else observation[0], proprio, noise_scale=cfg.noise_scale,
+                goal_text=reader_goal(st.instruction, " ".join(st.tips) or None),
+                prefix=None if prefix is None else prefix[0], prefix_weights=None if prefix is None else prefix[1],
+            )
         actions = actions.float().cpu().numpy()
-        timing["dit"] = time.perf_counter() - t
+        timing["dit" if not self.model.emits_action_tokens else "act"] = time.perf_counter() - t
         t = time.perf_counter()
         if cfg.ensemble and cfg.async_chunks == "off":  # async chunks are joined by RTC, not blended
             actions = self._ensemble(actions, st.time)

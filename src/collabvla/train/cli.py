@@ -80,9 +80,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default=None, help="model preset (stage 1 default: tiny)")
     parser.add_argument("--config", default=None, metavar="FILE", help="model config JSON (instead of --preset)")
     add_ablation(parser, None)
-    from collabvla.config import BASELINES, PLANNED_BASELINES
+    from collabvla.config import BASELINES
 
-    parser.add_argument("--baseline", default=None, choices=BASELINES[1:] + PLANNED_BASELINES,
+    parser.add_argument("--baseline", default=None, choices=BASELINES[1:],
                         help="one of the paper's baselines as a row of Table 2 (config.with_baseline; docs/model.md)")
     add_dtype(parser, "the model's parameter dtype (model.dtype; default float32; a checkpoint's weights are cast)")
     parser.add_argument(
