@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from collabvla import table2
-from collabvla.benchmark import EVAL_SEED, STAGE1_SETTINGS
+from collabvla.benchmark import DIT_ONLY_SETTINGS, EVAL_SEED, STAGE1_SETTINGS
 from collabvla.cli import main
 from collabvla.eval.metrics import EpisodeLog, results_from_episodes
 from collabvla.steps import AblationCopy, Step
@@ -33,14 +33,17 @@ def test_the_plan_trains_what_each_row_needs_and_shares_the_rest(tmp_path):
     stage1 = [n for n in steps if n.startswith("stage1_")]
     stage2 = [n for n in steps if n.startswith("stage2_")]
     assert stage1 == ["stage1_collabvla", "stage1_no_mg", "stage1_no_film", "stage1_no_moe", "stage1_pi0",
-                      "stage1_pi0_collab"]
+                      "stage1_pi0_collab", "stage1_openvla", "stage1_openvla_collab"]
     assert set(stage2) == {f"stage2_{arm}" for arm in ("collabvla", "no_mg", "no_film", "no_moe", "no_ref",
-                                                       "pi0_collab")}  # pi0 neither reflects nor asks
+                                                       "pi0_collab", "openvla_collab")}  # plain ones do not reflect
     assert [n for n in steps if n.startswith(("collect", "stage0"))] == ["collect_mix", "collect_ambiguous", "stage0"]
     for name in stage1:  # the benchmark's stage-1 recipe, the ablation's switch on top
         cmd = steps[name].cmd
-        assert all(s in cmd for s in STAGE1_SETTINGS) and _flag(cmd, "--backbone").endswith("stage0/backbone")
-        switch = "--baseline" if name.startswith("stage1_pi0") else "--ablation"
+        tokens = name.startswith("stage1_openvla")  # the token head: without the DiT's frames and warm-up
+        assert all(s in cmd for s in STAGE1_SETTINGS if not tokens or not s.startswith(DIT_ONLY_SETTINGS))
+        assert _flag(cmd, "--backbone").endswith("stage0/backbone")
+        assert ("data.action_frames=8" in cmd) != tokens and ("train.action_warmup_steps=0" in cmd) == tokens
+        switch = "--baseline" if name.startswith(("stage1_pi0", "stage1_openvla")) else "--ablation"
         assert (switch in cmd) == (name != "stage1_collabvla")
         if name != "stage1_collabvla":
             assert _flag(cmd, switch) == name.removeprefix("stage1_")
@@ -95,16 +98,16 @@ def test_dry_run_prints_every_step_and_writes_nothing(tmp_path, capsys):
     for name in _plan(out):
         assert f"[{name}] " in printed, name
     evals = [ln for ln in printed.splitlines() if ln.startswith("[eval_")]
-    assert len(evals) == 10 and all(ln.endswith("--max-steps 7") for ln in evals)
-    assert "10 rows on 2 families" in printed and not out.exists()
+    assert len(evals) == 12 and all(ln.endswith("--max-steps 7") for ln in evals)
+    assert "12 rows on 2 families" in printed and not out.exists()
 
 
 def _fake_results(cmd) -> None:
     """What ``collabvla eval`` would write: hand-made episodes whose orderings are known (docstring of the test)."""
     name, out = _flag(cmd, "--name"), Path(_flag(cmd, "--out"))
     rate = {"collabvla": 95, "no_mg": 80, "no_ask": 65, "no_film": 50, "no_ref": 20, "no_moe": 35, "no_tuning": 5,
-            "pi0": 30, "pi0_collab": 40, "misleading": 30}[name]
-    asks = {"collabvla": 1, "no_mg": 2, "no_film": 3, "pi0_collab": 4, "misleading": 1}
+            "pi0": 30, "pi0_collab": 40, "openvla": 25, "openvla_collab": 35, "misleading": 30}[name]
+    asks = {"collabvla": 1, "no_mg": 2, "no_film": 3, "pi0_collab": 4, "openvla_collab": 6, "misleading": 1}
     seconds = 1.0 if name == "no_ask" else 4.0
     logs = [EpisodeLog(task, "mix", EVAL_SEED + i, i < rate, 1.0 if i < rate else 0.0, seconds,
                        num_asks=asks.get(name, 0)) for task in TASKS for i in range(100)]
@@ -131,14 +134,14 @@ def fake_commands(monkeypatch):
 
 def test_a_rerun_skips_finished_steps_and_an_interrupted_training_resumes(tmp_path, fake_commands, capsys):
     """The fake rows: SR falls along the paper's chain except No-Ref (20%) below No-MoE (35%), 200 episodes each;
-    pi0 30%, pi0-Collab 40%; No-Ask takes 1 s per episode, the others 4 s; CollabVLA asks once per episode, No-MG
-    twice, No-FiLM 3 times, pi0-Collab 4 times."""
+    pi0 30%, pi0-Collab 40%, OpenVLA 25%, OpenVLA-Collab 35%; No-Ask takes 1 s per episode, the others 4 s;
+    CollabVLA asks once per episode, No-MG twice, No-FiLM 3 times, pi0-Collab 4 times, OpenVLA-Collab 6 times."""
     ran, copied = fake_commands
     out = tmp_path / "t2"
     argv = ["table2", "--minutes", "0.1", "--task", *TASKS, "--out", str(out), "--bootstrap", "50"]
     assert main(argv) == 0
     names = [p.stem for p in (out / "steps").glob("*.json")]
-    assert len(names) == 2 + 1 + 12 + 10 and "report" not in names  # collections, stage 0, trainings, evaluations
+    assert len(names) == 2 + 1 + 15 + 12 and "report" not in names  # collections, stage 0, trainings, evaluations
     assert len(ran) == len(names) + 1 and ran[-1][3] == "report"  # the report runs every time, unrecorded
     assert sorted(a for _, _, a in copied) == ["no_ask", "no_ref", "no_tuning"]
     found = json.loads((out / "orderings.json").read_text())
@@ -149,7 +152,7 @@ def test_a_rerun_skips_finished_steps_and_an_interrupted_training_resumes(tmp_pa
     assert holds["No-Ask is the fastest (lowest Time) of CollabVLA and its ablations"] is True
     assert holds["CollabVLA has a higher SR than the baselines"] is True
     dream = next(c for c in found["claims"] if c["metric"] == "dream")
-    assert dream["holds"] is True and dream["than"] == ["no_mg", "no_film", "pi0_collab"]  # the paper's rows that ask
+    assert dream["holds"] is True and dream["than"] == ["no_mg", "no_film", "pi0_collab", "openvla_collab"]
     assert found["rows"]["no_ask"]["dream"] is None and found["rows"]["no_ask"]["time"]["value"] == 5
     assert found["rows"]["collabvla"]["sr"]["low"] < 95 < found["rows"]["collabvla"]["sr"]["high"]
     table = (out / "report" / "table2.md").read_text()
@@ -210,4 +213,4 @@ def test_table2_smallest_budget_runs_end_to_end_and_resumes(tmp_path):
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
     assert again.returncode == 0, again.stderr[-3000:]
     names = [p.stem for p in (out / "steps").glob("*.json")]
-    assert len(names) == 25 and all(f"[{n}] done already, skipped" in again.stdout for n in names)
+    assert len(names) == 30 and all(f"[{n}] done already, skipped" in again.stdout for n in names)

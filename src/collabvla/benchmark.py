@@ -133,10 +133,15 @@ def stage0_args(roots: list[str]) -> list[str]:
     return ["--data", *roots, "--preset", "tiny", "--lr", LR, "--batch-size", BATCH_SIZE]
 
 
-def stage1_args(roots: list[str], backbone: Path, warmup: int) -> list[str]:
+DIT_ONLY_SETTINGS = ("data.action_frames", "model.loss.keypoints")  # what only a DiT-style action head reads
+
+
+def stage1_args(roots: list[str], backbone: Path, warmup: int, dit: bool = True) -> list[str]:
     """Stage 1 on the stage-0 backbone (frozen ``W0``) with the measured recipe (``STAGE1_SETTINGS``) and its
-    first ``warmup`` steps DiT-only."""
-    recipe = [a for s in (*STAGE1_SETTINGS, f"train.action_warmup_steps={warmup}") for a in ("--set", s)]
+    first ``warmup`` steps DiT-only. ``dit=False`` (the token head, which has no DiT): without the DiT's extra
+    action frames, keypoint label and warm-up."""
+    settings = [s for s in STAGE1_SETTINGS if dit or not s.startswith(DIT_ONLY_SETTINGS)]
+    recipe = [a for s in (*settings, f"train.action_warmup_steps={warmup if dit else 0}") for a in ("--set", s)]
     return ["--data", *roots, "--preset", "tiny", "--backbone", str(backbone), "--lr", LR,
             "--batch-size", STAGE1_BATCH_SIZE, *recipe]
 

@@ -1,8 +1,8 @@
 """``collabvla table2`` (behind ``make table2``): the paper's Table 2, every row trained and evaluated here.
 
-Rows (Sec. 4): CollabVLA, No-MG, No-Ask, No-FiLM, No-Ref, No-MoE, No-Tuning, the baselines pi0 and pi0-Collab
-(``CollabVLAConfig.with_baseline``; OpenVLA's rows wait for the token head), and CollabVLA asking a misleading
-human. Each trains only what it needs, sharing the rest:
+Rows (Sec. 4): CollabVLA, No-MG, No-Ask, No-FiLM, No-Ref, No-MoE, No-Tuning, the baselines pi0, pi0-Collab, OpenVLA
+and OpenVLA-Collab (``CollabVLAConfig.with_baseline``), and CollabVLA asking a misleading human. Each trains only
+what it needs, sharing the rest:
 
 1. collection and stage 0 once, as the benchmark does (``collabvla.benchmark``; or reused from a finished
    benchmark run with ``--from-benchmark DIR``);
@@ -12,7 +12,8 @@ human. Each trains only what it needs, sharing the rest:
    human at evaluation);
 4. No-MG, No-FiLM and No-MoE train both stages themselves: their switch changes stage 1 (text-only goals in its
    data, no FiLM layers in the DiT, one shared LoRA instead of the Control expert); so do the baselines, whose
-   action head differs (``--baseline``): pi0 trains stage 1 only (it neither reflects nor asks), pi0-Collab both;
+   action head differs (``--baseline``): pi0 and OpenVLA train stage 1 only (they neither reflect nor ask), their
+   Collab versions both (OpenVLA's stage 1 without the DiT's extra frames, keypoints and warm-up);
 5. every row ``collabvla eval`` on the same ``mix`` seeds of every family (``OUT/<row>/results.json``), then
    ``collabvla report`` of all eight rows (``OUT/report``: Markdown, LaTeX, plots; Time normalised across all
    rows) and ``OUT/orderings.json``: whether each ordering the paper claims holds here, with every row's numbers
@@ -39,13 +40,15 @@ from collabvla.steps import AblationCopy, Step, Steps, dataset_roots
 
 PROG = "collabvla table2"
 # A Table 2 minute buys what BENCHMARK_SHARE of a benchmark minute buys per run (demos, steps, episodes): the
-# recipe repeats the training (6 stage-1 and 6 stage-2 runs against one each) and evaluates 10 rows. An estimate
+# recipe repeats the training (8 stage-1 and 7 stage-2 runs against one each) and evaluates 12 rows. An estimate
 # from those counts (docs/table2.md, "Budget"), not a measurement: the default sizes each run as the benchmark's 150.
-BENCHMARK_SHARE = 0.3
-DEFAULT_MINUTES = 500.0
+BENCHMARK_SHARE = 0.25
+DEFAULT_MINUTES = 600.0
 VARIANT = "mix"  # the paper's suite: 50/30/20 long-horizon / ambiguous / clutter episodes
 TRAINED = ("collabvla", "no_mg", "no_film", "no_moe")  # the ablation arms that train their own stage 1 and 2
-BASELINE_ARMS = ("pi0", "pi0_collab")  # the baselines: their own stage 1, and stage 2 where they reflect
+BASELINE_ARMS = ("pi0", "pi0_collab", "openvla", "openvla_collab")  # their own stage 1, and stage 2 if they reflect
+PLAIN_BASELINES = ("pi0", "openvla")  # no reflection, no asking: no stage 2
+TOKEN_ARMS = ("openvla", "openvla_collab")  # the token head: no DiT
 BENCHMARK_RECORDS = ("collect_mix", "collect_ambiguous", "stage0")  # what --from-benchmark reuses
 BENCHMARK_ONLY = ("stage1", "stage2")  # benchmark step records table2 never writes: a benchmark's OUT
 
@@ -71,6 +74,8 @@ ROWS = (
     Row("no_tuning", "No-Tuning", "no_tuning"),
     Row("pi0", "pi0", "pi0"),
     Row("pi0_collab", "pi0-Collab", "pi0_collab"),
+    Row("openvla", "OpenVLA", "openvla"),
+    Row("openvla_collab", "OpenVLA-Collab", "openvla_collab"),
     Row("misleading", "CollabVLA + misleading human", "collabvla", "misleading"),
 )
 PAPER_ROWS = tuple(r.name for r in ROWS if r.name != "misleading")  # the rows of the paper's Table 2
@@ -102,9 +107,10 @@ def plan_sizes(minutes: float, demos: int | None = None, episodes: int | None = 
 
 def checkpoints(out: Path) -> dict[str, Path]:
     """Where each evaluated model lives: the trained arms' stage 2, No-Ref's stage 2 and the two copies."""
-    found = {arm: out / "train" / arm / "stage2" / "model" for arm in (*TRAINED, "no_ref", "pi0_collab")}
+    found = {arm: out / "train" / arm / "stage2" / "model"
+             for arm in (*TRAINED, "no_ref", *(a for a in BASELINE_ARMS if a not in PLAIN_BASELINES))}
     found.update({name: out / "models" / name for name in ("no_ask", "no_tuning")})
-    found["pi0"] = out / "train" / "pi0" / "stage1" / "model"  # no stage 2: it neither reflects nor asks
+    found.update({a: out / "train" / a / "stage1" / "model" for a in PLAIN_BASELINES})  # they neither reflect nor ask
     return found
 
 
@@ -128,9 +134,9 @@ def plan(out: Path, tasks: list[str], sizes: dict[str, Any], workers: int, seed:
 
     def arm(name: str) -> list[Step]:
         switch = [] if name == "collabvla" else ["--baseline" if name in BASELINE_ARMS else "--ablation", name]
-        stage1 = benchmark.stage1_args(roots, backbone, sizes["warmup"]) + switch
+        stage1 = benchmark.stage1_args(roots, backbone, sizes["warmup"], dit=name not in TOKEN_ARMS) + switch
         steps = [benchmark.stage_step(f"stage1_{name}", 1, train / name / "stage1", n1, threads, seed, stage1)]
-        if name == "pi0":  # a plain baseline has no stage 2
+        if name in PLAIN_BASELINES:  # a plain baseline has no stage 2
             return steps
         return steps + [benchmark.stage_step(f"stage2_{name}", 2, train / name / "stage2", n2, threads, seed,
                                              benchmark.stage2_args(roots, train / name / "stage1" / "model"))]
