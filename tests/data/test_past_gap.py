@@ -82,7 +82,7 @@ def test_policy_clock_and_past_frame_follow_execute_steps():
     for _ in range(3):
         policy.step(Observation(image=rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
                                 proprio=np.zeros(8, np.float32)))
-    assert policy._state.time == 6  # three steps of two env steps each
+    assert policy._state.time == 4  # the third chunk starts two env steps after the second: 0, 2, 4
 
 
 def test_eval_runs_execute_steps_actions_per_chunk(monkeypatch, tmp_path):
