@@ -115,6 +115,10 @@ def test_a_simulated_delay_is_measured_and_the_committed_actions_run_unchanged(m
     for o in frames(12, seed=2):
         p.select_action(o)
     assert p.delay_estimate == 3
+    p._queue.simulated_delay = 4  # as long as execute_steps: a chunk of 8 still never runs out
+    for o in frames(24, seed=3):
+        p.select_action(o)
+    assert p.delay_estimate == 4 and p.stats["stalls"] == 0
     p.reset("pick up the red cube")
     assert no_chunk_thread() and p.delay_estimate == 0 and p.stats["control_steps"] == 0
 

@@ -141,6 +141,8 @@ class ActionQueue:
                 self._start(obs)
             if self.pending is not None and self._ready():
                 self._adopt()
+                if self.index >= s:  # a delay of execute_steps or more: the new chunk is due for its successor now
+                    self._start(obs)
             if self.index >= len(self.chunk):  # the chunk ran out before the next one came: wait for it
                 if self.pending is None:
                     self._start(obs)
