@@ -79,11 +79,14 @@ def _wait(predicate, timeout_s: float = 15.0):
 
 
 def _text(browser, selector: str) -> str:
-    """The text of the first element ``selector`` matches ("" while there is none)."""
-    from selenium.webdriver.common.by import By
+    """The shown text of the first element ``selector`` matches ("" while there is none).
 
-    found = browser.find_elements(By.CSS_SELECTOR, selector)
-    return found[0].text if found else ""
+    Read in one script call: the page re-renders its lists on every poll, so an element found by one WebDriver
+    call may be gone (stale) by the next.
+    """
+    return browser.execute_script(
+        "const e = document.querySelector(arguments[0]); return e ? e.innerText : '';", selector
+    )
 
 
 def _offset(x: float, y: float) -> tuple[int, int]:
@@ -109,13 +112,13 @@ def test_the_page_shows_a_question_and_delivers_text_a_click_and_a_drag(serve, b
         assert text == QUESTION  # the markup shows as text ...
         assert not question.find_elements(By.CSS_SELECTOR, "*")  # ... and made no element
         assert browser.execute_script("return window.pwned === undefined")
-        assert "asked: " + QUESTION in browser.find_element(By.CSS_SELECTOR, ".reflections li.asked").text
+        _wait(lambda: "asked: " + QUESTION in _text(browser, ".reflections li.asked"))
         _wait(lambda: browser.execute_script("return document.querySelector('.frame').naturalWidth") == 32)
 
         browser.find_element(By.CSS_SELECTOR, ".tip").send_keys("the red one, left")
         image = browser.find_element(By.CSS_SELECTOR, ".frame")
         ActionChains(browser).move_to_element_with_offset(image, *_offset(6.5, 20.5)).click().perform()
-        assert "Point at (6." in browser.find_element(By.CSS_SELECTOR, ".cue").text
+        assert "Point at (6." in _text(browser, ".cue")
         if os.environ.get("COLLABVLA_CONSOLE_SCREENSHOT"):
             browser.save_screenshot(os.environ["COLLABVLA_CONSOLE_SCREENSHOT"])
         browser.find_element(By.CSS_SELECTOR, ".send").click()
@@ -127,15 +130,15 @@ def test_the_page_shows_a_question_and_delivers_text_a_click_and_a_drag(serve, b
         np.testing.assert_allclose(reply["visual_cue"]["xy"], [6.5, 20.5], atol=0.2)
         assert "goals 1" in reply["reflection"]  # the policy got the marked frame
 
-        _wait(lambda: "Answer delivered" in browser.find_element(By.CSS_SELECTOR, ".feedback").text)
-        _wait(lambda: "the red one, left" in browser.find_element(By.CSS_SELECTOR, ".dialogue tbody").text)
+        _wait(lambda: "Answer delivered" in _text(browser, ".feedback"))
+        _wait(lambda: "the red one, left" in _text(browser, ".dialogue tbody"))
         # no question open: a drag on the frame is a box tip for the next step
         ActionChains(browser).move_to_element_with_offset(image, *_offset(2, 3)).click_and_hold().move_by_offset(
             120, 96
         ).release().perform()
-        assert "Box (" in browser.find_element(By.CSS_SELECTOR, ".cue").text
+        assert "Box (" in _text(browser, ".cue")
         browser.find_element(By.CSS_SELECTOR, ".send").click()
-        _wait(lambda: "Tip queued" in browser.find_element(By.CSS_SELECTOR, ".feedback").text)
+        _wait(lambda: "Tip queued" in _text(browser, ".feedback"))
         reply = robot.step(frame(1), np.zeros(8))
         assert reply["visual_cue"]["kind"] == "box" and "goals 2" in reply["reflection"]
         np.testing.assert_allclose(reply["visual_cue"]["xy"], [2, 3, 12, 11], atol=0.2)
