@@ -1,7 +1,7 @@
 """A real training run of the small test config on an in-memory dataset, for subprocess tests.
 
 python tests/train/run_small.py OUT --stage 1 --steps 8 --batch-size 4 [--resume] [--init CKPT]
-torchrun --nproc-per-node 2 tests/train/run_small.py OUT --stage 2 ...
+torchrun --nproc-per-node 2 tests/train/run_small.py OUT --stage 2 ... [--fsdp]
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ def main() -> int:
     parser.add_argument("--init", default=None)
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--fsdp", action="store_true")
     parser.add_argument("--step-delay", type=float, default=0.0, help="sleep per step (lets a test kill mid-run)")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -52,6 +53,7 @@ def main() -> int:
         grad_accum=args.grad_accum,
         save_every=args.save_every,
         lr=args.lr,
+        fsdp=args.fsdp,
     )
     train(model, dataset, cfg, args.out, resume=args.resume)
     return 0

@@ -792,8 +792,8 @@ class CollabVLA(nn.Module):
         return Prediction(refl.text, prob, actions, latent, refl.pooled)
 
     # ------------------------------------------------------------------ save / load
-    def _saved_state(self) -> dict[str, torch.Tensor]:
-        state = self.state_dict()
+    def _saved_state(self, state: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        state = self.state_dict() if state is None else state
         if self.stage != 0:  # the localisation head belongs to stage 0 alone
             state = {k: v for k, v in state.items() if not k.startswith(LOCALISATION_PREFIX)}
         if self.config.backbone.pretrained_path:
@@ -803,16 +803,20 @@ class CollabVLA(nn.Module):
             state = {k: v for k, v in state.items() if k not in skip}
         return {k: v.detach().contiguous().cpu() for k, v in state.items()}
 
-    def save_pretrained(self, directory: str | os.PathLike) -> Path:
+    def save_pretrained(
+        self, directory: str | os.PathLike, *, state_dict: dict[str, torch.Tensor] | None = None
+    ) -> Path:
         """Write config, weights (safetensors), tokenizer and metadata atomically (temp folder + rename).
 
         The folder is replaced whole, so an ``ask_calibration.json`` there goes with it: a calibration belongs to
-        the weights it was measured on (run ``collabvla calibrate`` on the saved folder).
+        the weights it was measured on (run ``collabvla calibrate`` on the saved folder). ``state_dict``: the
+        weights to write instead of ``self.state_dict()`` (an FSDP-sharded model's, gathered in full by
+        ``train.sharding.full_model_state``).
         """
         target = Path(directory)
         with atomic_folder(target) as tmp:
             (tmp / CONFIG_FILE).write_text(self.config.to_json())
-            save_file(self._saved_state(), str(tmp / WEIGHTS_FILE), metadata={"format": "pt"})
+            save_file(self._saved_state(state_dict), str(tmp / WEIGHTS_FILE), metadata={"format": "pt"})
             self.tokenizer.save_pretrained(str(tmp / TOKENIZER_DIR))
             meta = {
                 "format_version": FORMAT_VERSION,

@@ -15,8 +15,9 @@ the manifest first (a missing manifest, a missing file, a wrong size or checksum
 only then touches the model, so a truncated checkpoint is never half-loaded.
 
 Optimizer and scheduler states are saved from the main process: with DDP every process holds the same ones.
-(FSDP/DeepSpeed shard them; see docs/training.md.) ``.pt`` files hold only tensors and plain containers and
-are read with ``torch.load(weights_only=True)``.
+Under FSDP (``sharding.py``) the weights and the optimizer state are gathered in full first, so the folder has
+the same files (the optimizer's keyed by parameter name, ``trainer_state.json``'s ``sharded``). ``.pt`` files
+hold only tensors and plain containers and are read with ``torch.load(weights_only=True)``.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from collabvla.config import CollabVLAConfig, config_diff
 from collabvla.errors import CheckpointError
 from collabvla.io import TEMP_PREFIX, atomic_write_json, swap_folder_into_place
 from collabvla.model.collabvla import CONFIG_FILE, META_FILE, WEIGHTS_FILE, check_weight_shapes
+from collabvla.train import sharding
 
 CHECKPOINTS_DIR = "checkpoints"
 PREFIX = "step-"
@@ -64,6 +66,7 @@ class TrainState:
     batch_size: int = 1  # per process
     grad_accum: int = 1
     seed: int = 0
+    sharded: bool = False  # FSDP (``TrainConfig.fsdp``): the optimizer file is keyed by parameter name
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -195,10 +198,14 @@ def save_checkpoint(
     tensors, plain = capture_rng()
     torch.save(tensors, tmp / RNG_DIR / f"rank-{rank}.pt")
     atomic_write_json(tmp / RNG_DIR / f"rank-{rank}.json", plain, indent=2)
+    weights = optimizer_state = None
+    if sharding.is_sharded(model):  # gathered in full (collectives: every process, before rank 0 writes)
+        weights = sharding.full_model_state(model)
+        optimizer_state = sharding.full_optimizer_state(model, _torch_optimizer(optimizer))
     barrier()
     if rank == 0:
-        model.save_pretrained(tmp / MODEL_DIR)
-        torch.save(optimizer.state_dict(), tmp / OPTIMIZER_FILE)
+        model.save_pretrained(tmp / MODEL_DIR, state_dict=weights)
+        torch.save(optimizer.state_dict() if optimizer_state is None else optimizer_state, tmp / OPTIMIZER_FILE)
         torch.save(scheduler.state_dict(), tmp / SCHEDULER_FILE)
         atomic_write_json(tmp / STATE_FILE, state.to_dict(), indent=2)
         if run_config is not None:
@@ -210,6 +217,11 @@ def save_checkpoint(
                 shutil.rmtree(stale, ignore_errors=True)
     barrier()
     return final
+
+
+def _torch_optimizer(optimizer: Any) -> torch.optim.Optimizer:
+    """The torch optimizer inside accelerate's wrapper (FSDP's state-dict functions need the optimizer itself)."""
+    return getattr(optimizer, "optimizer", optimizer)
 
 
 def read_state(folder: str | Path) -> TrainState:
@@ -239,7 +251,7 @@ def load_checkpoint(
     verify_checkpoint(folder)
     state = read_state(folder)
     if expect is not None:
-        for name in ("stage", "world_size", "batch_size", "grad_accum", "seed"):
+        for name in ("stage", "world_size", "batch_size", "grad_accum", "seed", "sharded"):
             if getattr(state, name) != getattr(expect, name):
                 raise CheckpointError(
                     f"resume: training checkpoint {str(folder)!r} was made with {name}={getattr(state, name)}, "
@@ -279,9 +291,12 @@ def load_checkpoint(
     rng = torch.load(rng_tensors, map_location="cpu", weights_only=True)
     plain = json.loads((folder / RNG_DIR / f"rank-{rank}.json").read_text())
     # Everything is read and checked: now change the live objects.
-    model.load_state_dict(weights, strict=False)
+    if sharding.is_sharded(model):  # every process read the full state; each keeps its shard (a collective)
+        sharding.load_full_state(model, _torch_optimizer(optimizer), weights, optimizer_state)
+    else:
+        model.load_state_dict(weights, strict=False)
+        optimizer.load_state_dict(optimizer_state)
     model.norm_stats = json.loads((model_dir / META_FILE).read_text()).get("norm_stats", model.norm_stats)
-    optimizer.load_state_dict(optimizer_state)
     scheduler.load_state_dict(scheduler_state)
     restore_rng(rng, plain)
     return state

@@ -138,6 +138,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--find-unused-parameters", action="store_true", default=None, help="DDP option (rarely needed)"
     )
+    parser.add_argument(
+        "--fsdp",
+        action="store_true",
+        default=None,
+        help="shard weights, gradients and optimizer state over the processes (FSDP2) instead of DDP replicas; "
+        "launch with torchrun or accelerate launch",
+    )
 
 
 # argparse dest -> TrainConfig field, for the flags that fill the run's TrainConfig (same names but --keep).
@@ -147,7 +154,7 @@ TRAIN_FLAGS = {
         for name in (
             "stage", "steps", "minutes", "batch_size", "grad_accum", "lr", "weight_decay", "warmup_steps",
             "scheduler", "max_grad_norm", "mixed_precision", "seed", "workers", "threads", "save_every",
-            "log_every", "report_to", "find_unused_parameters",
+            "log_every", "report_to", "find_unused_parameters", "fsdp",
         )
     },
     "keep": "keep_checkpoints",

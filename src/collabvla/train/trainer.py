@@ -1,8 +1,9 @@
 """The training loop of every stage: an accelerate ``Accelerator`` over any map-style dataset of ``Sample``s.
 
-One code path for one CPU process, ``torchrun``/``accelerate launch`` DDP (gloo on CPU, NCCL on GPUs), gradient
-accumulation and mixed precision. What trains is decided before: ``stages.prepare_model`` calls
-``model.set_stage``; this loop optimises exactly the parameters that require grad.
+One code path for one CPU process, ``torchrun``/``accelerate launch`` DDP (gloo on CPU, NCCL on GPUs), FSDP2
+(``TrainConfig.fsdp``, ``sharding.py``; the same launchers and backends), gradient accumulation and mixed
+precision. What trains is decided before: ``stages.prepare_model`` calls ``model.set_stage``; this loop
+optimises exactly the parameters that require grad.
 
 Reproducibility and exact resume:
 
@@ -18,6 +19,7 @@ The learning-rate scheduler is stepped here once per optimizer step, not by acce
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import resource
@@ -46,6 +48,7 @@ from collabvla.train.checkpoint import (
 from collabvla.train.data_order import DataOrder
 from collabvla.train.options import MIXED_PRECISION, REPORT_TO, SCHEDULERS
 from collabvla.train.run_log import MetricsLog
+from collabvla.train.sharding import full_model_state, shard_model
 from collabvla.train.stages import STAGE_LOSSES, STAGE_NAMES
 
 if TYPE_CHECKING:
@@ -81,6 +84,9 @@ class TrainConfig:
     # (data.action_frames; CollabVLA.forward(frames_only=True)), skipping the VLM (with DDP, set
     # find_unused_parameters). The steps count towards ``steps`` and the learning-rate schedule.
     action_warmup_steps: int = 0
+    # shard parameters, gradients and optimizer state over the processes with FSDP2 (``sharding.py``) instead of
+    # DDP's full replicas; needs several processes (torchrun / accelerate launch), on CPU (gloo) or GPUs
+    fsdp: bool = False
 
     def __post_init__(self) -> None:
         if self.stage not in (0, 1, 2):
@@ -177,6 +183,12 @@ def make_accelerator(config: TrainConfig, run_dir: Path):
         project_config=ProjectConfiguration(project_dir=str(run_dir), logging_dir=str(run_dir / "trackers")),
         kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=config.find_unused_parameters)],
     )
+    if accelerator.distributed_type.value in ("FSDP", "DEEPSPEED"):
+        # their sharded states would not fit this trainer's checkpoints; --fsdp shards with torch's FSDP2 instead
+        raise ConfigError(
+            f"accelerate's {accelerator.distributed_type.value} plugin is not supported: launch plain processes "
+            "(torchrun, or accelerate launch --multi_gpu) and pass --fsdp to shard"
+        )
     if not cuda and config.threads is not None:
         torch.set_num_threads(config.threads)  # accelerate sets its own count for multi-CPU; ours wins
     return accelerator
@@ -267,10 +279,17 @@ def train(
         run_dir.mkdir(parents=True, exist_ok=True)
     accelerator.wait_for_everyone()
 
-    optimizer = build_optimizer(model, config)
-    scheduler = build_scheduler(optimizer, config)
-    prepared, optimizer = accelerator.prepare(model, optimizer)
-    unwrapped = accelerator.unwrap_model(prepared)
+    if config.fsdp:
+        prepared = _sharded(model, accelerator)
+        optimizer = build_optimizer(prepared, config)
+        scheduler = build_scheduler(optimizer, config)
+        optimizer = accelerator.prepare(optimizer)
+        unwrapped = prepared
+    else:
+        optimizer = build_optimizer(model, config)
+        scheduler = build_scheduler(optimizer, config)
+        prepared, optimizer = accelerator.prepare(model, optimizer)
+        unwrapped = accelerator.unwrap_model(prepared)
     log = MetricsLog(run_dir, enabled=main)
     state = TrainState(
         stage=config.stage,
@@ -278,6 +297,7 @@ def train(
         batch_size=config.batch_size,
         grad_accum=config.grad_accum,
         seed=config.seed,
+        sharded=config.fsdp,
     )
     if ckpt is not None:
         state = load_checkpoint(
@@ -328,7 +348,9 @@ def train(
                 if config.stage == 1 or unwrapped.config.loss.keep_act:  # L_diff in stage 1, keep_act's in stage 2
                     batch.update(diffusion_noise_for(order, state.micro_batches, unwrapped, config.seed))
                 gen = noise_generator(config.seed, state.micro_batches, rank, accelerator.device)
-                with accelerator.accumulate(prepared):
+                # a sharded model is not accelerate-prepared, so its mixed-precision autocast is entered here
+                autocast = accelerator.autocast() if config.fsdp else contextlib.nullcontext()
+                with accelerator.accumulate(prepared), autocast:
                     out = prepared(batch, generator=gen, frames_only=state.step < config.action_warmup_steps)
                     accelerator.backward(out["loss"])
                     if accelerator.sync_gradients and config.max_grad_norm is not None:
@@ -370,9 +392,10 @@ def train(
     if last_ckpt is None or read_state(last_ckpt).step != state.step:
         last_ckpt = _save(run_dir, state, unwrapped, optimizer, scheduler, accelerator, run)
     model_dir = None
+    full = full_model_state(unwrapped) if config.fsdp and save_model else None  # a collective: every process
     if main:
         if save_model:
-            model_dir = unwrapped.save_pretrained(run_dir / MODEL_DIR)
+            model_dir = unwrapped.save_pretrained(run_dir / MODEL_DIR, state_dict=full)
         log.write_csv()
         if config.plot:
             log.plot(STAGE_LOSSES[config.stage], f"stage {config.stage}: {STAGE_NAMES[config.stage]}")
@@ -432,6 +455,18 @@ def _checked_run_config(run: RunConfig | None, config: TrainConfig, model_config
             f"run_config.model is not the model's config: {config_diff(model_config.to_dict(), run.model.to_dict())}"
         )
     return run
+
+
+def _sharded(model: torch.nn.Module, accelerator) -> torch.nn.Module:
+    """``model`` on this process's device, sharded with FSDP2 (``TrainConfig.fsdp``)."""
+    if accelerator.num_processes < 2:
+        raise ConfigError(
+            "fsdp: shards over several processes; launch with torchrun --nproc-per-node N or accelerate launch "
+            "(one process trains without it)"
+        )
+    model.to(accelerator.device)
+    shard_model(model, reduce_dtype=torch.float32)
+    return model
 
 
 def _save(run_dir, state, unwrapped, optimizer, scheduler, accelerator, run: RunConfig) -> Path:
