@@ -89,6 +89,28 @@ def test_cli_writes_markdown_latex_and_valid_pngs(runs, tmp_path, capsys):
     assert not list(out.glob(".tmp-*"))  # no temp file of the atomic writes is left
 
 
+def test_cli_reports_the_injected_faults_of_the_runs_that_have_them(runs, tmp_path, capsys):
+    def faulted(asks_after: int) -> list[EpisodeLog]:
+        return [
+            EpisodeLog("put_carrot_on_plate", "basic", seed, seed == 0, 1.0 if seed == 0 else 0.5, 20.0,
+                       num_asks=asks_after + 1, fault="drop2", faults_injected=2, asks_after_faults=asks_after)
+            for seed in range(2)
+        ]  # fmt: skip
+
+    human = _save(tmp_path / "f" / "scripted", results_from_episodes("scripted", faulted(1), True))
+    nobody = _save(tmp_path / "f" / "none", results_from_episodes("none", faulted(0), True))
+    out = tmp_path / "report"
+    assert main(["report", str(human), str(nobody), runs[0].as_posix(), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    faults = (out / "faults.md").read_text()
+    assert "Injected faults" in printed and faults.strip() in printed
+    assert "| scripted | drop2 | 2 | 50.0 | 2 | 50.0 | 2.0 | 1.0 | 100.0 |" in faults
+    assert "| none | drop2 | 2 | 50.0 | 2 | 50.0 | 1.0 | 0.0 | 0.0 |" in faults
+    assert "collabvla" not in faults  # a run without faults has no row
+    assert main(["report", *map(str, runs), "--out", str(tmp_path / "plain")]) == 0
+    assert not (tmp_path / "plain" / "faults.md").exists() and "Injected faults" not in capsys.readouterr().out
+
+
 def test_cli_default_out_is_beside_the_runs(runs):
     assert main(["report", str(runs[0] / "results.json"), str(runs[1])]) == 0
     assert (runs[0].parent / "report" / "table2.tex").is_file()

@@ -93,3 +93,29 @@ def test_run_with_the_web_human_answered_on_the_console(tmp_path):
     assert turns[0].after_reflection is not None and turns[0].latency_s > 0
     sources = {src for src, _ in dialogue_samples(turns, 12, 8, 4)}
     assert sources == {"dialogue/ask", "dialogue/tip"}
+
+
+def test_run_injects_the_fault_it_is_given_and_reports_the_drops(tmp_path, monkeypatch, capsys):
+    from types import SimpleNamespace
+
+    import collabvla.eval.runner as runner
+    from collabvla.cli import main
+    from collabvla.eval.metrics import EpisodeLog
+
+    (tmp_path / "ckpt").mkdir()
+    (tmp_path / "ckpt" / "config.json").write_text("{}")
+    seen = {}
+
+    def fake_episode(worker, job, **_):
+        seen["fault"] = worker.config.fault
+        return EpisodeLog(job.task, "basic", job.seed, True, 1.0, 3.0, num_asks=2, fault=worker.config.fault,
+                          faults_injected=2, asks_after_faults=1)  # fmt: skip
+
+    monkeypatch.setattr(runner, "load_worker", lambda ckpt, config, out: SimpleNamespace(config=config))
+    monkeypatch.setattr(runner, "close_worker", lambda worker: None)
+    monkeypatch.setattr(runner, "run_episode", fake_episode)
+    argv = ["run", "--checkpoint", str(tmp_path / "ckpt"), "--task", "put_carrot_on_plate", "--human", "scripted",
+            "--fault", "drop2", "--out", str(tmp_path / "run")]  # fmt: skip
+    assert main(argv) == 0
+    assert seen == {"fault": "drop2"}
+    assert "fault: drop2, drops injected: 2, asks after the last: 1" in capsys.readouterr().out

@@ -1,7 +1,8 @@
 """``collabvla report RUN_DIR... [--out DIR] [--real-world SHEET.csv]``.
 
 Reads each run's ``results.json`` and prints Table 2 (per task sr/len, then Time/Dream; models as rows) as
-Markdown, and writes ``table2.md``, ``table2.tex``, ``sr_per_task.png`` and ``sr_vs_dream.png``. With
+Markdown, and writes ``table2.md``, ``table2.tex``, ``sr_per_task.png`` and ``sr_vs_dream.png`` (and
+``faults.md`` when a run was played with injected faults, ``collabvla eval --fault``). With
 ``--real-world SHEET.csv`` it also scores a filled-in real-world sheet (columns in ``docs/metrics.md``) and
 prints and writes the paper's real-world table. With ``--ask-sweep DIR...`` (folders written by ``collabvla eval
 --ask-thresholds``) it prints the asking trade-off and writes ``ask_tradeoff.md`` and ``ask_tradeoff.png``: SR and
@@ -15,6 +16,8 @@ import argparse
 import os
 import sys
 from pathlib import Path
+
+from collabvla.io import atomic_write_text
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -80,13 +83,19 @@ def run(args: argparse.Namespace) -> int:
     try:
         written = {}
         if args.runs:
-            table = report.build_sim_table([report.load_results(r) for r in args.runs], labels)
+            results = [report.load_results(r) for r in args.runs]
+            table = report.build_sim_table(results, labels)
             print(report.render_sim_markdown(table))
             variants = report.render_variants_markdown(table)
             if variants:
                 print("SR by episode variant (pooled over tasks; episodes in parentheses):\n")
                 print(variants)
             written.update(report.write_sim_report(table, out))
+            faults = report.render_faults_markdown(results)
+            if faults:  # runs of `collabvla eval --fault`: asking on repeated failure
+                print("Injected faults (episodes with every drop: tested):\n")
+                print(faults)
+                written["faults"] = atomic_write_text(Path(out) / "faults.md", faults)
         if args.real_world is not None:
             scores = score_real_world(report.read_real_world_sheet(args.real_world))
             print(report.render_real_markdown(scores))

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from collabvla.cli_args import (
     add_dtype,
+    add_fault,
     add_human,
     add_human_timeout,
     add_llm,
@@ -57,6 +58,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="ask when p(ask) >= this (default: the checkpoint's calibrated threshold, else its config's)",
     )
     add_llm(parser)
+    add_fault(
+        parser,
+        None,
+        help="inject a fault into the policy's executed actions: drop (the gripper opens the first time it carries "
+        "an item) or drop2 (the first two times: a repeated failure, to watch it ask); default: none",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -79,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
             llm_model=args.llm_model,
             ask_threshold=args.ask_threshold,
             dtype=args.dtype,
+            fault=args.fault,
         )
     except ValueError as exc:
         return usage_error(PROG, str(exc))
@@ -111,7 +119,14 @@ def run(args: argparse.Namespace) -> int:
             print(f"dialogue log: {Path(args.out) / 'dialogue'}")
     print(
         f"success: {log.success}  subgoals: {log.subgoal_fraction:.2f}  asks: {log.num_asks}  "
-        f"time: {log.wall_time_s:.1f}s" + (f"\nvideo: {log.video}" if log.video else "")
+        f"time: {log.wall_time_s:.1f}s"
+        + (
+            f"\nfault: {log.fault}, drops injected: {log.faults_injected}, asks after the last: "
+            f"{'-' if log.asks_after_faults is None else log.asks_after_faults}"
+            if log.fault
+            else ""
+        )
+        + (f"\nvideo: {log.video}" if log.video else "")
     )
     if log.error:
         print(f"error: {log.error}", file=sys.stderr)
