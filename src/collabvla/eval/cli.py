@@ -29,6 +29,7 @@ from collabvla.cli_args import (
     probability,
     usage_error,
 )
+from collabvla.errors import ConfigError
 from collabvla.sim.names import TASKS
 
 PROG = "collabvla eval"
@@ -52,6 +53,7 @@ CLOSED_LOOP: dict[str, object] = {
     "fault": None,  # an injected fault in the policy's actions (sim.faults)
     "async_chunks": None,  # one action per step through select_action: off / naive / rtc (policy/rtc.py)
     "delay": None,  # control steps each chunk takes (simulated inference delay); None: none, chunks in place
+    "ray": None,  # a Ray cluster's address: the workers run there (eval/ray_workers.py)
 }
 # Flags a mode uses besides --checkpoint, --out, --seed, --threads and --quiet (the rest of CLOSED_LOOP it refuses).
 MODE_USES = {"open_loop": set(), "context_reflection": {"llm_url", "llm_model", "ask_threshold"}}
@@ -84,6 +86,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_human(loop, None, shown=str(CLOSED_LOOP["human"]))
     add_human_timeout(loop, None)
     loop.add_argument("--workers", type=positive_int, help="parallel worker processes (default 1)")
+    loop.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        default=None,
+        help="run the --workers as actors on a Ray cluster: auto, HOST:PORT (ray start --head), ray://HOST:10001 "
+        "or local; the checkpoint and --out on paths every node sees (needs the ray extra)",
+    )
     loop.add_argument(
         "--execute-steps",
         type=positive_int,
@@ -210,13 +219,18 @@ def _closed_loop(args: argparse.Namespace) -> int:
             dtype=args.dtype,
             async_chunks=s["async_chunks"],
             delay=s["delay"],
+            ray=s["ray"],
         )
     except ValueError as exc:
         sys.stderr.write(f"{PROG}: error: {exc}\n")
         return 2
     if s["ask_thresholds"] is not None:
         return _ask_sweep(args, config, s["ask_thresholds"])
-    results = evaluate(args.checkpoint, config, args.out, progress=not args.quiet)
+    try:
+        results = evaluate(args.checkpoint, config, args.out, progress=not args.quiet)
+    except ConfigError as exc:  # e.g. --ray: no cluster at that address, too few CPUs, Ray not installed
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
+        return 2
     from collabvla.eval.report import (
         build_sim_table,
         render_faults_markdown,

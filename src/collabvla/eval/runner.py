@@ -7,7 +7,8 @@ settings see exactly the same episodes. An episode runs ``CollabPolicy.step`` on
 out. Success and the subgoal fraction come from simulator state, never from the policy's words. An episode
 that crashes is recorded as a failure with its error, never dropped.
 
-Workers are separate processes (spawned), each loading the checkpoint once and keeping one env per task.
+Workers are separate processes (spawned), each loading the checkpoint once and keeping one env per task, or Ray
+actors on a cluster (``EvalConfig.ray``, ``ray_workers.py``) that do the same.
 
 The public API, also what ``collabvla run`` drives: ``EpisodeJob`` (task, index, seed), ``load_worker`` (a loaded
 checkpoint with its env cache, an ``EvalWorker``), ``run_episode(worker, job)`` and ``close_worker``; ``jobs``
@@ -70,6 +71,9 @@ class EvalConfig:
     # ``select_action``, and their logs carry the boundary jerk (``metrics.boundary_jerk``).
     async_chunks: str | None = None
     delay: int | None = None
+    # a Ray cluster's address (``eval.ray_workers``: auto, HOST:PORT, ray://HOST:10001, local): the ``workers``
+    # run there as Ray actors instead of local processes; None: local processes
+    ray: str | None = None
 
     def __post_init__(self) -> None:
         from collabvla.sim.names import TASKS
@@ -85,8 +89,10 @@ class EvalConfig:
             raise ValueError("human=llm needs llm_url and llm_model (an OpenAI-compatible chat endpoint)")
         if self.human == "web":
             raise ValueError("human=web: the operator console answers one episode: use collabvla run --human web")
-        if self.human == "terminal" and self.workers != 1:
-            raise ValueError("human=terminal: one person answers one episode at a time (workers must be 1)")
+        if self.human == "terminal" and (self.workers != 1 or self.ray is not None):
+            raise ValueError("human=terminal: one person answers one episode at a time (workers must be 1, no ray)")
+        if self.ray is not None and not self.ray.strip():
+            raise ValueError("ray: expected a cluster address (auto, HOST:PORT, ray://HOST:10001 or local)")
         for name in ("episodes", "workers", "execute_steps", "reflect_every", "threads"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
@@ -528,6 +534,11 @@ def _ask_threshold(asking: _Asking, override: float | None) -> dict[str, Any]:
 def _iterate(
     checkpoint: str, config: EvalConfig, out: Path, todo: list[EpisodeJob]
 ) -> Iterator[tuple[EpisodeJob, EpisodeLog]]:
+    if config.ray is not None:
+        from collabvla.eval import ray_workers
+
+        yield from ray_workers.iterate(checkpoint, config, out, todo)
+        return
     if config.workers == 1:
         worker = load_worker(checkpoint, config, str(out))
         try:
