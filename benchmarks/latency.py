@@ -1,6 +1,6 @@
 """Latency of the reflect-ask/act runtime (paper Sec. 3.3 "Inference"), as ratios measured in one run.
 
-Run: ``.venv/bin/python benchmarks/latency.py [--checkpoint DIR] [--steps 50] [--threads 1]``.
+Run: ``.venv/bin/python benchmarks/latency.py [--checkpoint DIR] [--steps 50] [--threads 1] [--profile]``.
 Without ``--checkpoint`` an untrained ``tiny`` is used; its reflections run to ``max_reflection_tokens``
 (the worst case), a trained checkpoint decodes shorter ones. Every row is the median over ``--steps`` policy
 steps (non-asking: no human) after warm-up, with the per-phase split. Compared against
@@ -14,6 +14,9 @@ A last table times the action heads alone at equal chunk size (``config.action_h
 and the flow head integrated by Euler steps, each with the model's step count, on the same memory, and OpenVLA's
 token head (a model of the same size with ``action_head="tokens"``): after the prompt, its chunk_size x action_dim
 action tokens decoded one at a time through the LM with the KV cache, the prefill left out.
+
+``--profile`` also prints the torch profiler's op table (self CPU time) of reflecting steps, with the experts
+merged and not (``PolicyConfig.merge_experts``): where a step's time goes, op by op.
 
 Targets: a non-asking step within 1.5x the floor when re-reflecting every 4 steps (the mean over
 the steps, so the re-reflecting step counts); parallel [ACT]
@@ -64,6 +67,24 @@ def measure(model: CollabVLA, config: PolicyConfig, steps: int, instruction: str
         out[phase] = 1000 * statistics.median(r.get(phase, 0.0) for r in rows)
     out["reflections"] = policy.stats["reflections"]
     return out
+
+
+def profile_table(model: CollabVLA, config: PolicyConfig, steps: int, instruction: str, rows: int = 15) -> str:
+    """The torch profiler's table of ``steps`` policy steps (after warm-up), by self CPU time, with op counts."""
+    from torch.profiler import ProfilerActivity, profile
+
+    obs = _observations(model.config, steps + 3)
+    policy = CollabPolicy(model, human=None, config=config)
+    policy.reset(instruction)
+    for o in obs[:3]:
+        policy.step(o)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for o in obs[3:]:
+            policy.step(o)
+    events = prof.key_averages()
+    calls = sum(e.count for e in events if e.key.startswith("aten::"))
+    table = events.table(sort_by="self_cpu_time_total", row_limit=rows, max_name_column_width=40)
+    return f"{calls / steps:.0f} aten ops per step\n{table}"
 
 
 def floor_ms(model: CollabVLA, steps: int, instruction: str) -> float:
@@ -137,6 +158,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--instruction", default="put the carrot on the plate")
+    ap.add_argument("--profile", action="store_true", help="also print the torch profiler's op table")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -150,6 +172,8 @@ def main() -> None:
         "token-by-token [ACT]": PolicyConfig(parallel_act=False),
         "recompute [PAST] frame": PolicyConfig(cache_past_frame=False),
         "no KV cache": PolicyConfig(use_kv_cache=False),
+        "experts not merged": PolicyConfig(merge_experts=False),
+        "reflect every 4, experts not merged": PolicyConfig(reflect_every=4, merge_experts=False),
     }
     floor = floor_ms(model, args.steps, args.instruction)
     results = {name: measure(model, cfg, args.steps, args.instruction) for name, cfg in variants.items()}
@@ -175,6 +199,8 @@ def main() -> None:
     print(f"| ensemble < 1% of the step | {100 * ens:.2f}% | {ens < 0.01} |")
     print(f"| (info) recomputing [PAST] costs | {past:.2f}x the step | |")
     print(f"| (info) no KV cache makes reflection decoding | {kv:.1f}x slower | |")
+    unmerged = results["reflect every 4, experts not merged"]["mean"] / floor
+    print(f"| (info) re-reflecting every 4 steps with the experts not merged | {unmerged:.2f}x floor | |")
     cfg = model.config.action_expert
     heads = {"dit": head_ms(model, "dit", args.steps), "flow": head_ms(model, "flow", args.steps),
              "tokens": tokens_ms(model, args.steps, args.instruction)}
@@ -186,6 +212,10 @@ def main() -> None:
     n = model.config.chunk_size * model.config.action_dim
     print(f"| tokens (OpenVLA, one at a time) | {n + 1} tokens | {heads['tokens']:.1f} | "
           f"{heads['tokens'] / heads['dit']:.2f} |")
+    if args.profile:
+        for merged in (True, False):
+            print(f"\ntorch profiler, 5 reflecting steps, experts {'merged' if merged else 'not merged'}:\n")
+            print(profile_table(model, PolicyConfig(merge_experts=merged), 5, args.instruction))
 
 
 if __name__ == "__main__":

@@ -58,6 +58,30 @@ def test_kv_cache_equals_recomputing(live_model):
     _same(_run(live_model, PolicyConfig())[0], _run(live_model, PolicyConfig(use_kv_cache=False))[0], atol=1e-4)
 
 
+@pytest.mark.parametrize("stage", [1, 2])
+def test_merged_experts_equal_the_experts_own_matmuls(live_model, stage):
+    """One merged weight per projection (eq. 2 under the step's gate) gives the reflections and actions of the
+    separate expert matmuls, in stage 1 (control expert alone) and stage 2 (gated), re-reflecting or not."""
+    live_model.set_stage(stage)
+    live_model.eval()
+    for every in (1, 2):
+        merged = _run(live_model, PolicyConfig(reflect_every=every), steps=3)[0]
+        separate = _run(live_model, PolicyConfig(reflect_every=every, merge_experts=False), steps=3)[0]
+        _same(merged, separate, atol=1e-4)
+
+
+def test_a_merged_weight_is_w0_plus_the_gated_experts(live_model):
+    from collabvla.model.experts import GatedLoRALinear, RoutingContext
+
+    layer = next(m for m in live_model.modules() if isinstance(m, GatedLoRALinear))
+    lam = torch.tensor([[0.3, 0.7]])
+    ctx = RoutingContext("gated", current=lam, merged={})
+    c, r = layer.experts["control"], layer.experts["reflection"]
+    expected = layer.weight + 0.3 * c.scale * c.B @ c.A + 0.7 * r.scale * r.B @ r.A
+    torch.testing.assert_close(layer.merged_weight(ctx), expected, rtol=1e-5, atol=1e-6)
+    assert layer.merged_weight(RoutingContext("gated", current=lam.expand(2, 2), merged={})) is None  # 2 gates
+
+
 def test_reflect_every_reuses_the_reflection(live_model):
     results, policy = _run(live_model, PolicyConfig(reflect_every=4), steps=5)
     assert policy.stats["reflections"] == 2  # steps 0 and 4

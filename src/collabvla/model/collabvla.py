@@ -602,12 +602,21 @@ class CollabVLA(nn.Module):
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
     def prefill(
-        self, context_ids: list[int], image_features: torch.Tensor, proprio: torch.Tensor, use_cache: bool = True
+        self,
+        context_ids: list[int],
+        image_features: torch.Tensor,
+        proprio: torch.Tensor,
+        use_cache: bool = True,
+        merge_experts: bool = False,
     ) -> DecodeState:
-        """Run the prompt once; the gate (stage 2) is computed here and reused while decoding."""
+        """Run the prompt once; the gate (stage 2) is computed here and reused while decoding.
+        ``merge_experts``: the prefill and the decode steps after it use each projection's experts merged into
+        one weight (``RoutingContext.merged``; the same eq. 2, fewer ops)."""
         ids = torch.tensor([context_ids], device=self.device)
         emb = self.embed(ids, image_features, proprio.reshape(1, -1).to(self.device))
-        ctx = RoutingContext(self.routing_mode, context_mask=torch.ones_like(ids, dtype=torch.bool))
+        ctx = RoutingContext(
+            self.routing_mode, context_mask=torch.ones_like(ids, dtype=torch.bool), merged={} if merge_experts else None
+        )
         cache = DynamicCache(config=self.language_model.config) if use_cache else None
         hidden = self.run_language_model(emb, ctx, cache=cache)
         ctx.context_mask = None  # later forwards reuse ctx.lambdas
@@ -629,7 +638,12 @@ class CollabVLA(nn.Module):
 
     @torch.no_grad()
     def forward_with_reflection(
-        self, context_ids: list[int], reflection_ids: list[int], image_features: torch.Tensor, proprio: torch.Tensor
+        self,
+        context_ids: list[int],
+        reflection_ids: list[int],
+        image_features: torch.Tensor,
+        proprio: torch.Tensor,
+        merge_experts: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """One forward over prompt + a known (cached) reflection + the K [ACT] queries.
 
@@ -641,7 +655,8 @@ class CollabVLA(nn.Module):
         emb = self.embed(ids, image_features, proprio.reshape(1, -1).to(self.device))
         mask = torch.zeros_like(ids, dtype=torch.bool)
         mask[:, : len(context_ids)] = True
-        hidden = self.run_language_model(emb, RoutingContext(self.routing_mode, context_mask=mask))[0]
+        ctx = RoutingContext(self.routing_mode, context_mask=mask, merged={} if merge_experts else None)
+        hidden = self.run_language_model(emb, ctx)[0]
         n = len(context_ids)
         pooled = hidden[n : n + len(reflection_ids)].mean(0) if reflection_ids else hidden[n - 1]
         return pooled, hidden[-k:]
@@ -705,11 +720,16 @@ class CollabVLA(nn.Module):
 
     @torch.no_grad()
     def prefill_reflection(
-        self, context_ids: list[int], reflection_ids: list[int], image_features: torch.Tensor, proprio: torch.Tensor
+        self,
+        context_ids: list[int],
+        reflection_ids: list[int],
+        image_features: torch.Tensor,
+        proprio: torch.Tensor,
+        merge_experts: bool = False,
     ) -> DecodeState:
         """Prefill the prompt and a known (cached) reflection: the state the token head decodes its actions from
         between re-reflections."""
-        state = self.prefill(context_ids, image_features, proprio)
+        state = self.prefill(context_ids, image_features, proprio, merge_experts=merge_experts)
         if reflection_ids:
             ids = torch.tensor(reflection_ids, device=self.device)
             self._feed(state, self.tokens.embed(ids, self.language_model.embed_tokens))

@@ -45,12 +45,20 @@ class RoutingContext:
 
     ``context_mask`` (B, L) marks the tokens the gate pools over; ``lambdas`` keeps each layer's gate
     (B, 2) once computed, so cached decoding reuses the prefill's gate instead of recomputing it.
+
+    ``merged`` (inference only): ``None`` applies the experts as their own matmuls (what training does); a dict
+    makes every projection use one merged weight ``W0 + sum_e lambda_e alpha B_e A_e`` (eq. 2 with this
+    context's gate, which is fixed for the prefill and every decode step after it), built at its first use and
+    kept here, keyed by the projection, for the rest of the context. One matmul per projection instead of
+    five: the decode loop of the small presets is bound by the number of ops, not by their size
+    (docs/runtime.md, "Latency"). It holds a copy of the language model's projection weights while it lives.
     """
 
     mode: Routing
     context_mask: torch.Tensor | None = None
     lambdas: dict[int, torch.Tensor] = field(default_factory=dict)
     current: torch.Tensor | None = None  # the gate of the layer being run
+    merged: dict[int, torch.Tensor] | None = None
 
 
 _ROUTING: contextvars.ContextVar[RoutingContext | None] = contextvars.ContextVar(
@@ -119,8 +127,16 @@ class GatedLoRALinear(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = F.linear(x, self.weight, self.bias)
         ctx = _ROUTING.get()
+        if ctx is not None and ctx.merged is not None and not self.training and not torch.is_grad_enabled():
+            weight = ctx.merged.get(id(self))
+            if weight is None:
+                weight = self.merged_weight(ctx)
+                if weight is not None:
+                    ctx.merged[id(self)] = weight
+            if weight is not None:
+                return F.linear(x, weight, self.bias)
+        out = F.linear(x, self.weight, self.bias)
         mode = ctx.mode if ctx is not None else ("shared" if SHARED in self.experts else "control")
         if mode == "shared":
             return out + self.experts[SHARED](x)
@@ -133,6 +149,22 @@ class GatedLoRALinear(nn.Module):
             )
         lam = lam.to(x.dtype)[:, :, None, None]  # (B, 2, 1, 1) against x (B, L, d)
         return out + lam[:, 0] * self.experts[CONTROL](x) + lam[:, 1] * self.experts[REFLECTION](x)
+
+    def merged_weight(self, ctx: RoutingContext) -> torch.Tensor | None:
+        """``W0 + sum_e lambda_e * alpha * B_e A_e`` under ``ctx``'s routing (eq. 2 as one matrix), or ``None``
+        where one matrix cannot stand for it (a gated batch of several sequences, each with its own gate)."""
+        if ctx.mode == "gated":
+            lam = ctx.current
+            if lam is None or lam.shape[0] != 1:
+                return None
+            coefs = {CONTROL: lam[0, 0], REFLECTION: lam[0, 1]}
+        else:
+            coefs = {SHARED if ctx.mode == "shared" else CONTROL: None}
+        delta = sum(
+            (self.experts[n].B.float() @ self.experts[n].A.float()) * self.experts[n].scale * (1.0 if c is None else c)
+            for n, c in coefs.items()
+        )
+        return (self.weight.float() + delta).to(self.weight.dtype)
 
     def extra_repr(self) -> str:
         return f"in={self.in_features}, out={self.out_features}, experts={list(self.experts)}"

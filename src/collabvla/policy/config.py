@@ -17,6 +17,9 @@ class PolicyConfig:
     cache_past_frame: bool = True  # the [PAST] features are the previous step's [NOW] (off: re-encode)
     reflect_every: int = 1  # decode a new reflection every N steps; in between reuse it
     refresh_act_states: bool = True  # between re-reflections re-run [ACT] on the new frame (off: reuse them)
+    # each step's forwards use every projection's LoRA experts merged into one weight under that step's gate
+    # (experts.RoutingContext.merged: the same eq. 2, one matmul instead of five; off: the experts' own matmuls)
+    merge_experts: bool = True
     # Actions the caller executes open-loop from each chunk (the ensemble's clock). None: the checkpoint's
     # config.execute_steps, the [PAST] gap its training samples had (resolve_execute_steps).
     execute_steps: int | None = None

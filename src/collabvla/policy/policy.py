@@ -210,13 +210,13 @@ class CollabPolicy:
         elif self.model.emits_action_tokens:  # the cached reflection, prefilled after the new frame's prompt
             t = time.perf_counter()
             state = self.model.prefill_reflection(
-                self._context_ids(), st.reflection_ids, self._features(past, now), proprio
+                self._context_ids(), st.reflection_ids, self._features(past, now), proprio, cfg.merge_experts
             )
             timing["prefill"] = time.perf_counter() - t
         elif cfg.refresh_act_states:
             t = time.perf_counter()
             st.pooled, st.latent = self.model.forward_with_reflection(
-                self._context_ids(), st.reflection_ids, self._features(past, now), proprio
+                self._context_ids(), st.reflection_ids, self._features(past, now), proprio, cfg.merge_experts
             )
             timing["act"] = time.perf_counter() - t
         t = time.perf_counter()
@@ -269,7 +269,11 @@ class CollabPolicy:
     def _reflect(self, past, now, proprio, timing):
         t = time.perf_counter()
         state = self.model.prefill(
-            self._context_ids(), self._features(past, now), proprio, use_cache=self.config.use_kv_cache
+            self._context_ids(),
+            self._features(past, now),
+            proprio,
+            use_cache=self.config.use_kv_cache,
+            merge_experts=self.config.merge_experts,
         )
         timing["prefill"] = timing.get("prefill", 0.0) + time.perf_counter() - t
         t = time.perf_counter()
