@@ -34,6 +34,7 @@ import torch
 
 from collabvla import CollabPolicy, CollabVLA, CollabVLAConfig, Observation
 from collabvla.policy.config import PolicyConfig
+from collabvla.prompts import reader_goal
 
 PHASES = ("encode", "prefill", "reflect", "act", "dit", "ensemble")
 
@@ -103,6 +104,7 @@ def floor_ms(model: CollabVLA, steps: int, instruction: str) -> float:
                 state.last_hidden,
                 observation=None if observation is None else observation[0],
                 proprio=torch.as_tensor(o.proprio),
+                goal_text=reader_goal(instruction, None),  # what the policy's goal reader reads (when it has one)
             )
         if i >= 3:
             times.append(time.perf_counter() - t)

@@ -38,9 +38,12 @@ DEFAULT_MINUTES = 150.0
 EVAL_SEED = 100_000  # evaluation episodes play seeds from here; collection uses seeds below it
 AMBIGUOUS_SEED = 50_000  # the ambiguous demos' seeds (the mix demos start at 0)
 DEMO_VARIANTS = ("mix", "ambiguous")  # what `collect` records, one dataset folder each
-# Work per nominal minute (rates measured on a quiet 2-core machine, see docs/benchmark.md).
+# Work per nominal minute (rates measured on a quiet 2-core machine, see docs/benchmark.md). Stage 1's share was
+# re-sized from the first complete run at the default budget (2026-12-19: 4200 stage-1 steps, 75% warm-up, left
+# ~50 of the 150 minutes unused and reached 10% basic SR) towards the longest recipe measured (10000 steps, 40%
+# warm-up: 39%): 7800 steps, 40% warm-up, about 86 minutes at that run's 0.53 / 0.75 s per warm-up / joint step.
 DEMOS_PER_MINUTE = 0.4  # demos per family and variant (60 at 150 minutes)
-STEPS = {0: 8.0, 1: 28.0, 2: 10.0}  # optimiser steps per nominal minute, per stage
+STEPS = {0: 8.0, 1: 52.0, 2: 10.0}  # optimiser steps per nominal minute, per stage
 # Stage 1's recipe for the random tiny backbone (docs/benchmark.md, "A keypoint label for the reader"): the DiT
 # reads the frame through the conv reader, sees 8 extra demo frames per sample (batch 8: 64 per step), trains
 # alone on them for the first WARMUP_FRACTION of its steps, with its condition gated shut at first, a keypoint
@@ -57,7 +60,7 @@ STAGE1_SETTINGS = (
     "model.action_expert.goal_reader=true",
     "data.balance_families=true",
 )
-WARMUP_FRACTION = 0.75
+WARMUP_FRACTION = 0.4
 EPISODES_PER_MINUTE = 0.067  # eval episodes per family and variant (10 at 150 minutes)
 LR, BATCH_SIZE = "1e-3", "16"
 SCHEDULER = "constant_with_warmup"
