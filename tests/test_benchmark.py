@@ -57,6 +57,28 @@ def test_a_finished_step_is_skipped_and_a_changed_one_runs_again(tmp_path, capsy
     assert not steps.done("two", failing)  # a failed step is never recorded as done
 
 
+def test_a_finished_training_whose_command_changed_trains_afresh_beside_the_old_run(tmp_path, capsys):
+    from collabvla.steps import train_command
+
+    out = tmp_path / "stage1"
+    ran: list[list[str]] = []
+    steps = Steps(tmp_path, "benchmark", runner=lambda cmd: ran.append(list(cmd)) or 0)
+    steps.run("stage1", train_command(["collabvla"], 1, out, 4200, "2", 0, [], "constant"))
+    (out / "checkpoints" / "step-004200").mkdir(parents=True)  # what the finished run left
+    steps.run("stage1", train_command(["collabvla"], 1, out, 4200, "2", 0, [], "constant"))  # unchanged: skipped
+    assert len(ran) == 1
+    resized = train_command(["collabvla"], 1, out, 7800, "2", 0, [], "constant")
+    assert "--resume" in resized  # the folder holds checkpoints: train_command would resume the old run
+    steps.run("stage1", resized)
+    assert ran[-1] == [a for a in resized if a != "--resume"] and "7800" in ran[-1]
+    assert (tmp_path / "stage1.replaced-1" / "checkpoints" / "step-004200").is_dir() and not out.exists()
+    assert "its command changed since it finished" in capsys.readouterr().out
+    # an interrupted run (no record of a finish) still resumes
+    (out / "checkpoints" / "step-000200").mkdir(parents=True)
+    steps.run("other", train_command(["collabvla"], 1, out, 7800, "2", 0, [], "constant"))
+    assert "--resume" in ran[-1]
+
+
 def test_stable_commands_ignore_resume_threads_and_progress_bars():
     a = ["/x/python", "-m", "collabvla.cli", "train", "--threads", "2", "--steps", "5"]
     b = ["/y/python", "-m", "collabvla.cli", "train", "--threads", "1", "--steps", "5", "--resume"]

@@ -97,12 +97,21 @@ class Steps:
         except json.JSONDecodeError:
             return False
 
+    def changed(self, name: str, cmd: Sequence[str]) -> bool:
+        """Whether ``name`` finished once with another command (its record differs from ``cmd``)."""
+        return (self.records / f"{name}.json").is_file() and not self.done(name, cmd)
+
     def run(self, name: str, cmd: Sequence[str], record: bool = True) -> None:
-        """Run ``cmd`` unless its record says it finished; ``record=False``: run it every time, record nothing."""
+        """Run ``cmd`` unless its record says it finished; ``record=False``: run it every time, record nothing.
+
+        A training step that finished with another command (e.g. a re-sized budget) starts afresh: its run folder,
+        which ``train_command`` would resume, is moved aside to ``<out>.replaced-<n>`` first."""
         cmd = list(cmd)
         if record and self.done(name, cmd):
             print(f"\n[{name}] done already, skipped: {shlex.join(cmd)}", flush=True)
             return
+        if record and "--resume" in cmd and "train" in cmd and "--out" in cmd and self.changed(name, cmd):
+            cmd = self._restart(name, cmd)
         print(f"\n[{name}] $ {shlex.join(cmd)}", flush=True)
         if self.dry_run:
             return
@@ -113,6 +122,17 @@ class Steps:
         if record:
             done = {"cmd": stable_command(cmd), "seconds": round(time.monotonic() - start, 1)}
             atomic_write_json(self.records / f"{name}.json", done, indent=2, end="\n")
+
+    def _restart(self, name: str, cmd: list[str]) -> list[str]:
+        out = Path(cmd[cmd.index("--out") + 1])
+        n = 1
+        while out.with_name(f"{out.name}.replaced-{n}").exists():
+            n += 1
+        aside = out.with_name(f"{out.name}.replaced-{n}")
+        print(f"\n[{name}] its command changed since it finished: {out} moved to {aside}, trained afresh", flush=True)
+        if not self.dry_run:
+            out.rename(aside)
+        return [a for a in cmd if a != "--resume"]
 
     def copy(self, name: str, copy: AblationCopy) -> None:
         """An ablation copy: cheap, so made again on every run (it is never recorded)."""
