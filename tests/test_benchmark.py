@@ -73,8 +73,18 @@ def test_a_finished_training_whose_command_changed_trains_afresh_beside_the_old_
     assert ran[-1] == [a for a in resized if a != "--resume"] and "7800" in ran[-1]
     assert (tmp_path / "stage1.replaced-1" / "checkpoints" / "step-004200").is_dir() and not out.exists()
     assert "its command changed since it finished" in capsys.readouterr().out
+    # the old record goes with the old folder, so a re-sized run interrupted mid-way resumes next time
+    old = stable_command(train_command(["collabvla"], 1, out, 4200, "2", 0, [], "constant"))
+    (tmp_path / "steps" / "stage1.json").write_text(json.dumps({"cmd": old}))
+    (out / "checkpoints" / "step-004200").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="failed"):
+        Steps(tmp_path, "benchmark", runner=lambda cmd: 1).run("stage1", resized)  # moved aside, then interrupted
+    assert not (tmp_path / "steps" / "stage1.json").exists() and (tmp_path / "stage1.replaced-2").is_dir()
+    (out / "checkpoints" / "step-000200").mkdir(parents=True, exist_ok=True)
+    steps.run("stage1", train_command(["collabvla"], 1, out, 7800, "2", 0, [], "constant"))
+    assert "--resume" in ran[-1] and not (tmp_path / "stage1.replaced-3").exists()
     # an interrupted run (no record of a finish) still resumes
-    (out / "checkpoints" / "step-000200").mkdir(parents=True)
+    (out / "checkpoints" / "step-000200").mkdir(parents=True, exist_ok=True)
     steps.run("other", train_command(["collabvla"], 1, out, 7800, "2", 0, [], "constant"))
     assert "--resume" in ran[-1]
 

@@ -132,6 +132,7 @@ class Steps:
         print(f"\n[{name}] its command changed since it finished: {out} moved to {aside}, trained afresh", flush=True)
         if not self.dry_run:
             out.rename(aside)
+            (self.records / f"{name}.json").unlink()  # it described the old run: an interrupted new one resumes
         return [a for a in cmd if a != "--resume"]
 
     def copy(self, name: str, copy: AblationCopy) -> None:
