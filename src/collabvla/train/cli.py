@@ -413,7 +413,10 @@ def _matching_config(
     wanted = _requested_config(args, base, saved)
     if wanted is None and not overrides:
         return saved
-    wanted = apply_overrides(_with_dims(wanted or saved, dims_of(saved)), overrides, prefix="model")
+    wanted = _with_dims(wanted or saved, dims_of(saved))
+    if getattr(args, "backbone", None) is not None:  # what a fresh run on these flags would have (resume of stage 1)
+        wanted = with_backbone(wanted, args.backbone)
+    wanted = apply_overrides(wanted, overrides, prefix="model")
     saved = dataclasses.replace(saved, dtype=wanted.dtype)  # a dtype is a cast on load, not another model
     if wanted != saved:
         raise CheckpointError(
