@@ -98,9 +98,9 @@ def connect(address: str) -> Any:
 def iterate(checkpoint: str, config: Any, out: Path, todo: list[Any]) -> Iterator[tuple[Any, Any]]:
     """Play ``todo`` (``EpisodeJob``s) on ``config.workers`` actors of the cluster at ``config.ray``; yields
     ``(job, EpisodeLog)`` as episodes finish (any order, like the local pool)."""
+    ray = connect(config.ray)  # first: a missing Ray is a one-line ConfigError, not an ImportError
     from ray.util import ActorPool
 
-    ray = connect(config.ray)
     available, needed = ray.cluster_resources().get("CPU", 0), config.workers * config.threads
     if available < needed:  # an actor that cannot be placed would wait forever
         raise ConfigError(

@@ -280,14 +280,12 @@ def train(
     accelerator.wait_for_everyone()
 
     if config.fsdp:
-        prepared = _sharded(model, accelerator)
-        optimizer = build_optimizer(prepared, config)
-        scheduler = build_scheduler(optimizer, config)
-        optimizer = accelerator.prepare(optimizer)
-        unwrapped = prepared
+        model = _sharded(model, accelerator)
+    optimizer = build_optimizer(model, config)
+    scheduler = build_scheduler(optimizer, config)
+    if config.fsdp:  # sharded already: accelerate would wrap it in DDP too
+        prepared, unwrapped, optimizer = model, model, accelerator.prepare(optimizer)
     else:
-        optimizer = build_optimizer(model, config)
-        scheduler = build_scheduler(optimizer, config)
         prepared, optimizer = accelerator.prepare(model, optimizer)
         unwrapped = accelerator.unwrap_model(prepared)
     log = MetricsLog(run_dir, enabled=main)
