@@ -123,6 +123,13 @@ def test_stage0_writes_a_native_backbone_that_stage1_loads_and_keeps_frozen(root
                                  "--backbone", str(folder), *small],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
+    # an interrupted stage-1 run resumes on the same flags, --backbone included (its config names the backbone)
+    proc = subprocess.run(cli + ["--stage", "1", "--data", str(root), "--out", str(out1), "--steps", "3",
+                                 "--backbone", str(folder), "--resume", *small],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "resumed from" in proc.stdout
+    assert [json.loads(r)["step"] for r in (out1 / "metrics.jsonl").read_text().splitlines()] == [1, 2, 3]
     model = CollabVLA.from_pretrained(out1 / "model")
     assert model.config.backbone.pretrained_path == str(folder.resolve())
     assert not model.config.backbone.train_vision and not model.config.backbone.train_embeddings
