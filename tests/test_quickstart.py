@@ -30,3 +30,16 @@ def test_the_budget_fixes_steps_not_wall_time():
     assert stage_steps(30.0) == steps  # the same budget always gives the same work
     assert stage_steps(0.01) == {1: 10, 2: 10}  # never fewer than 10 steps
     assert stage_steps(60.0)[1] > steps[1]
+
+
+def test_the_reader_recipe_is_the_benchmarks_action_path_with_a_warm_up():
+    from collabvla.benchmark import STAGE1_BATCH_SIZE, STAGE1_SETTINGS
+    from collabvla.quickstart import BATCH_SIZE, READER_WARMUP_FRACTION, stage1_recipe
+
+    assert stage1_recipe("plain", 100) == ["--batch-size", BATCH_SIZE]
+    flags = stage1_recipe("reader", 100)
+    assert flags[:2] == ["--batch-size", STAGE1_BATCH_SIZE]
+    sets = [flags[i + 1] for i, f in enumerate(flags) if f == "--set"]
+    assert sets == [*STAGE1_SETTINGS, f"train.action_warmup_steps={round(100 * READER_WARMUP_FRACTION)}"]
+    assert "model.action_expert.goal_reader=true" in sets  # the answer reaches the action path
+    assert stage1_recipe("reader", 1)[-1] == "train.action_warmup_steps=0"  # at least one joint step

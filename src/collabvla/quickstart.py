@@ -49,6 +49,12 @@ SCHEDULER = "constant_with_warmup"
 COPYABLE_ABLATIONS = ("no_ask", "no_tuning", "no_ref")
 # Stage-1 optimiser settings for tiny (LoRA, DiT and vision tower from scratch learn faster at 1e-3 than at 3e-4).
 STAGE1_LR, BATCH_SIZE = "1e-3", "16"
+# Stage-1 recipes (``--recipe``). "plain": the paper's model as configured by ``tiny``, batch 16. "reader": the
+# action path of ``collabvla benchmark`` (conv reader, condition gates, 8 extra action frames per sample, keypoint
+# label, goal reader; batch 8), its first READER_WARMUP_FRACTION of the steps DiT-only (docs/quickstart.md,
+# "The reader recipe"). The backbone stays the random ``tiny`` one (no stage 0) in both.
+RECIPES = ("plain", "reader")
+READER_WARMUP_FRACTION = 0.25
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -66,12 +72,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=positive_int, default=2, help="processes for collection and evaluation")
     parser.add_argument("--out", default="runs/quickstart", help="output folder")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--recipe", choices=RECIPES, default="plain",
+                        help="stage-1 recipe: plain (tiny as configured, default) or reader (the benchmark's action "
+                        "path: conv reader, keypoint label, goal reader)")
 
 
 def stage_steps(minutes: float) -> dict[int, int]:
     """Optimiser steps of stage 1 and stage 2 for a nominal budget of ``minutes`` (at least 10 each)."""
     shares = {1: STAGE1_SHARE, 2: STAGE2_SHARE}
     return {stage: max(10, round(minutes * shares[stage] * STEPS_PER_MINUTE[stage])) for stage in (1, 2)}
+
+
+def stage1_recipe(recipe: str, steps: int) -> list[str]:
+    """The stage-1 flags of ``recipe`` (``RECIPES``) for a run of ``steps`` optimiser steps."""
+    if recipe == "plain":
+        return ["--batch-size", BATCH_SIZE]
+    from collabvla.benchmark import STAGE1_BATCH_SIZE, STAGE1_SETTINGS
+
+    warmup = min(steps - 1, round(steps * READER_WARMUP_FRACTION))
+    settings = [*STAGE1_SETTINGS, f"train.action_warmup_steps={warmup}"]
+    return ["--batch-size", STAGE1_BATCH_SIZE, *(a for s in settings for a in ("--set", s))]
 
 
 def idle_cpus(interval: float = 1.0) -> float:
@@ -155,7 +175,8 @@ def run(args: argparse.Namespace) -> int:  # the parser has checked every flag
     demos = args.demos or max(6, round(args.minutes * 3.2))
     steps = stage_steps(args.minutes)
     print(
-        f"CollabVLA quickstart: task {args.task}, {demos} demos per variant, {steps[1]} stage-1 and {steps[2]} "
+        f"CollabVLA quickstart: task {args.task}, {demos} demos per variant, {steps[1]} stage-1 ({args.recipe} "
+        f"recipe) and {steps[2]} "
         f"stage-2 steps (a {args.minutes:g}-minute budget on a quiet 2-core machine), {args.episodes} eval "
         "episodes per model"
     )
@@ -200,8 +221,7 @@ def run(args: argparse.Namespace) -> int:  # the parser has checked every flag
             "tiny",
             "--lr",
             STAGE1_LR,
-            "--batch-size",
-            BATCH_SIZE,
+            *stage1_recipe(args.recipe, steps[1]),
             "--steps",
             str(steps[1]),
             "--scheduler",
