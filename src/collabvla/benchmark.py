@@ -98,9 +98,14 @@ def plan_sizes(minutes: float, demos: int | None = None, episodes: int | None = 
     return {
         "demos": demos or max(4, round(minutes * DEMOS_PER_MINUTE)),
         "steps": steps,
-        "warmup": min(steps[1] - 1, round(steps[1] * WARMUP_FRACTION)),
+        "warmup": warmup_steps(steps[1], WARMUP_FRACTION),
         "episodes": episodes or max(2, round(minutes * EPISODES_PER_MINUTE)),
     }
+
+
+def warmup_steps(steps: int, fraction: float) -> int:
+    """Stage 1's DiT-only steps: ``fraction`` of its ``steps``, leaving at least one joint step."""
+    return min(steps - 1, round(steps * fraction))
 
 
 def cli() -> list[str]:
@@ -143,10 +148,16 @@ def stage1_args(roots: list[str], backbone: Path, warmup: int, dit: bool = True)
     """Stage 1 on the stage-0 backbone (frozen ``W0``) with the measured recipe (``STAGE1_SETTINGS``) and its
     first ``warmup`` steps DiT-only. ``dit=False`` (the token head, which has no DiT): without the DiT's extra
     action frames, keypoint label and warm-up."""
+    return ["--data", *roots, "--preset", "tiny", "--backbone", str(backbone), "--lr", LR,
+            *stage1_recipe_args(warmup, dit)]
+
+
+def stage1_recipe_args(warmup: int, dit: bool = True) -> list[str]:
+    """Stage 1's batch size and ``--set`` flags (``STAGE1_SETTINGS``, the first ``warmup`` steps DiT-only);
+    ``dit=False``: without what only a DiT reads (``DIT_ONLY_SETTINGS``) and without the warm-up."""
     settings = [s for s in STAGE1_SETTINGS if dit or not s.startswith(DIT_ONLY_SETTINGS)]
     recipe = [a for s in (*settings, f"train.action_warmup_steps={warmup if dit else 0}") for a in ("--set", s)]
-    return ["--data", *roots, "--preset", "tiny", "--backbone", str(backbone), "--lr", LR,
-            "--batch-size", STAGE1_BATCH_SIZE, *recipe]
+    return ["--batch-size", STAGE1_BATCH_SIZE, *recipe]
 
 
 def stage2_args(roots: list[str], init: Path) -> list[str]:

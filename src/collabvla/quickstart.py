@@ -87,11 +87,9 @@ def stage1_recipe(recipe: str, steps: int) -> list[str]:
     """The stage-1 flags of ``recipe`` (``RECIPES``) for a run of ``steps`` optimiser steps."""
     if recipe == "plain":
         return ["--batch-size", BATCH_SIZE]
-    from collabvla.benchmark import STAGE1_BATCH_SIZE, STAGE1_SETTINGS
+    from collabvla.benchmark import stage1_recipe_args, warmup_steps
 
-    warmup = min(steps - 1, round(steps * READER_WARMUP_FRACTION))
-    settings = [*STAGE1_SETTINGS, f"train.action_warmup_steps={warmup}"]
-    return ["--batch-size", STAGE1_BATCH_SIZE, *(a for s in settings for a in ("--set", s))]
+    return stage1_recipe_args(warmup_steps(steps, READER_WARMUP_FRACTION))
 
 
 def idle_cpus(interval: float = 1.0) -> float:
@@ -176,9 +174,8 @@ def run(args: argparse.Namespace) -> int:  # the parser has checked every flag
     steps = stage_steps(args.minutes)
     print(
         f"CollabVLA quickstart: task {args.task}, {demos} demos per variant, {steps[1]} stage-1 ({args.recipe} "
-        f"recipe) and {steps[2]} "
-        f"stage-2 steps (a {args.minutes:g}-minute budget on a quiet 2-core machine), {args.episodes} eval "
-        "episodes per model"
+        f"recipe) and {steps[2]} stage-2 steps (a {args.minutes:g}-minute budget on a quiet 2-core machine), "
+        f"{args.episodes} eval episodes per model"
     )
 
     data = [out / "data" / v for v in ("ambiguous", "basic")]
