@@ -15,8 +15,9 @@ and the flow head integrated by Euler steps, each with the model's step count, o
 token head (a model of the same size with ``action_head="tokens"``): after the prompt, its chunk_size x action_dim
 action tokens decoded one at a time through the LM with the KV cache, the prefill left out.
 
-``--profile`` also prints the torch profiler's op table (self CPU time) of reflecting steps, with the experts
-merged and not (``PolicyConfig.merge_experts``): where a step's time goes, op by op.
+``--profile`` also prints the torch profiler's op table (self CPU time) of reflecting steps: by default, with the
+decode not fused (``PolicyConfig.fused_decode``) and with the experts not merged (``PolicyConfig.merge_experts``):
+where a step's time goes, op by op.
 
 Targets: a non-asking step within 1.5x the floor when re-reflecting every 4 steps (the mean over
 the steps, so the re-reflecting step counts); parallel [ACT]
@@ -174,6 +175,8 @@ def main() -> None:
         "token-by-token [ACT]": PolicyConfig(parallel_act=False),
         "recompute [PAST] frame": PolicyConfig(cache_past_frame=False),
         "no KV cache": PolicyConfig(use_kv_cache=False),
+        "decode not fused": PolicyConfig(fused_decode=False),
+        "reflect every 4, decode not fused": PolicyConfig(reflect_every=4, fused_decode=False),
         "experts not merged": PolicyConfig(merge_experts=False),
         "reflect every 4, experts not merged": PolicyConfig(reflect_every=4, merge_experts=False),
     }
@@ -201,6 +204,11 @@ def main() -> None:
     print(f"| ensemble < 1% of the step | {100 * ens:.2f}% | {ens < 0.01} |")
     print(f"| (info) recomputing [PAST] costs | {past:.2f}x the step | |")
     print(f"| (info) no KV cache makes reflection decoding | {kv:.1f}x slower | |")
+    unfused = results["reflect every 4, decode not fused"]["mean"] / floor
+    print(f"| (info) re-reflecting every 4 steps, decoding on transformers' forward | {unfused:.2f}x floor | |")
+    per_token = {name: results[name]["reflect"] for name in ("reflect every step (default)", "decode not fused")}
+    print(f"| (info) reflection decoding, fused / not fused | {per_token['reflect every step (default)']:.1f} / "
+          f"{per_token['decode not fused']:.1f} ms | |")
     unmerged = results["reflect every 4, experts not merged"]["mean"] / floor
     print(f"| (info) re-reflecting every 4 steps with the experts not merged | {unmerged:.2f}x floor | |")
     cfg = model.config.action_expert
@@ -215,9 +223,14 @@ def main() -> None:
     print(f"| tokens (OpenVLA, one at a time) | {n + 1} tokens | {heads['tokens']:.1f} | "
           f"{heads['tokens'] / heads['dit']:.2f} |")
     if args.profile:
-        for merged in (True, False):
-            print(f"\ntorch profiler, 5 reflecting steps, experts {'merged' if merged else 'not merged'}:\n")
-            print(profile_table(model, PolicyConfig(merge_experts=merged), 5, args.instruction))
+        profiled = {
+            "experts merged, decode fused (default)": PolicyConfig(),
+            "experts merged, decode not fused": PolicyConfig(fused_decode=False),
+            "experts not merged": PolicyConfig(merge_experts=False),
+        }
+        for name, config in profiled.items():
+            print(f"\ntorch profiler, 5 reflecting steps, {name}:\n")
+            print(profile_table(model, config, 5, args.instruction))
 
 
 if __name__ == "__main__":

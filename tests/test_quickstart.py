@@ -43,3 +43,14 @@ def test_the_reader_recipe_is_the_benchmarks_action_path_with_a_warm_up():
     assert sets == [*STAGE1_SETTINGS, f"train.action_warmup_steps={round(100 * READER_WARMUP_FRACTION)}"]
     assert "model.action_expert.goal_reader=true" in sets  # the answer reaches the action path
     assert stage1_recipe("reader", 1)[-1] == "train.action_warmup_steps=0"  # at least one joint step
+
+
+def test_the_default_recipe_is_the_reader():
+    import argparse
+
+    from collabvla.quickstart import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert parser.parse_args([]).recipe == "reader"
+    assert parser.parse_args(["--recipe", "plain"]).recipe == "plain"

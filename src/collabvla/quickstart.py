@@ -41,7 +41,8 @@ DEFAULT_TASK = "open_close_drawer"
 # Shares of the time budget: stage 1, stage 2 (collection and evaluation are sized by episode counts).
 STAGE1_SHARE, STAGE2_SHARE = 0.48, 0.10
 # Optimiser steps per minute of each stage on a quiet 2-core machine (measured: 1662 stage-1 steps of batch 16 in
-# 14.4 min, 818 stage-2 steps in 3.0 min). They turn the nominal budget into a fixed number of steps.
+# 14.4 min, 818 stage-2 steps in 3.0 min; the reader recipe's 1656 stage-1 steps of batch 8 took 15.5 min).
+# They turn the nominal budget into a fixed number of steps.
 STEPS_PER_MINUTE = {1: 115.0, 2: 270.0}
 # Constant learning rate after warm-up: the schedule the measured quickstart results were trained with.
 SCHEDULER = "constant_with_warmup"
@@ -49,11 +50,12 @@ SCHEDULER = "constant_with_warmup"
 COPYABLE_ABLATIONS = ("no_ask", "no_tuning", "no_ref")
 # Stage-1 optimiser settings for tiny (LoRA, DiT and vision tower from scratch learn faster at 1e-3 than at 3e-4).
 STAGE1_LR, BATCH_SIZE = "1e-3", "16"
-# Stage-1 recipes (``--recipe``). "plain": the paper's model as configured by ``tiny``, batch 16. "reader": the
-# action path of ``collabvla benchmark`` (conv reader, condition gates, 8 extra action frames per sample, keypoint
-# label, goal reader; batch 8), its first READER_WARMUP_FRACTION of the steps DiT-only (docs/quickstart.md,
-# "The reader recipe"). The backbone stays the random ``tiny`` one (no stage 0) in both.
-RECIPES = ("plain", "reader")
+# Stage-1 recipes (``--recipe``). "reader" (default): the action path of ``collabvla benchmark`` (conv reader,
+# condition gates, 8 extra action frames per sample, keypoint label, goal reader; batch 8), its first
+# READER_WARMUP_FRACTION of the steps DiT-only (docs/quickstart.md, "The reader recipe"). "plain": the paper's model
+# as configured by ``tiny``, batch 16 (the recipe of the quickstart's runs before 2026-12-20). The backbone stays
+# the random ``tiny`` one (no stage 0) in both.
+RECIPES = ("reader", "plain")
 READER_WARMUP_FRACTION = 0.25
 
 
@@ -72,9 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=positive_int, default=2, help="processes for collection and evaluation")
     parser.add_argument("--out", default="runs/quickstart", help="output folder")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--recipe", choices=RECIPES, default="plain",
-                        help="stage-1 recipe: plain (tiny as configured, default) or reader (the benchmark's action "
-                        "path: conv reader, keypoint label, goal reader)")
+    parser.add_argument("--recipe", choices=RECIPES, default="reader",
+                        help="stage-1 recipe: reader (default: the benchmark's action path, i.e. conv reader, "
+                        "keypoint label, goal reader) or plain (tiny as configured)")
 
 
 def stage_steps(minutes: float) -> dict[int, int]:

@@ -70,6 +70,18 @@ def test_merged_experts_equal_the_experts_own_matmuls(live_model, stage):
         _same(merged, separate, atol=1e-4)
 
 
+@pytest.mark.parametrize("stage", [1, 2])
+def test_fused_decode_equals_transformers_decode(live_model, stage):
+    """The fused decoder (model/fused_decoder.py) gives the reflections and actions of transformers' forward on
+    the same merged weights, re-reflecting or not."""
+    live_model.set_stage(stage)
+    live_model.eval()
+    for every in (1, 2):
+        fused = _run(live_model, PolicyConfig(reflect_every=every), steps=3)[0]
+        plain = _run(live_model, PolicyConfig(reflect_every=every, fused_decode=False), steps=3)[0]
+        _same(fused, plain, atol=1e-4)
+
+
 def test_a_merged_weight_is_w0_plus_the_gated_experts(live_model):
     from collabvla.model.experts import GatedLoRALinear, RoutingContext
 

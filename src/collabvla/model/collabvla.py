@@ -47,6 +47,7 @@ from collabvla.model.experts import (
     inject_gated_lora,
     routing,
 )
+from collabvla.model.fused_decoder import FusedDecoder
 from collabvla.model.heads import LOCALISATION_CLASSES, ActQueries, AskHead, LocalisationHead, ProprioEncoder
 from collabvla.model.observation_encoder import keypoint_loss
 from collabvla.model.processor import IGNORE_INDEX, CollabProcessor, Sample
@@ -77,6 +78,7 @@ class DecodeState:
     last_logits: torch.Tensor  # (V,) next-token logits after the last fed token
     length: int  # tokens fed so far
     embeds: torch.Tensor | None = None  # (length, d), only without a cache
+    fused: FusedDecoder | None = None  # decodes after the prefill in place of ``cache`` (fused_decoder.py)
 
 
 @dataclass
@@ -608,10 +610,13 @@ class CollabVLA(nn.Module):
         proprio: torch.Tensor,
         use_cache: bool = True,
         merge_experts: bool = False,
+        fuse: bool = False,
     ) -> DecodeState:
         """Run the prompt once; the gate (stage 2) is computed here and reused while decoding.
         ``merge_experts``: the prefill and the decode steps after it use each projection's experts merged into
-        one weight (``RoutingContext.merged``; the same eq. 2, fewer ops)."""
+        one weight (``RoutingContext.merged``; the same eq. 2, fewer ops). ``fuse`` (with ``merge_experts`` and
+        the cache): the decode steps run on a ``FusedDecoder`` over those merged weights where the language model
+        allows one (fewer ops again), else on transformers' forward as without it."""
         ids = torch.tensor([context_ids], device=self.device)
         emb = self.embed(ids, image_features, proprio.reshape(1, -1).to(self.device))
         ctx = RoutingContext(
@@ -620,13 +625,19 @@ class CollabVLA(nn.Module):
         cache = DynamicCache(config=self.language_model.config) if use_cache else None
         hidden = self.run_language_model(emb, ctx, cache=cache)
         ctx.context_mask = None  # later forwards reuse ctx.lambdas
+        fused = FusedDecoder.build(self.language_model, ctx.merged, cache, len(context_ids)) if fuse else None
+        if fused is not None:
+            ctx.merged, cache = None, None  # the fused decoder holds the merged weights and the KV cache now
         last = hidden[0, -1]
-        return DecodeState(cache, ctx, last, self.logits(last), len(context_ids), None if use_cache else emb[0])
+        embeds = None if use_cache else emb[0]
+        return DecodeState(cache, ctx, last, self.logits(last), len(context_ids), embeds, fused)
 
     @torch.no_grad()
     def _feed(self, state: DecodeState, embeds: torch.Tensor) -> torch.Tensor:
         """Append ``embeds`` (n, d) to the sequence; returns their final hidden states (n, d)."""
-        if state.cache is not None:
+        if state.fused is not None:
+            hidden = state.fused(embeds)
+        elif state.cache is not None:
             hidden = self.run_language_model(embeds[None], state.routing, cache=state.cache)[0]
         else:
             state.embeds = torch.cat([state.embeds, embeds])
@@ -726,10 +737,11 @@ class CollabVLA(nn.Module):
         image_features: torch.Tensor,
         proprio: torch.Tensor,
         merge_experts: bool = False,
+        fuse: bool = False,
     ) -> DecodeState:
         """Prefill the prompt and a known (cached) reflection: the state the token head decodes its actions from
         between re-reflections."""
-        state = self.prefill(context_ids, image_features, proprio, merge_experts=merge_experts)
+        state = self.prefill(context_ids, image_features, proprio, merge_experts=merge_experts, fuse=fuse)
         if reflection_ids:
             ids = torch.tensor(reflection_ids, device=self.device)
             self._feed(state, self.tokens.embed(ids, self.language_model.embed_tokens))

@@ -20,6 +20,9 @@ class PolicyConfig:
     # each step's forwards use every projection's LoRA experts merged into one weight under that step's gate
     # (experts.RoutingContext.merged: the same eq. 2, one matmul instead of five; off: the experts' own matmuls)
     merge_experts: bool = True
+    # with merge_experts and the KV cache, the decode steps after each prefill run on model/fused_decoder.py's
+    # FusedDecoder (q/k/v and gate/up as one matmul each, a preallocated cache; the same numbers, fewer ops)
+    fused_decode: bool = True
     # Actions the caller executes open-loop from each chunk (the ensemble's clock). None: the checkpoint's
     # config.execute_steps, the [PAST] gap its training samples had (resolve_execute_steps).
     execute_steps: int | None = None

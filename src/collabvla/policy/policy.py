@@ -210,7 +210,8 @@ class CollabPolicy:
         elif self.model.emits_action_tokens:  # the cached reflection, prefilled after the new frame's prompt
             t = time.perf_counter()
             state = self.model.prefill_reflection(
-                self._context_ids(), st.reflection_ids, self._features(past, now), proprio, cfg.merge_experts
+                self._context_ids(), st.reflection_ids, self._features(past, now), proprio, cfg.merge_experts,
+                cfg.fused_decode,
             )
             timing["prefill"] = time.perf_counter() - t
         elif cfg.refresh_act_states:
@@ -274,6 +275,7 @@ class CollabPolicy:
             proprio,
             use_cache=self.config.use_kv_cache,
             merge_experts=self.config.merge_experts,
+            fuse=self.config.fused_decode,
         )
         timing["prefill"] = timing.get("prefill", 0.0) + time.perf_counter() - t
         t = time.perf_counter()
