@@ -68,6 +68,17 @@ def tiny_model(tiny_config):
 
 
 @pytest.fixture
+def live_model(tiny_model):
+    """A tiny model whose experts are non-zero and gated (stage 2), so every path matters: the merged weights
+    differ from W0 and the gate mixes both experts."""
+    for n, p in tiny_model.named_parameters():
+        if n.endswith(".B"):
+            p.data.normal_(std=0.05)
+    tiny_model.set_stage(2)
+    return tiny_model.eval()
+
+
+@pytest.fixture
 def toy_batch(tiny_model):
     rng = np.random.default_rng(0)
     cfg = tiny_model.config

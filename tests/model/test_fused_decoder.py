@@ -8,16 +8,6 @@ import torch
 from collabvla.model.fused_decoder import FusedDecoder
 
 
-@pytest.fixture
-def gated_model(tiny_model):
-    """Stage 2 with non-zero experts, so the merged weights differ from W0 and the gate matters."""
-    for n, p in tiny_model.named_parameters():
-        if n.endswith(".B"):
-            p.data.normal_(std=0.05)
-    tiny_model.set_stage(2)
-    return tiny_model.eval()
-
-
 def _prefill(model, fuse, seed=0):
     torch.manual_seed(seed)
     cfg = model.config
@@ -27,38 +17,38 @@ def _prefill(model, fuse, seed=0):
     return model.prefill(ids, features, proprio, merge_experts=True, fuse=fuse)
 
 
-def test_tiny_decodes_on_the_fused_decoder(gated_model):
-    fused = _prefill(gated_model, fuse=True)
+def test_tiny_decodes_on_the_fused_decoder(live_model):
+    fused = _prefill(live_model, fuse=True)
     assert fused.fused is not None and fused.cache is None and fused.routing.merged is None
-    assert _prefill(gated_model, fuse=False).fused is None
-    ids = gated_model.processor.context_ids("open the drawer", 0, None)
-    features = torch.randn(2, gated_model.processor.tokens_per_image, gated_model.hidden_size)
-    proprio = torch.zeros(gated_model.config.proprio_dim)
-    unmerged = gated_model.prefill(ids, features, proprio, merge_experts=False, fuse=True)
+    assert _prefill(live_model, fuse=False).fused is None
+    ids = live_model.processor.context_ids("open the drawer", 0, None)
+    features = torch.randn(2, live_model.processor.tokens_per_image, live_model.hidden_size)
+    proprio = torch.zeros(live_model.config.proprio_dim)
+    unmerged = live_model.prefill(ids, features, proprio, merge_experts=False, fuse=True)
     assert unmerged.fused is None  # nothing merged: nothing to fuse, transformers' forward decodes
 
 
 @pytest.mark.parametrize("stage", [1, 2])
-def test_fused_hidden_states_equal_transformers_forward(gated_model, stage):
+def test_fused_hidden_states_equal_transformers_forward(live_model, stage):
     """One token at a time, then blocks of 4 ([ACT]-like, causal among themselves), past the initial capacity of
     the preallocated cache (it grows): the same hidden states and logits as the unfused merged decode."""
-    gated_model.set_stage(stage)
-    gated_model.eval()
-    fused, plain = _prefill(gated_model, fuse=True), _prefill(gated_model, fuse=False)
+    live_model.set_stage(stage)
+    live_model.eval()
+    fused, plain = _prefill(live_model, fuse=True), _prefill(live_model, fuse=False)
     torch.testing.assert_close(fused.last_logits, plain.last_logits)
     torch.manual_seed(1)
-    d = gated_model.hidden_size
+    d = live_model.hidden_size
     for n in [1] * 40 + [4] * 10:  # 80 tokens after the prompt: the cache outgrows its first 64 free slots
         embeds = torch.randn(n, d)
-        a, b = gated_model._feed(fused, embeds), gated_model._feed(plain, embeds)
+        a, b = live_model._feed(fused, embeds), live_model._feed(plain, embeds)
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(fused.last_logits, plain.last_logits, rtol=1e-4, atol=1e-5)
     assert fused.length == plain.length == fused.fused.length
 
 
-def test_build_declines_what_it_cannot_reproduce(gated_model):
-    lm = gated_model.language_model
-    state = _prefill(gated_model, fuse=False)
+def test_build_declines_what_it_cannot_reproduce(live_model):
+    lm = live_model.language_model
+    state = _prefill(live_model, fuse=False)
     assert FusedDecoder.build(lm, None, state.cache, state.length) is None  # no merged weights
     assert FusedDecoder.build(lm, state.routing.merged, None, state.length) is None  # no cache to continue
     assert FusedDecoder.build(lm, state.routing.merged, state.cache, state.length + 1) is None  # wrong length

@@ -30,16 +30,6 @@ def _run(model, config, steps=3, human=None, instruction="put the red cube on th
     return [policy.step(_obs(model.config, i)) for i in range(steps)], policy
 
 
-@pytest.fixture
-def live_model(tiny_model):
-    """A tiny model whose experts are non-zero and gated (stage 2), so every path matters."""
-    for n, p in tiny_model.named_parameters():
-        if n.endswith(".B"):
-            p.data.normal_(std=0.05)
-    tiny_model.set_stage(2)
-    return tiny_model.eval()
-
-
 def _same(a, b, atol=1e-5):
     for x, y in zip(a, b, strict=True):
         np.testing.assert_allclose(x.actions, y.actions, atol=atol)
@@ -59,27 +49,18 @@ def test_kv_cache_equals_recomputing(live_model):
 
 
 @pytest.mark.parametrize("stage", [1, 2])
-def test_merged_experts_equal_the_experts_own_matmuls(live_model, stage):
-    """One merged weight per projection (eq. 2 under the step's gate) gives the reflections and actions of the
-    separate expert matmuls, in stage 1 (control expert alone) and stage 2 (gated), re-reflecting or not."""
+@pytest.mark.parametrize("switch", ["merge_experts", "fused_decode"])
+def test_inference_shortcuts_change_no_result(live_model, stage, switch):
+    """Each shortcut switched off gives the same reflections and actions, in stage 1 (control expert alone) and
+    stage 2 (gated), re-reflecting or not: ``merge_experts`` (one merged weight per projection, eq. 2 under the
+    step's gate, against the experts' own matmuls) and ``fused_decode`` (model/fused_decoder.py, against
+    transformers' forward on the same merged weights)."""
     live_model.set_stage(stage)
     live_model.eval()
     for every in (1, 2):
-        merged = _run(live_model, PolicyConfig(reflect_every=every), steps=3)[0]
-        separate = _run(live_model, PolicyConfig(reflect_every=every, merge_experts=False), steps=3)[0]
-        _same(merged, separate, atol=1e-4)
-
-
-@pytest.mark.parametrize("stage", [1, 2])
-def test_fused_decode_equals_transformers_decode(live_model, stage):
-    """The fused decoder (model/fused_decoder.py) gives the reflections and actions of transformers' forward on
-    the same merged weights, re-reflecting or not."""
-    live_model.set_stage(stage)
-    live_model.eval()
-    for every in (1, 2):
-        fused = _run(live_model, PolicyConfig(reflect_every=every), steps=3)[0]
-        plain = _run(live_model, PolicyConfig(reflect_every=every, fused_decode=False), steps=3)[0]
-        _same(fused, plain, atol=1e-4)
+        on = _run(live_model, PolicyConfig(reflect_every=every), steps=3)[0]
+        off = _run(live_model, PolicyConfig(reflect_every=every, **{switch: False}), steps=3)[0]
+        _same(on, off, atol=1e-4)
 
 
 def test_a_merged_weight_is_w0_plus_the_gated_experts(live_model):
