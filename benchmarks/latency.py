@@ -206,9 +206,8 @@ def main() -> None:
     print(f"| (info) no KV cache makes reflection decoding | {kv:.1f}x slower | |")
     unfused = results["reflect every 4, decode not fused"]["mean"] / floor
     print(f"| (info) re-reflecting every 4 steps, decoding on transformers' forward | {unfused:.2f}x floor | |")
-    per_token = {name: results[name]["reflect"] for name in ("reflect every step (default)", "decode not fused")}
-    print(f"| (info) reflection decoding, fused / not fused | {per_token['reflect every step (default)']:.1f} / "
-          f"{per_token['decode not fused']:.1f} ms | |")
+    fused_ms, unfused_ms = results["reflect every step (default)"]["reflect"], results["decode not fused"]["reflect"]
+    print(f"| (info) reflection decoding, fused / not fused | {fused_ms:.1f} / {unfused_ms:.1f} ms | |")
     unmerged = results["reflect every 4, experts not merged"]["mean"] / floor
     print(f"| (info) re-reflecting every 4 steps with the experts not merged | {unmerged:.2f}x floor | |")
     cfg = model.config.action_expert

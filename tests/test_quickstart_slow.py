@@ -30,9 +30,9 @@ def test_quickstart_smallest_budget_runs_end_to_end(tmp_path):
     steps = steps_of(out)
     stage1 = next(c for c in steps if "train" in c and c[c.index("--stage") + 1] == "1")
     # the budget fixes the work: both stages run a number of steps, never a wall-clock bound
-    from collabvla.quickstart import STAGE1_LR, stage1_recipe, stage_steps
+    from collabvla.quickstart import stage1_recipe, stage_steps
 
-    assert stage1[stage1.index("--lr") + 1] == STAGE1_LR
+    assert stage1[stage1.index("--lr") + 1] == "1e-3"
     recipe = stage1_recipe("reader", stage_steps(2.0)[1])  # the default recipe's flags, in order
     assert any(stage1[i : i + len(recipe)] == recipe for i in range(len(stage1))), stage1
 

@@ -55,4 +55,8 @@ def test_build_declines_what_it_cannot_reproduce(live_model):
     partial = dict(state.routing.merged)
     partial.pop(id(lm.layers[0].mlp.down_proj))
     assert FusedDecoder.build(lm, partial, state.cache, state.length) is None  # a projection left unmerged
+    k_proj = lm.layers[0].self_attn.k_proj
+    bias, k_proj.bias = k_proj.bias, None
+    assert FusedDecoder.build(lm, state.routing.merged, state.cache, state.length) is None  # q, v biased, k not
+    k_proj.bias = bias
     assert FusedDecoder.build(lm, state.routing.merged, state.cache, state.length) is not None

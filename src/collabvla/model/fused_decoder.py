@@ -96,7 +96,7 @@ class FusedDecoder:
                     post_norm=layer.post_attention_layernorm.weight,
                     post_eps=layer.post_attention_layernorm.variance_epsilon,
                     qkv=torch.cat([q, k, v]),
-                    qkv_bias=None if any(b is None for b in biases) else torch.cat(biases),
+                    qkv_bias=None if biases[0] is None else torch.cat(biases),  # all or none (_fusable)
                     o=merged[id(attn.o_proj)],
                     o_bias=attn.o_proj.bias,
                     gate_up=torch.cat([merged[id(mlp.gate_proj)], merged[id(mlp.up_proj)]]),
@@ -172,6 +172,8 @@ def _fusable(language_model: nn.Module, merged: dict[int, torch.Tensor], cache: 
             return False
         if any(id(getattr(mlp, n, None)) not in merged for n in _MLP):
             return False
-        if mlp.gate_proj.bias is not None or mlp.up_proj.bias is not None or mlp.down_proj.bias is not None:
+        if any(getattr(mlp, n).bias is not None for n in _MLP):
+            return False
+        if len({getattr(attn, n).bias is None for n in _ATTENTION[:3]}) > 1:  # q, k, v: all with a bias or none
             return False
     return True
