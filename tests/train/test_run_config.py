@@ -102,14 +102,31 @@ def test_flags_fill_the_train_config_with_the_same_defaults():
     parser = ArgumentParser(prog="collabvla train")
     cli.add_arguments(parser)
     args = parser.parse_args(["--stage", "1", "--data", "d", "--out", "o", "--steps", "5"])
-    assert cli._train_config(args, None) == TrainConfig(stage=1, steps=5)
+    assert cli._train_config(args) == TrainConfig(stage=1, steps=5)
     args = parser.parse_args(["--stage", "1", "--data", "d", "--out", "o", "--minutes", "2", "--quiet"])
-    assert cli._train_config(args, None) == TrainConfig(
-        stage=1, minutes=2.0, scheduler="constant_with_warmup", progress=False
-    )
-    saved = TrainConfig(stage=2, steps=7, lr=1e-3, seed=3)  # --from-run's: the flags given change it, no others
-    args = parser.parse_args(["--out", "o", "--lr", "2e-3"])
-    assert cli._train_config(args, saved) == dataclasses.replace(saved, lr=2e-3)
+    assert cli._train_config(args) == TrainConfig(stage=1, minutes=2.0, scheduler="constant_with_warmup",
+                                                  progress=False)
+
+
+def test_from_run_flags_change_only_what_they_give_and_are_checked_with_the_set_overrides():
+    from collabvla.cli import ArgumentParser
+    from collabvla.train import cli
+
+    parser = ArgumentParser(prog="collabvla train")
+    cli.add_arguments(parser)
+    saved = TrainConfig(stage=1, steps=7800, lr=1e-3, seed=3, action_warmup_steps=3120)  # --from-run's
+    base = RunConfig(model=small_config(), train=saved, data=DataConfig(action_frames=8), data_dirs=("/d",))
+
+    def train_of(*argv: str) -> TrainConfig:
+        return cli._run_fields(parser.parse_args(["--out", "o", *argv]), base).train
+
+    assert train_of("--lr", "2e-3") == dataclasses.replace(saved, lr=2e-3)
+    # a shorter run continued without the warm-up: valid only together (3120 warm-up steps of 1500 is not)
+    assert train_of("--steps", "1500", "--set", "train.action_warmup_steps=0") == dataclasses.replace(
+        saved, steps=1500, action_warmup_steps=0)
+    assert train_of("--lr", "2e-3", "--set", "train.lr=3e-3").lr == 3e-3  # --set wins over a flag
+    with pytest.raises(ConfigError, match="action_warmup_steps"):
+        train_of("--steps", "1500")
 
 
 # ---------------------------------------------------------------------------------------------- JSON
@@ -221,3 +238,41 @@ def test_which_ablations_ask_follows_table_2():
     for label in ("none", "no_ref"):
         with pytest.raises(ConfigError, match="off: reflection_data\\)"):
             CollabVLAConfig.from_dict(half | {"ablation": label})
+
+
+# ---------------------------------------------------------------------------------------------- --init's units
+def test_outside_range_names_the_dimensions_new_data_takes_out_of_the_models_range():
+    from collabvla.data.demos import outside_range
+    from collabvla.data.norm_stats import NormStats
+
+    def stats(lo, hi):
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        return NormStats(min=lo, max=hi, mean=(lo + hi) / 2, std=hi - lo, count=10)
+
+    model = {"action": stats([-1, -1], [1, 1]), "proprio": stats([0, 0], [1, 1])}
+    assert outside_range(model, {"action": stats([-1, -1], [1, 1]), "proprio": stats([-0.2, 0.1], [1.2, 0.9])}) == []
+    problems = outside_range(model, {"action": stats([-1, -1.6], [1, 1]), "proprio": stats([0, 0], [1.3, 1])})
+    assert [p.split(":")[0] for p in problems] == ["action[1]", "proprio[0]"]
+
+
+def test_a_run_continued_from_init_reads_new_data_in_the_checkpoints_units(tmp_path, scene_data, config_file):
+    first = tmp_path / "first"
+    argv = ["train", "--stage", "1", "--data", str(scene_data), "--config", str(config_file), "--steps", "1",
+            "--batch-size", "2", "--quiet"]
+    assert main([*argv, "--out", str(first)]) == 0
+    meta_file = first / "model" / "meta.json"
+    meta = json.loads(meta_file.read_text())
+    widened = json.loads(json.dumps(meta["norm_stats"]))
+    proprio = widened["proprio"]
+    proprio["max"] = [hi + 0.1 * (hi - lo) for lo, hi in zip(proprio["min"], proprio["max"], strict=True)]
+    meta_file.write_text(json.dumps({**meta, "norm_stats": widened}))  # a checkpoint trained on a wider range
+    cont = ["train", "--from-run", str(first), "--init", str(first / "model"), "--steps", "1"]
+    assert main([*cont, "--out", str(tmp_path / "cont")]) == 0  # this data lies inside it: its units are kept
+    saved = json.loads((tmp_path / "cont" / "model" / "meta.json").read_text())["norm_stats"]
+    assert saved["proprio"]["max"] == widened["proprio"]["max"]
+
+    narrowed = json.loads(json.dumps(meta["norm_stats"]))
+    proprio = narrowed["proprio"]
+    proprio["max"] = [lo + 0.5 * (hi - lo) for lo, hi in zip(proprio["min"], proprio["max"], strict=True)]
+    meta_file.write_text(json.dumps({**meta, "norm_stats": narrowed}))  # this data leaves its range
+    assert main([*cont, "--out", str(tmp_path / "refused")]) == 2

@@ -277,6 +277,29 @@ def _failures(episode: Episode) -> np.ndarray | None:
     return np.asarray(values, dtype=np.int64)
 
 
+def data_norm_stats(roots: list[Path]) -> dict[str, NormStats]:
+    """The action and proprio statistics pooled over the datasets at ``roots`` (``{"action", "proprio"}``)."""
+    found: dict[str, list[NormStats]] = {"action": [], "proprio": []}
+    for root in roots:
+        ds, _ = open_dataset(root)
+        found["action"].append(ds.norm_stats[ds.action_key])
+        found["proprio"].append(ds.norm_stats[ds.state_key])
+    return {k: pool_norm_stats(v) for k, v in found.items()}
+
+
+def outside_range(model: dict[str, NormStats], data: dict[str, NormStats], slack: float = 0.25) -> list[str]:
+    """Where ``data``'s values leave ``model``'s min/max range by more than ``slack`` of its span (one entry per
+    feature and dimension, e.g. ``"proprio[2]: 0.31..0.72 against 0.30..0.55"``); empty when it covers them.
+    New data read in a trained model's units lies in [-1 - 2 slack, 1 + 2 slack] after normalisation."""
+    problems = []
+    for key in ("action", "proprio"):
+        m, d = model[key], data[key]
+        span = np.maximum(m.max - m.min, 1e-8)
+        for i in np.flatnonzero((m.min - d.min > slack * span) | (d.max - m.max > slack * span)):
+            problems.append(f"{key}[{i}]: {d.min[i]:.3g}..{d.max[i]:.3g} against {m.min[i]:.3g}..{m.max[i]:.3g}")
+    return problems
+
+
 def load_demos(
     roots: list[Path],
     image_size: int,
@@ -293,7 +316,6 @@ def load_demos(
     config's (``config.action_dim`` / ``config.proprio_dim``) or it has no camera.
     """
     opened = [(root, *open_dataset(root)) for root in roots]
-    found: dict[str, list[NormStats]] = {"action": [], "proprio": []}
     for root, ds, _ in opened:
         a, p = ds.norm_stats[ds.action_key], ds.norm_stats[ds.state_key]
         if a.dim != action_dim:
@@ -307,9 +329,7 @@ def load_demos(
             )
         if not ds.camera_keys:
             raise ValueError(f"{root}: no camera feature (dtype video or image) in meta/info.json")
-        found["action"].append(a)
-        found["proprio"].append(p)
-    pooled = {k: pool_norm_stats(v) for k, v in found.items()}
+    pooled = data_norm_stats(roots)
     if stats is not None:
         for key in ("action", "proprio"):
             if key not in stats or stats[key].dim != pooled[key].dim:

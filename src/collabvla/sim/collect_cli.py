@@ -79,6 +79,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="give a task up after F failed expert episodes (default max(10, N))",
     )
     parser.add_argument(
+        "--takeover",
+        type=Path,
+        default=None,
+        metavar="CKPT",
+        help="DAgger data: this trained model plays each episode's first steps, the expert takes over from where "
+        "it left the arm and only the expert's steps are recorded (collabvla.eval.takeover)",
+    )
+    parser.add_argument(
+        "--takeover-steps",
+        type=non_negative_int,
+        nargs=2,
+        default=(4, 24),
+        metavar=("MIN", "MAX"),
+        help="with --takeover: the policy plays between MIN and MAX steps, drawn per episode (default 4 24); it "
+        "stops earlier, before it closes the gripper",
+    )
+    parser.add_argument(
         "--resume",
         action="store_true",
         help="add to an existing dataset in DIR, skipping the seeds it already holds",
@@ -90,6 +107,19 @@ def run(args: argparse.Namespace) -> int:
     tasks = args.task
     if args.fault is not None and args.fault_fraction == 0:
         return usage_error("collabvla collect", "--fault: no episode gets a fault without --fault-fraction P > 0")
+    if args.takeover is not None and args.fault_fraction > 0:
+        return usage_error("collabvla collect", "--takeover: not with --fault-fraction (the injected drops assume "
+                           "the expert's own carries)")
+    if args.takeover is not None and not (args.takeover / "config.json").is_file():
+        return usage_error("collabvla collect", f"--takeover: {args.takeover} is not a model folder (no config.json)")
+    expert_fn = None
+    if args.takeover is not None:
+        from collabvla.eval.takeover import Takeover
+
+        lo, hi = args.takeover_steps
+        if lo > hi:
+            return usage_error("collabvla collect", f"--takeover-steps: MIN {lo} is above MAX {hi}")
+        expert_fn = Takeover(str(args.takeover), min_steps=lo, max_steps=hi)
     from collabvla.sim.collect import CollectConfig, collect, dataset_dirs
 
     if not args.resume:
@@ -115,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
             fault_fraction=args.fault_fraction,
             fault=args.fault or "drop",
         )
-        report = collect(config, progress=not args.quiet)
+        report = collect(config, expert_fn=expert_fn, progress=not args.quiet)
     except (ValueError, FileExistsError, FileNotFoundError) as exc:
         sys.stderr.write(f"collabvla collect: {exc}\n")
         return 2

@@ -49,6 +49,9 @@ class EpisodeRecord:
     # the failures the expert noticed, in order: {"subgoal_index", "attempt" (1, 2, ...), "object", "step" (the
     # first step that counts it in ``StepRecord.failures``)}
     failures: list[dict[str, Any]] = field(default_factory=list)
+    # steps a learned policy played before the expert took over (``run_expert(prefix=...)``, DAgger data; the
+    # record holds the expert's steps only), or None for a demo from the first step
+    takeover_step: int | None = None
 
     def meta(self) -> dict[str, Any]:
         """Everything but the per-step arrays, JSON-serialisable."""

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Generator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -238,6 +238,19 @@ class ScriptedExpert:
 
 
 # ------------------------------------------------------------------ running experts
+class Prefix(Protocol):
+    """Someone else's first steps of an episode, before the expert takes over (``run_expert(prefix=...)``).
+
+    ``max_steps``: the most env steps it may take (the episode's step budget grows by as many). Called with the
+    gymnasium env just reset, its first observation and the episode seed; steps the env itself and returns the
+    last observation and the number of steps it took. It must leave a state the expert can start from: no item
+    in the hand and no subgoal done (the experts plan from the first subgoal with an empty hand)."""
+
+    max_steps: int
+
+    def __call__(self, env: Any, obs: dict, seed: int) -> tuple[dict, int]: ...
+
+
 @dataclass
 class _Cache:
     envs: dict[tuple[str, str, int], Any] = field(default_factory=dict)
@@ -271,6 +284,7 @@ def run_expert(
     action_noise: float = DEFAULT_ACTION_NOISE,
     reuse_env: bool = True,
     fault: str | None = None,
+    prefix: Prefix | None = None,
 ) -> EpisodeRecord:
     """Play one expert episode of ``task``/``variant`` with episode seed ``seed``; return its record.
 
@@ -285,6 +299,9 @@ def run_expert(
     of the same subgoal; the expert notices each drop from simulator state and re-grasps, and its third carry is
     fault-free. Each step's ``failures`` and the record's ``failures`` say where the drops were noticed. Only
     the families of ``REPLANNING_TASKS`` can re-plan; the others raise ``ValueError``.
+    ``prefix`` (a :class:`Prefix`, e.g. a learned policy: ``collabvla.eval.takeover``) plays the first steps; the
+    expert takes over from the state it left and only the expert's steps are recorded (``takeover_step``: how
+    many steps the prefix took). Not with ``fault``.
     """
     from collabvla.sim.tasks import family_module
 
@@ -293,6 +310,9 @@ def run_expert(
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     check_fault(fault)
+    if prefix is not None and fault is not None:
+        raise ValueError("run_expert: prefix and fault do not go together (the injected drops assume the expert's "
+                         "own carries from the first step)")
     module = family_module(task)
     if fault == "drop2" and not module.EXPERT.replans_drops:
         raise ValueError(
@@ -305,7 +325,11 @@ def run_expert(
 
         env = make(task, variant=variant, image_size=image_size)
     try:
-        obs, info = env.reset(seed=int(seed), options={"extra_steps": extra_steps(fault)})
+        budget = extra_steps(fault) + (prefix.max_steps if prefix is not None else 0)
+        obs, info = env.reset(seed=int(seed), options={"extra_steps": budget})
+        taken = None
+        if prefix is not None:
+            obs, taken = prefix(env, obs, int(seed))
         base = env.unwrapped
         script = base.hidden_script
         human = SimulatedHuman(script)
@@ -362,6 +386,7 @@ def run_expert(
             robot=script.robot,
             fault=fault,
             failures=[{**event, "step": step} for event, step in _noticed(expert.failure_events, steps)],
+            takeover_step=taken,
         )
     finally:
         if not reuse_env:

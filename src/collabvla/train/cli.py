@@ -21,10 +21,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from collabvla.cli_args import add_ablation, add_dtype, add_quiet
 from collabvla.cli_args import non_negative_int as _non_negative_int
@@ -238,10 +239,15 @@ def _run_fields(args: argparse.Namespace, base: RunConfig | None) -> RunConfig:
     The ``model.*`` overrides are applied later, by ``_model_config``, once the model config is resolved.
     """
     from collabvla.data.data_config import DataConfig
-    from collabvla.train.run_config import RunConfig, apply_overrides, parse_overrides
+    from collabvla.train.run_config import Override, RunConfig, apply_overrides, parse_overrides
 
     overrides = [o for o in parse_overrides(args.overrides) if not o.under("model")]
-    train_config = _train_config(args, None if base is None else base.train)
+    if base is None:
+        train_config = _train_config(args)
+    else:  # the flags go in with the --set overrides, so values valid only together (a shorter --steps and a
+        # smaller train.action_warmup_steps) are checked together, once; --set still wins over a flag
+        train_config = base.train
+        overrides = [Override(f"train.{k}", json.dumps(v)) for k, v in _train_flags(args).items()] + overrides
     data_dirs = tuple(args.data) if args.data is not None else (() if base is None else base.data_dirs)
     run_config = RunConfig(
         model=CollabVLAConfig.preset("tiny") if base is None else base.model,
@@ -264,15 +270,19 @@ def _run_fields(args: argparse.Namespace, base: RunConfig | None) -> RunConfig:
     return run_config
 
 
-def _train_config(args: argparse.Namespace, saved: TrainConfig | None) -> TrainConfig:
-    """The TrainConfig of the flags given, over ``saved`` (--from-run's) or TrainConfig's defaults."""
-    from collabvla.train.trainer import TrainConfig
-
+def _train_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """The TrainConfig fields the flags give (those left out are None and not here)."""
     given = {field: getattr(args, dest) for dest, field in TRAIN_FLAGS.items() if getattr(args, dest) is not None}
     if args.quiet:
         given["progress"] = False
-    if saved is not None:
-        return dataclasses.replace(saved, **given)
+    return given
+
+
+def _train_config(args: argparse.Namespace) -> TrainConfig:
+    """The TrainConfig of a new run (no --from-run): the flags given over TrainConfig's defaults."""
+    from collabvla.train.trainer import TrainConfig
+
+    given = _train_flags(args)
     if args.stage is None:
         raise ConfigError("--stage: give 0, 1 or 2 (or --from-run DIR)")
     if args.steps is None and args.minutes is None:
@@ -449,13 +459,38 @@ def dims_of(config: CollabVLAConfig) -> dict[str, int]:
 
 
 def _dataset(run_config: RunConfig):
+    """The stage's dataset; continued from ``--init``, read in the checkpoint's normalisation units."""
     from collabvla.data.mixture import stage_dataset
 
+    roots = [Path(d) for d in run_config.data_dirs]
     return stage_dataset(
         run_config.model,
-        [Path(d) for d in run_config.data_dirs],
+        roots,
         run_config.train.stage,
         split=run_config.split,
         data=run_config.data,
         seed=run_config.train.seed,
+        norm_stats=None if run_config.init is None else _init_norm_stats(run_config.init, roots),
     )
+
+
+def _init_norm_stats(init: str, roots: list[Path]) -> dict[str, Any] | None:
+    """The ``--init`` checkpoint's normalisation statistics, which new data is read in (its proprio MLP and DiT
+    were trained in those units: a fine-tune on more data, e.g. takeover demos, keeps them), or None when it has
+    none. Data that leaves the checkpoint's range by more than 25% of its span is refused: its units would
+    not be the model's."""
+    from collabvla.data.demos import data_norm_stats, outside_range
+    from collabvla.data.norm_stats import NormStats
+    from collabvla.train.stages import read_checkpoint_config
+
+    saved = read_checkpoint_config(init)[1].get("norm_stats")
+    if saved is None:
+        return None
+    problems = outside_range({k: NormStats.from_dict(saved[k]) for k in ("action", "proprio")},
+                             data_norm_stats(roots))
+    if problems:
+        raise CheckpointError(
+            f"--init {init}: this data leaves the range the checkpoint was trained in ({'; '.join(problems[:4])}"
+            f"{'; ...' if len(problems) > 4 else ''}); train on data in the same action/proprio ranges"
+        )
+    return saved
