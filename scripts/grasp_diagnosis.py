@@ -99,14 +99,20 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
     trace: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, bool]] = []
     kp_px: list[float | None] = []
 
+    wrapper_key = f"{task}/{resolve_variant(args.variant, args.seed + i)}"
+    goal_code: list = []  # the reader's goal code of the instruction, computed on the first step
+
     def on_step(_step: int, res) -> None:
-        env = worker.envs[f"{task}/{resolve_variant(args.variant, args.seed + i)}"].unwrapped
+        wrapper = worker.envs[wrapper_key]
+        env = wrapper.unwrapped
         sg = env.hidden_script.subgoals[0]
         target = env.object_position(sg.target).copy() if sg.target in env.actors else None
         trace.append((env.tcp_position().copy(), env.object_position(sg.object).copy(), np.asarray(res.actions[0]),
                       target, bool(env.object_in_hand(sg.object))))
         if args.keypoints:
-            kp_px.append(_keypoint_error(worker, env, sg.object))
+            if not goal_code:
+                goal_code.append(worker.model.reader_goal_code(reader_goal(env.instruction))[None])
+            kp_px.append(_keypoint_error(worker.model, wrapper, sg.object, goal_code[0]))
 
     log = run_episode(worker, EpisodeJob(task, i, args.seed + i), on_step=on_step)
     if log.error:
@@ -148,17 +154,16 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
 
 
 @torch.no_grad()
-def _keypoint_error(worker, env, item: str) -> float | None:
-    """Pixels from the reader's keypoint 0 on the current frame (under the instruction) to ``item``'s box centre;
-    None when the item is out of view."""
-    model = worker.model
+def _keypoint_error(model, wrapper, item: str, goal_code: torch.Tensor) -> float | None:
+    """Pixels from the reader's keypoint 0 on ``wrapper``'s current frame (under ``goal_code``) to ``item``'s box
+    centre; None when the item is out of view."""
+    env = wrapper.unwrapped
     box = env.object_boxes([item]).get(item)
     if box is None:
         return None
-    frame = worker.envs[next(iter(worker.envs))]._obs(env.get_obs())["image"]  # the policy camera's frame
+    frame = wrapper._obs(env.get_obs())["image"]  # the policy camera's frame, as the policy sees it
     pixels = model.processor.pixels([frame]).to(model.device)
-    code = model.reader_goal_code(reader_goal(env.instruction))[None]
-    kp = model.action_expert.locate(pixels, code)[0, 0].float().cpu().numpy()
+    kp = model.action_expert.locate(pixels, goal_code)[0, 0].float().cpu().numpy()
     half = model.config.image_size / 2
     centre = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
     return float(np.linalg.norm((kp + 1) * half - centre))

@@ -54,21 +54,21 @@ def _obs():
 def test_the_prefix_stops_before_the_first_closing_action():
     env = CountingEnv()
     policy = ChunkPolicy([OPEN] * 5 + [CLOSED] * 3)
-    obs, taken, clean = play_prefix(policy, env, _obs(), max_steps=20)
-    assert (taken, env.steps, clean) == (5, 5, True)  # the closing action never ran
+    obs, taken = play_prefix(policy, env, _obs(), max_steps=20)
+    assert (taken, env.steps) == (5, 5)  # the closing action never ran
     assert obs["step"] == 5 and CLOSED < CLOSING < OPEN
 
 
 def test_the_prefix_stops_at_its_step_budget_mid_chunk():
     env = CountingEnv()
-    _, taken, clean = play_prefix(ChunkPolicy([]), env, _obs(), max_steps=6)
-    assert (taken, env.steps, clean) == (6, 6, True)
+    _, taken = play_prefix(ChunkPolicy([]), env, _obs(), max_steps=6)
+    assert (taken, env.steps) == (6, 6)
 
 
-def test_an_item_in_the_hand_is_not_a_takeover_state():
+def test_the_prefix_stops_once_an_item_is_in_the_hand():
     env = CountingEnv(carry_from=3)
-    _, taken, clean = play_prefix(ChunkPolicy([]), env, _obs(), max_steps=20)
-    assert (taken, clean) == (3, False)
+    _, taken = play_prefix(ChunkPolicy([]), env, _obs(), max_steps=20)
+    assert (taken, env.steps) == (3, 3)
 
 
 class ScriptedPrefix:
@@ -91,6 +91,29 @@ def test_the_expert_finishes_from_where_the_prefix_left_the_arm():
     # the recorded demo starts where the prefix left the arm, not at the reset pose
     assert not np.allclose(plain.steps[0].proprio, taken.steps[0].proprio)
     assert taken.meta()["takeover_step"] == 6
+
+
+class GraspingPrefix:
+    """Plays the family's own expert until the item is in the hand: a prefix that leaves no takeover state."""
+
+    max_steps = 60
+
+    def __call__(self, env, obs, seed):
+        from collabvla.sim.human import SimulatedHuman
+        from collabvla.sim.tasks import family_module
+
+        base = env.unwrapped
+        expert = family_module("put_carrot_on_plate").EXPERT(base, SimulatedHuman(base.hidden_script))
+        for taken in range(1, self.max_steps + 1):
+            obs, *_ = env.step(expert.act().action)
+            if base.carried_object() is not None:
+                return obs, taken
+        raise AssertionError("the expert did not grasp the item")
+
+
+def test_a_prefix_that_leaves_an_item_in_the_hand_gets_a_failed_record_without_steps():
+    record = run_expert("put_carrot_on_plate", "basic", 3, image_size=32, prefix=GraspingPrefix())
+    assert not record.success and record.steps == [] and record.takeover_step > 0
 
 
 def test_a_prefix_does_not_go_with_an_injected_fault():

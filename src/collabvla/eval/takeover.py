@@ -13,7 +13,8 @@ experts plan from simulator state, so here the expert labels them by driving on 
    takeover states are the approach to the first grasp, where the policy's precision is lost;
 4. the expert plays the rest of the episode from that state; only its steps are recorded, and a demo whose
    expert fails is dropped as any other (``collabvla collect``). So is an episode whose policy got an item into
-   the hand without closing the gripper, or finished a subgoal (rare): the expert cannot start from there.
+   the hand without closing the gripper, or finished a subgoal (rare): the expert cannot start from there, and
+   ``run_expert`` gives it a failed record without steps (``sim.experts.startable``).
 
 The record's ``takeover_step`` (in each episode's script JSON) says how many steps the policy played.
 """
@@ -68,11 +69,7 @@ class Takeover:
                              f"renders {image_size} (pass --image-size {model.config.image_size})")
         rng = np.random.default_rng([int(seed), 0x7A4E])
         steps = int(rng.integers(self.min_steps, self.max_steps + 1))
-        prefix = PolicyPrefix(model, steps)
-        record = run_expert(task, variant, seed, image_size=image_size, prefix=prefix, **kwargs)
-        if not prefix.left_clean:  # the expert's plan assumed an empty hand and no subgoal done: not a demo
-            record.success = False
-        return record
+        return run_expert(task, variant, seed, image_size=image_size, prefix=PolicyPrefix(model, steps), **kwargs)
 
 
 @dataclass
@@ -81,7 +78,6 @@ class PolicyPrefix:
 
     model: Any
     max_steps: int
-    left_clean: bool = True  # False: the policy left an item in the hand or a subgoal done (not a takeover state)
 
     def __call__(self, env: Any, obs: dict, seed: int) -> tuple[dict, int]:
         from collabvla.policy.human import ScriptedHuman
@@ -89,14 +85,14 @@ class PolicyPrefix:
 
         policy = CollabPolicy(self.model, human=ScriptedHuman(env.unwrapped.hidden_script), seed=seed)
         policy.reset(obs["instruction"])
-        obs, taken, self.left_clean = play_prefix(policy, env, obs, self.max_steps)
-        return obs, taken
+        return play_prefix(policy, env, obs, self.max_steps)
 
 
-def play_prefix(policy: Any, env: Any, obs: dict, max_steps: int) -> tuple[dict, int, bool]:
+def play_prefix(policy: Any, env: Any, obs: dict, max_steps: int) -> tuple[dict, int]:
     """Run ``policy`` (``step(Observation)`` and ``execute_steps``, as ``CollabPolicy``) on ``env`` for at most
-    ``max_steps`` steps; stop before an action that closes the gripper. Returns the last observation, the steps
-    taken, and whether the state is one the expert can start from (no item in the hand, no subgoal done)."""
+    ``max_steps`` steps; stop before an action that closes the gripper, and once an item is in the hand or a
+    subgoal is done (then ``run_expert`` drops the episode: ``sim.experts.startable``). Returns the last
+    observation and the steps taken."""
     from collabvla.eval.runner import _observation
 
     taken, ran = 0, None
@@ -105,9 +101,9 @@ def play_prefix(policy: Any, env: Any, obs: dict, max_steps: int) -> tuple[dict,
         ran = 0
         for action in res.actions[: policy.execute_steps]:
             if taken >= max_steps or float(action[-1]) < CLOSING:
-                return obs, taken, True
+                return obs, taken
             obs, _, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
             taken, ran = taken + 1, ran + 1
             if terminated or truncated or info["subgoals_done"] > 0 or env.unwrapped.carried_object() is not None:
-                return obs, taken, False
-    return obs, taken, True
+                return obs, taken
+    return obs, taken

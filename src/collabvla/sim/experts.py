@@ -243,12 +243,18 @@ class Prefix(Protocol):
 
     ``max_steps``: the most env steps it may take (the episode's step budget grows by as many). Called with the
     gymnasium env just reset, its first observation and the episode seed; steps the env itself and returns the
-    last observation and the number of steps it took. It must leave a state the expert can start from: no item
-    in the hand and no subgoal done (the experts plan from the first subgoal with an empty hand)."""
+    last observation and the number of steps it took. It should stop while the expert can still start
+    (:func:`startable`: no item in the hand, no subgoal done); ``run_expert`` fails the episode where it did not."""
 
     max_steps: int
 
     def __call__(self, env: Any, obs: dict, seed: int) -> tuple[dict, int]: ...
+
+
+def startable(base: Any) -> bool:
+    """Whether an expert can take over the unwrapped env ``base`` as it is (``Prefix``): no item in the hand and
+    no subgoal done (the experts plan from the first subgoal with an empty hand)."""
+    return base.carried_object() is None and int(base.evaluate()["subgoals_done"][0]) == 0
 
 
 @dataclass
@@ -301,7 +307,8 @@ def run_expert(
     the families of ``REPLANNING_TASKS`` can re-plan; the others raise ``ValueError``.
     ``prefix`` (a :class:`Prefix`, e.g. a learned policy: ``collabvla.eval.takeover``) plays the first steps; the
     expert takes over from the state it left and only the expert's steps are recorded (``takeover_step``: how
-    many steps the prefix took). Not with ``fault``.
+    many steps the prefix took). A prefix that leaves an item in the hand or a subgoal done (``startable``) gets
+    a failed record without steps: the expert does not play. Not with ``fault``.
     """
     from collabvla.sim.tasks import family_module
 
@@ -332,6 +339,10 @@ def run_expert(
             obs, taken = prefix(env, obs, int(seed))
         base = env.unwrapped
         script = base.hidden_script
+        if prefix is not None and not startable(base):  # the expert's plan would be wrong here: it does not play
+            return EpisodeRecord(task=task, variant=script.variant, seed=int(seed), instruction=script.instruction,
+                                 script=script.to_dict(), steps=[], success=False, subgoal_fraction=0.0,
+                                 fps=int(base.control_freq), robot=script.robot, takeover_step=taken)
         human = SimulatedHuman(script)
         expert = module.EXPERT(base, human)
         expert.watch_drops = fault == "drop2"
