@@ -64,6 +64,8 @@ def reader_errors(model: CollabVLA, items: list) -> dict[str, float]:
         if not (label[0, 2] and label[1, 2]):
             continue
         pixels = model.processor.pixels([demo.frames[t]]).to(model.device)
+        if model.action_expert.reads_first_frame:  # beside the frame, its episode's first frame
+            pixels = torch.cat([pixels, model.processor.pixels([demo.frames[0]]).to(model.device)], dim=1)
         for name, goal in (("real", s.goal_text), ("swapped", swap(s.goal_text, obj, tgt))):
             code = model.reader_goal_code(reader_goal(goal, s.human_tip))[None]
             kp = model.action_expert.locate(pixels, code)[0, :2].float().cpu().numpy()

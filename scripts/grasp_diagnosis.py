@@ -101,6 +101,7 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
 
     wrapper_key = f"{task}/{resolve_variant(args.variant, args.seed + i)}"
     goal_code: list = []  # the reader's goal code of the instruction, computed on the first step
+    first: list = []  # the episode's first frame's pixels (a reader of the first frame reads them beside each frame)
 
     def on_step(_step: int, res) -> None:
         wrapper = worker.envs[wrapper_key]
@@ -112,7 +113,7 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
         if args.keypoints:
             if not goal_code:
                 goal_code.append(worker.model.reader_goal_code(reader_goal(env.instruction))[None])
-            kp_px.append(_keypoint_error(worker.model, wrapper, sg.object, goal_code[0]))
+            kp_px.append(_keypoint_error(worker.model, wrapper, sg.object, goal_code[0], first))
 
     log = run_episode(worker, EpisodeJob(task, i, args.seed + i), on_step=on_step)
     if log.error:
@@ -154,15 +155,20 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
 
 
 @torch.no_grad()
-def _keypoint_error(model, wrapper, item: str, goal_code: torch.Tensor) -> float | None:
+def _keypoint_error(model, wrapper, item: str, goal_code: torch.Tensor, first: list) -> float | None:
     """Pixels from the reader's keypoint 0 on ``wrapper``'s current frame (under ``goal_code``) to ``item``'s box
-    centre; None when the item is out of view."""
+    centre; None when the item is out of view. ``first``: the episode's first frame's pixels, filled on the first
+    call (the frame the policy's first step saw), which a reader of the first frame reads beside each frame."""
     env = wrapper.unwrapped
+    frame = wrapper._obs(env.get_obs())["image"]  # the policy camera's frame, as the policy sees it
+    pixels = model.processor.pixels([frame]).to(model.device)
+    if not first:
+        first.append(pixels)
     box = env.object_boxes([item]).get(item)
     if box is None:
         return None
-    frame = wrapper._obs(env.get_obs())["image"]  # the policy camera's frame, as the policy sees it
-    pixels = model.processor.pixels([frame]).to(model.device)
+    if model.action_expert.reads_first_frame:
+        pixels = torch.cat([pixels, first[0]], dim=1)
     kp = model.action_expert.locate(pixels, goal_code)[0, 0].float().cpu().numpy()
     half = model.config.image_size / 2
     centre = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])

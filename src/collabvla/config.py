@@ -131,6 +131,10 @@ class ActionExpertConfig:
     observation_encoder: Literal["patches", "conv"] = "patches"
     conv_channels: int = 32
     conv_keypoints: int = 64
+    # Residual dilated 3x3 blocks between the reader's second layer and its keypoint maps (dilations 2, 4, 1, ...;
+    # 0: the 3-layer trunk): a receptive field of 11 input pixels grows to 39 with 3 (docs/benchmark.md, "The
+    # reader on the states the policy visits").
+    conv_blocks: int = 0
     noise_samples: int = 1  # noisy copies of each chunk per step in L_diff (action_expert.py)
     # Tanh gates at 0 on what the DiT reads of z and of the reflection (our addition, off by default;
     # action_expert.py): the DiT starts unconditioned, as DataConfig.action_frames trains it, and takes the
@@ -141,10 +145,17 @@ class ActionExpertConfig:
     # names among several of its kind, as RT-1 FiLMs its image encoder with the instruction.
     goal_reader: bool = False
     goal_reader_dim: int = 64
+    # The conv reader also reads the episode's first frame (our addition, off by default; action_expert.py): its
+    # keypoints, marked by a learned code, join the memory beside the [NOW] frame's, so the DiT still knows where
+    # an item stood once the arm hides it (docs/model.md, "The first frame").
+    first_frame: bool = False
 
     def __post_init__(self) -> None:
         if self.goal_reader and (not self.observation_memory or self.observation_encoder != "conv"):
             raise ConfigError("action_expert.goal_reader: needs the conv observation memory "
+                              "(action_expert.observation_memory=true, action_expert.observation_encoder=conv)")
+        if self.first_frame and (not self.observation_memory or self.observation_encoder != "conv"):
+            raise ConfigError("action_expert.first_frame: needs the conv observation memory "
                               "(action_expert.observation_memory=true, action_expert.observation_encoder=conv)")
         if self.goal_reader_dim < 4 or self.goal_reader_dim % 4:
             raise ConfigError(f"action_expert.goal_reader_dim: must be a positive multiple of 4, got "
@@ -161,6 +172,8 @@ class ActionExpertConfig:
         for name in ("conv_channels", "conv_keypoints"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"action_expert.{name}: must be >= 1, got {getattr(self, name)}")
+        if self.conv_blocks < 0:
+            raise ConfigError(f"action_expert.conv_blocks: must be >= 0, got {self.conv_blocks}")
         if self.prediction_type not in PREDICTION_TYPES:
             raise ConfigError(
                 f"action_expert.prediction_type: expected one of {PREDICTION_TYPES}, got {self.prediction_type!r}"

@@ -159,3 +159,29 @@ def test_extra_action_frames_carry_what_the_goal_reader_reads(root):
         assert goal in {reader_goal(ds.demos[d].instruction, tips_before(ds.demos[d], t)) for d, t in hits}
     answered = [g for g in goals if any(g.endswith(a) for d in ds.demos for a in d.answers if a)]
     assert answered and len(answered) < len(goals)  # some frames come after an answer, some before or without
+
+
+def test_first_frames_are_the_demos_frame_0_shifted_with_the_frame(root, monkeypatch):
+    """action_expert.first_frame: each stage-1 sample and each extra action frame carries its demo's frame 0, moved
+    by the same shift as the frame (one camera); without it samples carry none."""
+    import dataclasses
+
+    cfg = scene_config()
+    cfg = dataclasses.replace(cfg, action_expert=dataclasses.replace(
+        cfg.action_expert, observation_memory=True, observation_encoder="conv", first_frame=True))
+    monkeypatch.setattr(augment, "draw_shift", lambda max_shift: (0, 2 * max_shift))  # 2 px left, 2 px down
+    ds = stage_dataset(cfg, [root], 1, seed=0, data=DataConfig(image_shift=2, action_frames=2))
+    for i in range(0, len(ds), max(1, len(ds) // 5)):
+        sample, recipe = ds[i], ds.recipes[i]
+        demo = ds.demos[recipe.demo]
+        (now, first), _ = random_shift_moved([demo.frames[recipe.t], demo.frames[0]], 2)
+        np.testing.assert_array_equal(sample.image, now)
+        np.testing.assert_array_equal(sample.first_image, first)
+        images, *_, firsts = sample.action_frames
+        assert firsts.shape == images.shape
+        for image, first_image in zip(images, firsts, strict=True):
+            d = next(d for d, t in ds.frame_pool
+                     if np.array_equal(random_shift_moved([ds.demos[d].frames[t]], 2)[0][0], image))
+            np.testing.assert_array_equal(first_image, random_shift_moved([ds.demos[d].frames[0]], 2)[0][0])
+    plain = stage_dataset(scene_config(), [root], 1, seed=0, data=DataConfig(action_frames=2))
+    assert plain[0].first_image is None and len(plain[0].action_frames) == 5

@@ -261,3 +261,35 @@ def test_closed_condition_gates_make_the_dit_ignore_z_and_the_reflection(inputs)
 def test_condition_gates_are_off_by_default(inputs):
     dit = _expert()
     assert dit.memory_gate is None and all(block.film.gate is None for block in dit.blocks)
+
+
+def test_first_frame_joins_the_memory_read_by_the_same_reader(inputs):
+    """action_expert.first_frame: the conv memory also holds the first frame's keypoint tokens (B, 6, S, S
+    pixels: [NOW], then the first frame), read by the same reader and marked by their own code; the first frame
+    conditions the actions."""
+    x, t, z, r = inputs
+    torch.manual_seed(0)
+    cfg = ActionExpertConfig(hidden_size=32, num_layers=2, num_heads=4, observation_memory=True,
+                             observation_encoder="conv", conv_channels=8, conv_keypoints=6, first_frame=True)
+    dit = ActionExpert(cfg, action_dim=4, chunk_size=8, num_latents=3, cond_dim=D, proprio_dim=5).eval()
+    assert dit.reads_first_frame and dit.pixel_channels == 6 and dit.num_observation_tokens == 2 * (6 + 1) + 1
+    g = torch.Generator().manual_seed(3)
+    now, first, proprio = (torch.randn(2, 3, 16, 16, generator=g), torch.randn(2, 3, 16, 16, generator=g),
+                           torch.randn(2, 5, generator=g))
+    with torch.no_grad():
+        points = dit.locate(torch.cat([now, first], 1))
+        assert points.shape == (2, 12, 2)
+        torch.testing.assert_close(points[:, :6], dit.keypoints.locate(now))
+        torch.testing.assert_close(points[:, 6:], dit.keypoints.locate(first))
+        assert dit.memory(z, torch.cat([now, first], 1), proprio).shape == (2, 3 + 15, 32)
+        a = dit(x, t, z, r, torch.cat([now, first], 1), proprio)
+        b = dit(x, t, z, r, torch.cat([now, torch.randn(2, 3, 16, 16, generator=g)], 1), proprio)
+        same = dit(x, t, z, r, torch.cat([now, now], 1), proprio)
+        dit.first_frame_code.zero_()  # unmarked, the first frame's tokens are the [NOW] frame's when they agree
+        unmarked = dit.memory(z, torch.cat([now, now], 1), proprio)
+    assert not torch.allclose(a, b, atol=1e-4) and not torch.allclose(a, same, atol=1e-4)
+    torch.testing.assert_close(unmarked[:, 3:10], unmarked[:, 10:17])
+    with pytest.raises(ValueError, match="needs \\(B, 6, S, S\\) pixels"):
+        dit(x, t, z, r, now, proprio)
+    with pytest.raises(ConfigError, match="first_frame"):
+        ActionExpertConfig(first_frame=True)

@@ -140,3 +140,45 @@ def test_the_policy_reads_the_instruction_and_the_answer_into_the_goal_reader(mo
     obs = Observation(image=np.zeros((size, size, 3), np.uint8), proprio=np.zeros(model.config.proprio_dim, np.float32))
     assert policy.step(obs).asked
     assert read == ["pick up the cube the red cube"]
+
+
+def test_deeper_trunk_widens_the_receptive_field_and_keeps_old_weights_loading():
+    """``conv_blocks``: residual dilated blocks before the keypoint maps; 0 keeps the 3-layer trunk's weights."""
+    torch.manual_seed(0)
+    plain = KeypointEncoder(hidden=32, channels=16, keypoints=8, goal_dim=12)
+    deep = KeypointEncoder(hidden=32, channels=16, keypoints=8, goal_dim=12, blocks=3)
+    assert [b.conv.dilation[0] for b in deep.blocks] == [2, 4, 1]
+    missing, unexpected = deep.load_state_dict(
+        {k: v for k, v in plain.state_dict().items() if not k.startswith("goal_film")}, strict=False)
+    assert not unexpected and all(k.startswith(("blocks.", "goal_film")) for k in missing)
+
+    def reach(encoder: KeypointEncoder) -> int:
+        """Input pixels (columns) that move the keypoint maps' logit at the centre, through the convolutions alone
+        (GroupNorm's statistics span the whole image)."""
+        pixels = torch.zeros(1, 3, 64, 64, requires_grad=True)
+        x = torch.cat([pixels, torch.zeros(1, 2, 64, 64)], 1)
+        for i, layer in enumerate(encoder.trunk):
+            if i == encoder.MAPS:
+                for block in encoder.blocks:
+                    x = x + block.conv(x)
+            if isinstance(layer, torch.nn.Conv2d):
+                x = layer(x)
+        x[0, :, 16, 16].sum().backward()
+        return int((pixels.grad.abs().sum((0, 1, 2)) > 0).sum())
+
+    assert reach(plain) == 11 and reach(deep) == 39
+    codes, pixels = torch.randn(2, 12), torch.rand(1, 3, 32, 32).expand(2, -1, -1, -1) * 2 - 1
+    torch.testing.assert_close(*deep.locate(pixels, codes))  # zero-initialised FiLM: the goal does not matter yet
+    with torch.no_grad():
+        deep.goal_film.weight[2 * 2 * 16:].normal_(std=0.5)  # only the blocks' FiLM rows
+    points = deep.locate(pixels, codes)
+    assert (points[0] - points[1]).abs().max() > 1e-3  # the goal reaches the blocks
+
+
+def test_conv_blocks_are_checked_and_built_into_the_expert():
+    expert = conv_config(CollabVLAConfig.preset("tiny")).action_expert
+    with pytest.raises(ConfigError, match="conv_blocks"):
+        dataclasses.replace(expert, conv_blocks=-1)
+    cfg = goal_config()
+    cfg = dataclasses.replace(cfg, action_expert=dataclasses.replace(cfg.action_expert, conv_blocks=2))
+    assert len(CollabVLA(cfg).action_expert.keypoints.blocks) == 2

@@ -89,6 +89,7 @@ class StageDataset(torch.utils.data.Dataset):
         self.norm_stats = norm_stats
         self.source_counts: dict[str, int] = dict(sorted(Counter(r.source for r in recipes).items()))
         self.chunk_size, self.image_size = config.chunk_size, config.image_size
+        self.first_frame = config.action_expert.first_frame  # samples carry their episode's first frame
         self.proprio_dim, self.action_dim = config.proprio_dim, config.action_dim
 
     def __len__(self) -> int:
@@ -142,8 +143,9 @@ class StageDataset(torch.utils.data.Dataset):
         # stage 2 imitates only its manipulation rows; reflection rows' inputs are edited (pasted copies,
         # shuffled or foreign [PAST] frames, perturbed goals) and their chunks may be perturbed
         imitate = self.stage == 1 or r.source == "manipulation"
-        if imitate and self.image_shift:
-            image, past = random_shift([image, past], self.image_shift)
+        first = demo.frames[0] if self.first_frame else None
+        if imitate and self.image_shift:  # one shift for the sample's frames: one camera
+            image, past, first = random_shift([image, past, first], self.image_shift)
         chunk = demo.action_chunk(r.t, self.chunk_size)
         if r.actions == "perturbed":
             chunk = R.perturb_actions(chunk, r.noise_seed)
@@ -153,6 +155,7 @@ class StageDataset(torch.utils.data.Dataset):
             proprio=demo.proprio[r.t],
             goal_text=r.goal_text,
             past_image=past,
+            first_image=first,
             goal_images=goal_images,
             human_tip=r.human_tip,
             reflection=r.reflection,
@@ -166,23 +169,27 @@ class StageDataset(torch.utils.data.Dataset):
         """``action_frames`` random demo frames (drawn from torch's global generator, like ``random_shift``):
         images (M, S, S, 3) uint8, proprio (M, P), action chunks (M, k, A), the keypoint targets (M, 2, 3) of
         ``subgoal_keypoints``, each image randomly shifted (and its targets with it), and what the goal reader
-        reads at each frame (M,) (``prompts.reader_goal``: the instruction and the answers given before it)."""
+        reads at each frame (M,) (``prompts.reader_goal``: the instruction and the answers given before it); with
+        ``action_expert.first_frame`` also each frame's episode's first frame (M, S, S, 3), shifted as the frame."""
         if self.frame_weights is None:
             picks = torch.randint(0, len(self.frame_pool), (self.action_frames,)).tolist()
         else:
             picks = torch.multinomial(self.frame_weights, self.action_frames, replacement=True).tolist()
-        images, proprio, chunks, keypoints, goals = [], [], [], [], []
+        images, proprio, chunks, keypoints, goals, firsts = [], [], [], [], [], []
         for i in picks:
             d, t = self.frame_pool[i]
             demo = self.demos[d]
-            (image,), moved = random_shift_moved([demo.frames[t]], self.image_shift)
+            (image, first), moved = random_shift_moved([demo.frames[t], demo.frames[0] if self.first_frame else None],
+                                                       self.image_shift)
             images.append(image)
+            firsts.append(first)
             proprio.append(demo.proprio[t])
             chunks.append(demo.action_chunk(t, self.chunk_size))
             keypoints.append(subgoal_keypoints(demo, t, moved))
             goals.append(reader_goal(demo.instruction, R.tips_before(demo, t)))
-        return (np.stack(images), np.stack(proprio).astype(np.float32), np.stack(chunks).astype(np.float32),
-                np.stack(keypoints), np.array(goals, dtype=object))
+        out = (np.stack(images), np.stack(proprio).astype(np.float32), np.stack(chunks).astype(np.float32),
+               np.stack(keypoints), np.array(goals, dtype=object))
+        return (*out, np.stack(firsts)) if self.first_frame else out
 
 
 # ---------------------------------------------------------------------------------------------- recipes

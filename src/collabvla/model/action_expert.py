@@ -185,8 +185,12 @@ class ActionExpert(nn.Module):
             goal_dim = config.goal_reader_dim if config.goal_reader else None
             if goal_dim:  # reads the language model's token embeddings, which have the VLM's width (cond_dim)
                 self.goal_encoder = GoalEncoder(cond_dim, goal_dim)
-            self.keypoints = KeypointEncoder(d, config.conv_channels, config.conv_keypoints, goal_dim)
+            self.keypoints = KeypointEncoder(d, config.conv_channels, config.conv_keypoints, goal_dim,
+                                             config.conv_blocks)
             self.num_observation_tokens = self.keypoints.num_tokens
+            if config.first_frame:  # the first frame's keypoint tokens, marked as that frame's
+                self.first_frame_code = nn.Parameter(torch.randn(d) * 0.02)
+                self.num_observation_tokens += self.keypoints.num_tokens
             if proprio_dim:  # the robot state as one more token, as pi0's action expert reads it
                 self.proprio_in = nn.Linear(proprio_dim, d)
                 self.num_observation_tokens += 1
@@ -207,6 +211,12 @@ class ActionExpert(nn.Module):
     def reads_pixels(self) -> bool:
         """Whether the observation memory reads the [NOW] frame's pixels (``"conv"``) rather than its patches."""
         return hasattr(self, "keypoints")
+
+    @property
+    def reads_first_frame(self) -> bool:
+        """Whether the conv reader also reads the episode's first frame (``ActionExpertConfig.first_frame``): its
+        pixel input is then the [NOW] frame and the first frame stacked on channels, (B, 6, S, S)."""
+        return hasattr(self, "first_frame_code")
 
     @property
     def reads_goal(self) -> bool:
@@ -230,8 +240,9 @@ class ActionExpert(nn.Module):
         """The cross-attention memory (B, K [+ M], d): the projected [ACT] latents z, then the observation tokens.
 
         ``observation``: with the observation memory, the [NOW] frame's patch features (B, P, d_vision)
-        (``"patches"``) or its pixels (B, 3, S, S) (``"conv"``, which also reads ``proprio`` (B, proprio_dim)
-        as one token when built with ``proprio_dim``); ignored when the memory is off. ``points``: ``"conv"``
+        (``"patches"``) or its pixels (B, 3, S, S) (``"conv"``; (B, 6, S, S) with the first frame stacked after it,
+        ``reads_first_frame``; it also reads ``proprio`` (B, proprio_dim) as one token when built with
+        ``proprio_dim``); ignored when the memory is off. ``points``: ``"conv"``
         only, the pixels' keypoints when already located (``locate``), which are then not read again; ``goal``:
         with the goal reader, the goal code (``encode_goal``) the pixels are read under."""
         latent = self.memory_in(latent_actions.to(self.dtype))
@@ -242,8 +253,16 @@ class ActionExpert(nn.Module):
             return memory
         if self.reads_pixels:
             if observation is None and points is None:
-                raise ValueError("observation: the observation memory needs (B, 3, S, S) pixels, got None")
-            obs = self.keypoints(None if observation is None else observation.to(memory.dtype), points, goal)
+                raise ValueError(f"observation: the observation memory needs (B, {self.pixel_channels}, S, S) "
+                                 "pixels, got None")
+            if points is None:
+                points = self.locate(observation, goal)
+            if self.reads_first_frame:
+                now, first = points.chunk(2, dim=1)
+                obs = torch.cat([self.keypoints(points=now), self.keypoints(points=first) + self.first_frame_code],
+                                dim=1)
+            else:
+                obs = self.keypoints(points=points)
             if hasattr(self, "proprio_in"):
                 if proprio is None or proprio.shape != (obs.shape[0], self.proprio_in.in_features):
                     got = None if proprio is None else tuple(proprio.shape)
@@ -263,12 +282,29 @@ class ActionExpert(nn.Module):
         """The DiT's compute dtype (its parameters')."""
         return self.action_in.weight.dtype
 
+    @property
+    def pixel_channels(self) -> int:
+        """Channels of the conv memory's pixel input: 3 ([NOW]), or 6 ([NOW] and the first frame)."""
+        return 6 if self.reads_first_frame else 3
+
     def locate(self, pixels: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
         """The conv reader's keypoints (B, C, 2) of [NOW] pixels (B, 3, S, S) (``KeypointEncoder.locate``), under
-        the goal code ``goal`` with the goal reader."""
+        the goal code ``goal`` with the goal reader. With the first frame (``reads_first_frame``): pixels
+        (B, 6, S, S), [NOW] then the first frame, and keypoints (B, 2C, 2), [NOW]'s then the first frame's, both
+        read by the same reader under the same goal."""
         if not self.reads_pixels:
             raise ValueError("locate: needs action_expert.observation_encoder='conv' with the observation memory")
-        return self.keypoints.locate(pixels.to(self.dtype), None if goal is None else goal.to(self.dtype))
+        if pixels.ndim != 4 or pixels.shape[1] != self.pixel_channels:
+            raise ValueError(f"observation: the conv observation memory needs (B, {self.pixel_channels}, S, S) pixels"
+                             f"{' ([NOW] and the first frame)' if self.reads_first_frame else ''}, got "
+                             f"{tuple(pixels.shape)}")
+        goal = None if goal is None else goal.to(self.dtype)
+        if not self.reads_first_frame:
+            return self.keypoints.locate(pixels.to(self.dtype), goal)
+        b = pixels.shape[0]
+        both = torch.cat(pixels.to(self.dtype).chunk(2, dim=1))  # (2B, 3, S, S): [NOW] rows, then first frames
+        points = self.keypoints.locate(both, None if goal is None else goal.repeat(2, 1))
+        return torch.cat([points[:b], points[b:]], dim=1)
 
     def denoise(
         self,

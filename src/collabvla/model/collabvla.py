@@ -468,7 +468,13 @@ class CollabVLA(nn.Module):
         n, k = actions.shape[0], self.config.num_act_queries
         null_latent = actions.new_zeros(n, k, self.hidden_size)
         null_reflection = actions.new_zeros(n, self.hidden_size) if self.config.action_expert.use_film else None
-        points = self.action_expert.locate(batch["frame_pixels"].to(dev), self._batch_goal(batch, "frame_goal"))
+        pixels = batch["frame_pixels"].to(dev)
+        if self.action_expert.reads_first_frame:
+            if "frame_first_pixels" not in batch:
+                raise InputError("batch: action_expert.first_frame needs 'frame_first_pixels' (the extra frames' "
+                                 "first frames)")
+            pixels = torch.cat([pixels, batch["frame_first_pixels"].to(dev)], dim=1)
+        points = self.action_expert.locate(pixels, self._batch_goal(batch, "frame_goal"))
         diff = self.action_expert.loss(
             actions, null_latent, null_reflection, generator, proprio=batch["frame_proprio"].to(dev), points=points,
         )
@@ -523,7 +529,10 @@ class CollabVLA(nn.Module):
         hidden = self.run_language_model(emb, ctx, attention_mask=batch["attention_mask"].to(dev))
         now_index = self._now_image_index(ids)
         now = patches[now_index]
-        observation = self.observation_input(batch["pixel_values"][now_index.cpu()], now)
+        if self.action_expert.reads_first_frame and "first_pixels" not in batch:
+            raise InputError("batch: action_expert.first_frame needs 'first_pixels' (build batches with "
+                             "model.processor.collate)")
+        observation = self.observation_input(batch["pixel_values"][now_index.cpu()], now, batch.get("first_pixels"))
         return hidden, ids, batch["labels"].to(dev), observation, now
 
     def _now_image_index(self, ids: torch.Tensor) -> torch.Tensor:
@@ -531,12 +540,25 @@ class CollabVLA(nn.Module):
         per_row = (ids == self.processor.image_token_id).sum(1) // self.processor.tokens_per_image
         return per_row.cumsum(0) - per_row + 1
 
-    def observation_input(self, pixel_values: torch.Tensor, patches: torch.Tensor) -> torch.Tensor | None:
+    def observation_input(
+        self, pixel_values: torch.Tensor, patches: torch.Tensor, first: torch.Tensor | None = None
+    ) -> torch.Tensor | None:
         """What the DiT's observation memory reads of these frames: their pixels (``observation_encoder="conv"``)
-        or their vision-tower patch features (``"patches"``); None when the memory is off."""
+        or their vision-tower patch features (``"patches"``); None when the memory is off. With the first frame
+        (``action_expert.first_frame``) the pixels of each row's episode's first frame, ``first`` (B, 3, S, S),
+        are stacked after the frame's on channels; ``first`` None: the frame is its episode's first."""
         if not self.action_expert.num_observation_tokens:
             return None
-        return pixel_values.to(self.device) if self.action_expert.reads_pixels else patches
+        if not self.action_expert.reads_pixels:
+            return patches
+        pixels = pixel_values.to(self.device)
+        if not self.action_expert.reads_first_frame:
+            return pixels
+        first = pixels if first is None else first.to(self.device)
+        if first.shape != pixels.shape:
+            raise InputError(f"first frame: expected pixels {tuple(pixels.shape)} like the frame's, got "
+                             f"{tuple(first.shape)}")
+        return torch.cat([pixels, first], dim=1)
 
     @torch.no_grad()
     def teacher_forced_actions(
@@ -817,7 +839,8 @@ class CollabVLA(nn.Module):
         if self.emits_action_tokens:
             return Prediction(refl.text, prob, self.decode_action_tokens(state), torch.zeros(0), refl.pooled)
         latent = self.act_latents(state)
-        observation = self.observation_input(pixels[1:2], patches[1:2])
+        first = None if sample.first_image is None else p.pixels([sample.first_image])
+        observation = self.observation_input(pixels[1:2], patches[1:2], first)
         now = None if observation is None else observation[0]
         actions = self.sample_actions(latent, refl.pooled, generator, observation=now, proprio=sample.proprio,
                                       goal_text=reader_goal(sample.goal_text, sample.human_tip))

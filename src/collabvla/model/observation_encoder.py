@@ -19,6 +19,12 @@ instruction and the human's tips so far, ``prompts.reader_goal``) into a code th
 layers, ``h * (1 + gamma) + beta`` after each GroupNorm, as RT-1 FiLMs its image encoder with the instruction.
 Without it the keypoints cannot tell the red carrot from the green one, so an answer the human gives cannot steer
 where the arm goes unless z carries it, and a VLM trained from scratch does not route it there (docs/model.md).
+
+Deeper trunk (``ActionExpertConfig.conv_blocks``, our addition): residual blocks of a dilated 3x3 convolution,
+GroupNorm (FiLMed by the goal code like the trunk's) and ReLU, between the trunk's second layer and its keypoint
+maps. Each keypoint map then sees 39 input pixels rather than 11 with 3 blocks: the item's kind as well as its
+colour (the red carrot, not the red block beside it), and the arm around it (docs/benchmark.md, "The reader on the
+states the policy visits").
 """
 
 from __future__ import annotations
@@ -85,15 +91,36 @@ class GoalEncoder(nn.Module):
         return self.norm((x * weights).sum(1) / weights.sum(1))
 
 
+class ResidualBlock(nn.Module):
+    """x + ReLU(FiLM(GroupNorm(dilated 3x3 conv(x)))): one block of the reader's deeper trunk."""
+
+    def __init__(self, channels: int, groups: int, dilation: int):
+        super().__init__()
+        self.conv = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation)
+        self.norm = nn.GroupNorm(groups, channels)
+
+    def forward(self, x: torch.Tensor, film: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        h = self.norm(self.conv(x))
+        if film is not None:
+            h = h * (1 + film[0]) + film[1]
+        return x + torch.relu(h)
+
+
+BLOCK_DILATIONS = (2, 4, 1)  # block i of the deeper trunk has dilation BLOCK_DILATIONS[i % 3]
+
+
 class KeypointEncoder(nn.Module):
     """Pixels (B, 3, S, S) -> memory tokens (B, keypoints + 1, hidden): C soft-argmax keypoints and a summary.
 
     ``goal_dim``: the trunk's hidden layers are FiLMed by a goal code (B, goal_dim) (``GoalEncoder``); its
-    projection starts at zero, so an untrained goal path leaves the reader as it is without one."""
+    projection starts at zero, so an untrained goal path leaves the reader as it is without one. ``blocks``:
+    residual dilated blocks (``ResidualBlock``) before the keypoint maps (``ActionExpertConfig.conv_blocks``)."""
 
     FILM_AFTER = (1, 4)  # the trunk's two GroupNorms
+    MAPS = 6  # the trunk's last layer, which makes the keypoint maps
 
-    def __init__(self, hidden: int, channels: int = 32, keypoints: int = 64, goal_dim: int | None = None):
+    def __init__(self, hidden: int, channels: int = 32, keypoints: int = 64, goal_dim: int | None = None,
+                 blocks: int = 0):
         super().__init__()
         groups = 8 if channels % 8 == 0 else 1
         self.trunk = nn.Sequential(
@@ -105,12 +132,15 @@ class KeypointEncoder(nn.Module):
             nn.ReLU(),
             nn.Conv2d(channels, keypoints, 3, padding=1),
         )
+        self.blocks = nn.ModuleList(
+            ResidualBlock(channels, groups, BLOCK_DILATIONS[i % len(BLOCK_DILATIONS)]) for i in range(blocks)
+        )
         self.keypoint_in = nn.Linear(2, hidden)
         self.keypoint_id = nn.Parameter(torch.randn(keypoints, hidden) * 0.02)
         self.summary = nn.Sequential(nn.Linear(2 * keypoints, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
         self.goal_film = None
         if goal_dim:
-            self.goal_film = nn.Linear(goal_dim, 2 * channels * len(self.FILM_AFTER))
+            self.goal_film = nn.Linear(goal_dim, 2 * channels * (len(self.FILM_AFTER) + blocks))
             nn.init.zeros_(self.goal_film.weight)
             nn.init.zeros_(self.goal_film.bias)
 
@@ -129,8 +159,12 @@ class KeypointEncoder(nn.Module):
                              "goal: this reader was built without a goal reader (action_expert.goal_reader)")
         x = coordinate_channels(pixels.to(self.keypoint_id.dtype))
         films = () if goal is None else self.goal_film(goal.to(x.dtype))[..., None, None].chunk(
-            2 * len(self.FILM_AFTER), dim=1)
+            2 * (len(self.FILM_AFTER) + len(self.blocks)), dim=1)
         for i, layer in enumerate(self.trunk):
+            if i == self.MAPS:
+                for b, block in enumerate(self.blocks):
+                    j = 2 * (len(self.FILM_AFTER) + b)
+                    x = block(x, (films[j], films[j + 1]) if films else None)
             x = layer(x)
             if films and i in self.FILM_AFTER:
                 j = 2 * self.FILM_AFTER.index(i)

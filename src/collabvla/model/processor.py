@@ -37,6 +37,8 @@ class Sample:
     proprio: np.ndarray  # p^t, (proprio_dim,), normalised
     goal_text: str  # may contain GOAL_IMAGE_MARK where goal images sit
     past_image: np.ndarray | None = None  # o^{t-1}; None on an episode's first step (o^t is used)
+    # o^0, the episode's first frame, which a reader of it reads (action_expert.first_frame); None: o^t is it
+    first_image: np.ndarray | None = None
     goal_images: tuple[np.ndarray, ...] = ()
     human_tip: str | None = None
     reflection: str = ""  # target plan / reflection text (training)
@@ -47,8 +49,9 @@ class Sample:
     # image, class a LocalisationHead slot), read from simulator state
     objects: np.ndarray | None = None
     # stage 1 with DataConfig.action_frames: extra demo frames for the DiT alone, (images (M, S, S, 3) uint8,
-    # proprio (M, P), action chunks (M, k, A)[, keypoint targets (M, 2, 3)[, goal-reader texts (M,) str]]);
-    # collated into frame_pixels / frame_proprio / frame_actions [/ frame_keypoints [/ frame_goal_ids, _mask]]
+    # proprio (M, P), action chunks (M, k, A)[, keypoint targets (M, 2, 3)[, goal-reader texts (M,) str
+    # [, their episodes' first frames (M, S, S, 3)]]]); collated into frame_pixels / frame_proprio /
+    # frame_actions [/ frame_keypoints [/ frame_goal_ids, _mask [/ frame_first_pixels]]]
     action_frames: tuple[np.ndarray, ...] | None = None
 
 
@@ -182,6 +185,8 @@ class CollabProcessor:
         check_image(sample.image, f"{where}.image")
         if sample.past_image is not None:
             check_image(sample.past_image, f"{where}.past_image")
+        if sample.first_image is not None:
+            check_image(sample.first_image, f"{where}.first_image")
         for i, g in enumerate(sample.goal_images):
             check_image(g, f"{where}.goal_images[{i}]")
         check_vector(sample.proprio, f"{where}.proprio", self.config.proprio_dim)
@@ -201,7 +206,8 @@ class CollabProcessor:
         Keys: ``input_ids``, ``attention_mask``, ``labels`` (reflection tokens and the first ``[ACT]``, which
         teaches the model where to stop), ``context_mask`` (the prompt tokens the expert gate pools over),
         ``pixel_values`` (all images in order of appearance), ``proprio``, with a goal reader
-        (``action_expert.goal_reader``) ``goal_ids`` / ``goal_mask`` (what it reads, ``reader_goal_ids``), and when
+        (``action_expert.goal_reader``) ``goal_ids`` / ``goal_mask`` (what it reads, ``reader_goal_ids``), with a
+        reader of the first frame (``action_expert.first_frame``) ``first_pixels`` (B, 3, S, S), and when
         every sample has them, ``actions`` and ``ask_label``,
         ``objects`` (B, M, 5) with ``objects_mask`` (B, M) (stage 0), and the extra action frames' ``frame_*``.
         """
@@ -240,6 +246,9 @@ class CollabProcessor:
             "pixel_values": self.pixels(images),
             "proprio": torch.as_tensor(np.stack([np.asarray(s.proprio, np.float32) for s in samples])),
         }
+        if self.config.action_expert.first_frame:
+            out["first_pixels"] = self.pixels([s.first_image if s.first_image is not None else s.image
+                                               for s in samples])
         reads_goal = self.config.action_expert.goal_reader
         if reads_goal:
             out["goal_ids"], out["goal_mask"] = self.reader_goal_ids(
@@ -258,6 +267,8 @@ class CollabProcessor:
                 out["frame_keypoints"] = torch.as_tensor(parts[3])
             if len(parts) > 4 and reads_goal:
                 out["frame_goal_ids"], out["frame_goal_mask"] = self.reader_goal_ids([str(t) for t in parts[4]])
+            if len(parts) > 5 and self.config.action_expert.first_frame:
+                out["frame_first_pixels"] = self.pixels(list(parts[5]))
         if all(s.objects is not None for s in samples):
             rows_m = [np.asarray(s.objects, np.float32).reshape(-1, 5) for s in samples]
             m = max(1, max(len(r) for r in rows_m))

@@ -55,6 +55,7 @@ class _EpisodeState:
     goal_features: torch.Tensor | None = None
     past_image: np.ndarray | None = None
     past_features: torch.Tensor | None = None
+    first_pixels: torch.Tensor | None = None  # the episode's first frame (action_expert.first_frame reads it)
     tips: list[str] = field(default_factory=list)
     reflection_ids: list[int] | None = None  # the cached reflection
     reflection_text: str = ""
@@ -176,7 +177,9 @@ class CollabPolicy:
         t0 = time.perf_counter()
         pixels = self.model.processor.pixels([obs.image])
         now, now_patches = self.model.encode_images(pixels, with_patches=True)
-        observation = self.model.observation_input(pixels, now_patches)
+        if st.first_pixels is None:
+            st.first_pixels = pixels
+        observation = self.model.observation_input(pixels, now_patches, st.first_pixels)
         if st.past_features is None:
             past = now
         elif cfg.cache_past_frame:
