@@ -45,6 +45,16 @@ def random_action_frames(
     )
 
 
+def stage1_model(config: CollabVLAConfig, seed: int = 0):
+    """A randomly initialised ``CollabVLA`` of ``config`` (torch seeded with ``seed``), set to stage 1."""
+    from collabvla.model.collabvla import CollabVLA
+
+    torch.manual_seed(seed)
+    model = CollabVLA(config)
+    model.set_stage(1)
+    return model
+
+
 def conv_config(config: CollabVLAConfig) -> CollabVLAConfig:
     """``config`` with the DiT's convolutional observation memory (what the extra action frames need)."""
     import dataclasses

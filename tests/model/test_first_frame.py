@@ -13,7 +13,7 @@ from collabvla.errors import InputError
 from collabvla.model.collabvla import CollabVLA
 from collabvla.policy.policy import CollabPolicy
 from collabvla.policy.types import Observation
-from tests.conftest import conv_config, make_sample, random_action_frames
+from tests.conftest import conv_config, make_sample, random_action_frames, stage1_model
 
 
 def first_frame_config() -> CollabVLAConfig:
@@ -24,10 +24,7 @@ def first_frame_config() -> CollabVLAConfig:
 
 @pytest.fixture(scope="module")
 def model() -> CollabVLA:
-    torch.manual_seed(0)
-    m = CollabVLA(first_frame_config())
-    m.set_stage(1)
-    return m
+    return stage1_model(first_frame_config())
 
 
 def frames_with_firsts(rng: np.random.Generator, config: CollabVLAConfig, m: int) -> tuple[np.ndarray, ...]:

@@ -13,7 +13,7 @@ from collabvla.errors import ConfigError, InputError
 from collabvla.model.collabvla import CollabVLA
 from collabvla.model.observation_encoder import GoalEncoder, KeypointEncoder
 from collabvla.prompts import reader_goal
-from tests.conftest import conv_config, make_sample, random_action_frames
+from tests.conftest import conv_config, make_sample, random_action_frames, stage1_model
 
 
 def goal_config() -> CollabVLAConfig:
@@ -23,10 +23,7 @@ def goal_config() -> CollabVLAConfig:
 
 @pytest.fixture(scope="module")
 def model() -> CollabVLA:
-    torch.manual_seed(0)
-    m = CollabVLA(goal_config())
-    m.set_stage(1)
-    return m
+    return stage1_model(goal_config())
 
 
 def open_goal_film(m: CollabVLA) -> None:
