@@ -23,8 +23,9 @@ where the arm goes unless z carries it, and a VLM trained from scratch does not 
 Deeper trunk (``ActionExpertConfig.conv_blocks``, our addition): residual blocks of a dilated 3x3 convolution,
 GroupNorm (FiLMed by the goal code like the trunk's) and ReLU, between the trunk's second layer and its keypoint
 maps. Each keypoint map then sees 39 input pixels rather than 11 with 3 blocks: the item's kind as well as its
-colour (the red carrot, not the red block beside it), and the arm around it (docs/benchmark.md, "The reader on the
-states the policy visits").
+colour (the red carrot, not the red block beside it), and the arm around it. Trained alone on the benchmark's
+demos it generalised no better than the 3-layer trunk (docs/benchmark.md, "The reader on the states the policy
+visits"), so it is off by default.
 """
 
 from __future__ import annotations
