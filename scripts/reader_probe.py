@@ -40,6 +40,7 @@ import torch
 from torch import nn
 
 from collabvla.cli_args import non_negative_int, positive_float, positive_int
+from collabvla.data.augment import draw_shift
 from collabvla.data.demos import load_demos
 from collabvla.data.keypoint_targets import subgoal_keypoints
 from collabvla.data.norm_stats import NormStats
@@ -194,7 +195,7 @@ def _embeds(model: CollabVLA, texts: list[str]) -> tuple[torch.Tensor, torch.Ten
 
 def _shift(pixels: torch.Tensor, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """One random shift of up to ``SHIFT`` pixels for the batch (edge padding, as ``data.augment``)."""
-    dy, dx = (int(v) for v in torch.randint(0, 2 * SHIFT + 1, (2,)))
+    dy, dx = draw_shift(SHIFT)
     size = pixels.shape[-1]
     padded = nn.functional.pad(pixels, (SHIFT,) * 4, mode="replicate")[..., dy:dy + size, dx:dx + size]
     return padded, targets + torch.tensor([(SHIFT - dx) * 2 / size, (SHIFT - dy) * 2 / size])

@@ -259,10 +259,9 @@ class ActionExpert(nn.Module):
                 points = self.locate(observation, goal)
             if self.reads_first_frame:
                 now, first = points.chunk(2, dim=1)
-                obs = torch.cat([self.keypoints(points=now), self.keypoints(points=first) + self.first_frame_code],
-                                dim=1)
+                obs = torch.cat([self.keypoints(now), self.keypoints(first) + self.first_frame_code], dim=1)
             else:
-                obs = self.keypoints(points=points)
+                obs = self.keypoints(points)
             if hasattr(self, "proprio_in"):
                 if proprio is None or proprio.shape != (obs.shape[0], self.proprio_in.in_features):
                     got = None if proprio is None else tuple(proprio.shape)

@@ -468,12 +468,10 @@ class CollabVLA(nn.Module):
         n, k = actions.shape[0], self.config.num_act_queries
         null_latent = actions.new_zeros(n, k, self.hidden_size)
         null_reflection = actions.new_zeros(n, self.hidden_size) if self.config.action_expert.use_film else None
-        pixels = batch["frame_pixels"].to(dev)
-        if self.action_expert.reads_first_frame:
-            if "frame_first_pixels" not in batch:
-                raise InputError("batch: action_expert.first_frame needs 'frame_first_pixels' (the extra frames' "
-                                 "first frames)")
-            pixels = torch.cat([pixels, batch["frame_first_pixels"].to(dev)], dim=1)
+        if self.action_expert.reads_first_frame and "frame_first_pixels" not in batch:
+            raise InputError("batch: action_expert.first_frame needs 'frame_first_pixels' (the extra frames' "
+                             "first frames)")
+        pixels = self.observation_input(batch["frame_pixels"], None, batch.get("frame_first_pixels"))
         points = self.action_expert.locate(pixels, self._batch_goal(batch, "frame_goal"))
         diff = self.action_expert.loss(
             actions, null_latent, null_reflection, generator, proprio=batch["frame_proprio"].to(dev), points=points,
@@ -541,7 +539,7 @@ class CollabVLA(nn.Module):
         return per_row.cumsum(0) - per_row + 1
 
     def observation_input(
-        self, pixel_values: torch.Tensor, patches: torch.Tensor, first: torch.Tensor | None = None
+        self, pixel_values: torch.Tensor, patches: torch.Tensor | None, first: torch.Tensor | None = None
     ) -> torch.Tensor | None:
         """What the DiT's observation memory reads of these frames: their pixels (``observation_encoder="conv"``)
         or their vision-tower patch features (``"patches"``); None when the memory is off. With the first frame

@@ -111,7 +111,8 @@ BLOCK_DILATIONS = (2, 4, 1)  # block i of the deeper trunk has dilation BLOCK_DI
 
 
 class KeypointEncoder(nn.Module):
-    """Pixels (B, 3, S, S) -> memory tokens (B, keypoints + 1, hidden): C soft-argmax keypoints and a summary.
+    """Pixels (B, 3, S, S) -> C soft-argmax keypoints (``locate``) -> memory tokens (B, C + 1, hidden): one per
+    keypoint and a summary (``forward``).
 
     ``goal_dim``: the trunk's hidden layers are FiLMed by a goal code (B, goal_dim) (``GoalEncoder``); its
     projection starts at zero, so an untrained goal path leaves the reader as it is without one. ``blocks``:
@@ -172,14 +173,7 @@ class KeypointEncoder(nn.Module):
                 x = x * (1 + films[j]) + films[j + 1]
         return spatial_soft_argmax(x)
 
-    def forward(
-        self, pixels: torch.Tensor | None = None, points: torch.Tensor | None = None, goal: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """Memory tokens of ``pixels`` (read under the goal code ``goal``, see ``locate``), or of their keypoints
-        ``points`` when already located."""
-        if points is None:
-            if pixels is None:
-                raise ValueError("observation: the conv observation encoder needs pixels or their keypoints")
-            points = self.locate(pixels, goal)
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """Memory tokens (B, C + 1, hidden) of keypoints (B, C, 2) that ``locate`` found."""
         tokens = self.keypoint_in(points) + self.keypoint_id[None]
         return torch.cat([tokens, self.summary(points.flatten(1))[:, None]], dim=1)
