@@ -41,6 +41,22 @@ def test_stage_1_runs_the_measured_recipe(tmp_path, capsys):
     assert "--batch-size 8" in stage1 and "--batch-size 16" in lines["stage0"] and "--batch-size 16" in lines["stage2"]
 
 
+def test_extra_stage_1_settings_follow_the_recipe_and_a_bad_one_fails_at_once(tmp_path, capsys):
+    """``--set`` appends to stage 1's recipe only (stage 2 inherits it through --init); a path the model does not
+    have is refused before anything runs."""
+    from collabvla.cli import main
+
+    extra = "model.action_expert.detach_labelled_keypoints=true"
+    assert main(["benchmark", "--dry-run", "--task", "put_carrot_on_plate", "--out", str(tmp_path / "b"),
+                 "--set", extra]) == 0
+    lines = {ln.split("]")[0].lstrip("["): ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("[")}
+    assert f"train.action_warmup_steps={plan_sizes(150.0)['warmup']} --set {extra} --out" in lines["stage1"]
+    assert extra not in lines["stage0"] and extra not in lines["stage2"]
+    assert main(["benchmark", "--dry-run", "--out", str(tmp_path / "c"), "--set", "model.action_expert.nope=1"]) == 2
+    assert "unknown key 'nope'" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
+
+
 def test_a_finished_step_is_skipped_and_a_changed_one_runs_again(tmp_path, capsys):
     marker = tmp_path / "ran.txt"
     cmd = [sys.executable, "-c", f"open({str(marker)!r}, 'a').write('x')"]

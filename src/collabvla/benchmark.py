@@ -29,7 +29,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from collabvla.cli_args import add_task, positive_float, positive_int
+from collabvla.cli_args import add_task, positive_float, positive_int, usage_error
+from collabvla.errors import ConfigError
 from collabvla.io import atomic_write_json, atomic_write_text
 from collabvla.sim.names import TASKS
 from collabvla.steps import AblationCopy, Step, Steps, dataset_roots, expected_roots, train_command
@@ -70,6 +71,11 @@ EVAL_VARIANTS = {"collabvla": ("basic", "mix", "ambiguous"), "no_ask": ("mix", "
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_recipe_arguments(parser, DEFAULT_MINUTES, "runs/benchmark")
+    parser.add_argument(
+        "--set", action="append", default=[], dest="stage1_settings", metavar="PATH=VALUE",
+        help="one more stage-1 setting after the recipe's (repeatable; as `collabvla train --set`), to measure a "
+        "change of recipe; stage 2 inherits it through --init. A changed setting restarts stage 1 and what follows",
+    )
 
 
 def add_recipe_arguments(parser: argparse.ArgumentParser, minutes: float, out: str) -> None:
@@ -160,6 +166,16 @@ def stage1_recipe_args(warmup: int, dit: bool = True) -> list[str]:
     return ["--batch-size", STAGE1_BATCH_SIZE, *recipe]
 
 
+def check_stage1_settings(settings: list[str]) -> None:
+    """Fail at once (``ConfigError``, by path) when a ``--set`` of stage 1 cannot apply to the recipe's ``tiny``
+    model: a typo would otherwise surface only after the collections and stage 0."""
+    from collabvla.config import CollabVLAConfig
+    from collabvla.train.run_config import apply_overrides, parse_overrides
+
+    overrides = parse_overrides([*STAGE1_SETTINGS, *settings])
+    apply_overrides(CollabVLAConfig.preset("tiny"), [o for o in overrides if o.under("model")], prefix="model")
+
+
 def stage2_args(roots: list[str], init: Path) -> list[str]:
     """Stage 2 (reflection tuning) from the stage-1 checkpoint ``init`` (its config, ablation included)."""
     return ["--data", *roots, "--init", str(init), "--batch-size", BATCH_SIZE]
@@ -192,6 +208,11 @@ def run(args: argparse.Namespace) -> int:
     from collabvla.quickstart import choose_threads, idle_cpus
 
     tasks = list(args.task)  # the parser has checked every flag
+    try:
+        check_stage1_settings(args.stage1_settings)
+    except ConfigError as exc:
+        return usage_error("collabvla benchmark", str(exc))
+    extra_stage1 = [a for setting in args.stage1_settings for a in ("--set", setting)]
     sizes = plan_sizes(args.minutes, args.demos, args.episodes)
     out = Path(args.out)
     steps = Steps(out, "benchmark", args.dry_run)
@@ -210,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
         *collect_steps(out, tasks, sizes["demos"], args.workers, args.seed),
         stage_step("stage0", 0, out / "stage0", stage_steps[0], threads, args.seed, stage0_args(roots)),
         stage_step("stage1", 1, out / "stage1", stage_steps[1], threads, args.seed,
-                   stage1_args(roots, out / "stage0" / "backbone", sizes["warmup"])),
+                   stage1_args(roots, out / "stage0" / "backbone", sizes["warmup"]) + extra_stage1),
         stage_step("stage2", 2, out / "stage2", stage_steps[2], threads, args.seed,
                    stage2_args(roots, out / "stage1" / "model")),
         Step("no_ask", copy=AblationCopy(checkpoints["collabvla"], checkpoints["no_ask"], "no_ask",

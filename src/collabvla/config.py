@@ -149,6 +149,11 @@ class ActionExpertConfig:
     # keypoints, marked by a learned code, join the memory beside the [NOW] frame's, so the DiT still knows where
     # an item stood once the arm hides it (docs/model.md, "The first frame").
     first_frame: bool = False
+    # L_diff leaves the keypoints L_kp labels (0 and 1: the subgoal's object and target) alone (our addition, off by
+    # default; action_expert.py): the DiT reads them detached, so only L_kp places them, while L_diff still trains
+    # the reader's other keypoints and its trunk (docs/benchmark.md, "A reader trained alone" fits 1.3 px against the
+    # jointly trained reader's 3.4). Needs loss.keypoints > 0.
+    detach_labelled_keypoints: bool = False
 
     def __post_init__(self) -> None:
         if self.goal_reader and (not self.observation_memory or self.observation_encoder != "conv"):
@@ -291,6 +296,9 @@ class CollabVLAConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0:
                 raise ConfigError(f"config.{name} must be a positive int, got {value!r}")
+        if self.action_expert.detach_labelled_keypoints and not self.loss.keypoints:
+            raise ConfigError("action_expert.detach_labelled_keypoints: needs loss.keypoints > 0 (L_kp is then all "
+                              "that trains keypoints 0 and 1)")
         if self.execute_steps > self.chunk_size:
             raise ConfigError(
                 f"config.execute_steps={self.execute_steps} must be <= chunk_size={self.chunk_size}: a step executes "

@@ -8,8 +8,10 @@ import pytest
 import torch
 
 from collabvla.config import ActionExpertConfig
+from collabvla.data.keypoint_targets import KEYPOINT_TARGETS
 from collabvla.errors import ConfigError
 from collabvla.model.action_expert import ActionExpert, CrossAttention
+from collabvla.model.observation_encoder import LABELLED_KEYPOINTS
 
 D = 32
 
@@ -293,3 +295,29 @@ def test_first_frame_joins_the_memory_read_by_the_same_reader(inputs):
         dit(x, t, z, r, now, proprio)
     with pytest.raises(ConfigError, match="first_frame"):
         ActionExpertConfig(first_frame=True)
+
+
+@pytest.mark.parametrize("first_frame", [False, True])
+def test_detached_labelled_keypoints_take_no_gradient_from_l_diff(inputs, first_frame):
+    """``detach_labelled_keypoints``: L_diff reaches every keypoint but the labelled ones (0 and 1, of each frame
+    the reader reads), which only L_kp then places; off, L_diff reaches them too."""
+    x, _, z, r = inputs
+    grads = {}
+    for detach in (False, True):
+        torch.manual_seed(0)
+        cfg = ActionExpertConfig(hidden_size=32, num_layers=2, num_heads=4, observation_memory=True,
+                                 observation_encoder="conv", conv_channels=8, conv_keypoints=6,
+                                 first_frame=first_frame, detach_labelled_keypoints=detach)
+        dit = ActionExpert(cfg, action_dim=4, chunk_size=8, num_latents=3, cond_dim=D, proprio_dim=5)
+        channels = 6 if first_frame else 3
+        pixels = torch.randn(2, channels, 16, 16, generator=torch.Generator().manual_seed(3))
+        points = dit.locate(pixels).detach().requires_grad_(True)
+        dit.loss(x, z, r, torch.Generator().manual_seed(0), proprio=torch.zeros(2, 5), points=points).backward()
+        grads[detach] = points.grad.abs().sum(-1)  # (B, C or 2C)
+    frames = grads[True].view(2, 2 if first_frame else 1, 6)
+    assert torch.all(frames[..., :LABELLED_KEYPOINTS] == 0) and torch.all(frames[..., LABELLED_KEYPOINTS:] > 0)
+    assert torch.all(grads[False] > 0)
+
+
+def test_the_labelled_keypoints_are_the_keypoint_targets():
+    assert LABELLED_KEYPOINTS == len(KEYPOINT_TARGETS)

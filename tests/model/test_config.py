@@ -74,3 +74,12 @@ def test_full_size_preset_builds_on_meta_device():
     assert 3.5e9 < n < 4.2e9, n  # InternVL2.5-4B: ~3.7B parameters
     assert tokens_per_image(backbone, cfg.image_size) == 256  # 448 px, patch 14, pixel shuffle 0.5
     assert all(p.device.type == "meta" for p in backbone.parameters())
+
+
+def test_detached_labelled_keypoints_need_the_keypoint_label():
+    cfg = CollabVLAConfig.preset("tiny")
+    detached = dataclasses.replace(cfg.action_expert, detach_labelled_keypoints=True)
+    with pytest.raises(ConfigError, match="detach_labelled_keypoints: needs loss.keypoints"):
+        dataclasses.replace(cfg, action_expert=detached)
+    ok = dataclasses.replace(cfg, action_expert=detached, loss=dataclasses.replace(cfg.loss, keypoints=5.0))
+    assert ok.action_expert.detach_labelled_keypoints

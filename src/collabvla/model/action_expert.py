@@ -48,7 +48,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
 
 from collabvla.config import ActionExpertConfig
-from collabvla.model.observation_encoder import GoalEncoder, KeypointEncoder
+from collabvla.model.observation_encoder import LABELLED_KEYPOINTS, GoalEncoder, KeypointEncoder
 
 
 def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -258,10 +258,10 @@ class ActionExpert(nn.Module):
             if points is None:
                 points = self.locate(observation, goal)
             if self.reads_first_frame:
-                now, first = points.chunk(2, dim=1)
+                now, first = (self._labelled_detached(p) for p in points.chunk(2, dim=1))
                 obs = torch.cat([self.keypoints(now), self.keypoints(first) + self.first_frame_code], dim=1)
             else:
-                obs = self.keypoints(points)
+                obs = self.keypoints(self._labelled_detached(points))
             if hasattr(self, "proprio_in"):
                 if proprio is None or proprio.shape != (obs.shape[0], self.proprio_in.in_features):
                     got = None if proprio is None else tuple(proprio.shape)
@@ -275,6 +275,14 @@ class ActionExpert(nn.Module):
                 raise ValueError(f"observation: the observation memory needs (B, {n}, dim) features, got {got}")
             obs = self.observation_in(observation.to(memory.dtype)) + self.observation_pos[None]
         return torch.cat([memory, obs], dim=1)
+
+    def _labelled_detached(self, points: torch.Tensor) -> torch.Tensor:
+        """Keypoints (B, C, 2) as the DiT reads them: with ``detach_labelled_keypoints`` the first
+        ``LABELLED_KEYPOINTS`` (those L_kp labels) cut from L_diff's gradient, the rest as they are."""
+        if not self.config.detach_labelled_keypoints:
+            return points
+        n = LABELLED_KEYPOINTS
+        return torch.cat([points[:, :n].detach(), points[:, n:]], dim=1)
 
     @property
     def dtype(self) -> torch.dtype:

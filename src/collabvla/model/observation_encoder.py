@@ -35,6 +35,9 @@ from torch import nn
 
 from collabvla.prompts import MAX_READER_GOAL_TOKENS
 
+# Keypoints 0 and 1 are L_kp's: the subgoal's object and target (``data.keypoint_targets.KEYPOINT_TARGETS``).
+LABELLED_KEYPOINTS = 2
+
 
 def spatial_soft_argmax(maps: torch.Tensor) -> torch.Tensor:
     """(B, C, H, W) feature maps -> (B, C, 2) expected (x, y) in [-1, 1] under each map's spatial softmax."""
