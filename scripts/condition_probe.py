@@ -30,7 +30,6 @@ import torch
 from collabvla.data.keypoint_targets import subgoal_keypoints
 from collabvla.data.mixture import stage_dataset
 from collabvla.model.collabvla import CollabVLA
-from collabvla.prompts import reader_goal
 
 
 def swap(text: str, a: str, b: str) -> str:
@@ -67,7 +66,7 @@ def reader_errors(model: CollabVLA, items: list) -> dict[str, float]:
         if model.action_expert.reads_first_frame:  # beside the frame, its episode's first frame
             pixels = torch.cat([pixels, model.processor.pixels([demo.frames[0]]).to(model.device)], dim=1)
         for name, goal in (("real", s.goal_text), ("swapped", swap(s.goal_text, obj, tgt))):
-            code = model.reader_goal_code(reader_goal(goal, s.human_tip))[None]
+            code = model.reader_goal_code(model.processor.reader_text(goal, s.human_tip, s.reflection))[None]
             kp = model.action_expert.locate(pixels, code)[0, :2].float().cpu().numpy()
             rows[f"{name} kp0-object"].append(float(np.linalg.norm(kp[0] - label[0, :2])) * half)
             rows[f"{name} kp0-target"].append(float(np.linalg.norm(kp[0] - label[1, :2])) * half)

@@ -34,7 +34,6 @@ import torch
 
 from collabvla.cli_args import non_negative_int, positive_int
 from collabvla.eval.runner import EpisodeJob, EvalConfig, close_worker, load_worker, run_episode
-from collabvla.prompts import reader_goal
 from collabvla.sim.variants import resolve_variant
 
 
@@ -111,8 +110,9 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
         trace.append((env.tcp_position().copy(), env.object_position(sg.object).copy(), np.asarray(res.actions[0]),
                       target, bool(env.object_in_hand(sg.object))))
         if args.keypoints:
-            if not goal_code:
-                goal_code.append(worker.model.reader_goal_code(reader_goal(env.instruction))[None])
+            if not goal_code or worker.model.config.action_expert.goal_reader_reflection:  # the step's own
+                goal_code[:] = [worker.model.reader_goal_code(
+                    worker.model.processor.reader_text(env.instruction, None, res.reflection))[None]]
             kp_px.append(_keypoint_error(worker.model, wrapper, sg.object, goal_code[0], first))
 
     log = run_episode(worker, EpisodeJob(task, i, args.seed + i), on_step=on_step)

@@ -44,9 +44,9 @@ from collabvla.data.augment import draw_shift
 from collabvla.data.demos import load_demos
 from collabvla.data.keypoint_targets import subgoal_keypoints
 from collabvla.data.norm_stats import NormStats
+from collabvla.data.rationales import frame_rationale
 from collabvla.model.collabvla import CollabVLA
 from collabvla.model.observation_encoder import GoalEncoder, KeypointEncoder, keypoint_loss
-from collabvla.prompts import reader_goal
 
 SHIFT = 2  # pixels, as the benchmark's stage 1 (data.image_shift=2)
 VISITED_FRAMES = 3  # a takeover demo's first frames are the policy's own state
@@ -100,6 +100,9 @@ def main() -> int:
     cfg = model.config
     stats = {k: NormStats.from_dict(model.norm_stats[k]) for k in ("action", "proprio")}
 
+    reads_reflection = cfg.action_expert.goal_reader_reflection
+    rng = np.random.default_rng(args.seed)
+
     def frames(roots: list[str], keep, max_t: int | None = None) -> Frames:
         demos, _ = load_demos([Path(r) for r in roots], cfg.image_size, cfg.proprio_dim, cfg.action_dim,
                               stats=stats)
@@ -107,10 +110,13 @@ def main() -> int:
         for j, demo in enumerate(demos):
             if demo.ambiguity or not demo.success or not keep(j):
                 continue
-            goal = texts.setdefault(reader_goal(demo.instruction), len(texts))
             for t in range(demo.length if max_t is None else min(demo.length, max_t)):
                 row = subgoal_keypoints(demo, t)[0]
                 if demo.subgoal_index[t] == 0 and row[2] > 0:
+                    # the frame's rationale too when the model's reader reads one (goal_reader_reflection)
+                    reflection = frame_rationale(demo, t, rng) if reads_reflection else None
+                    goal = texts.setdefault(model.processor.reader_text(demo.instruction, None, reflection),
+                                            len(texts))
                     pixels.append(demo.frames[t])
                     targets.append(row[:2])
                     goals.append(goal)

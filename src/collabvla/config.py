@@ -149,6 +149,10 @@ class ActionExpertConfig:
     # keypoints, marked by a learned code, join the memory beside the [NOW] frame's, so the DiT still knows where
     # an item stood once the arm hides it (docs/model.md, "The first frame").
     first_frame: bool = False
+    # The goal reader also reads the step's reflection, before the goal (our addition, off by default): the
+    # teacher-forced one in training, the decoded one at inference, so the reader can tell which subgoal of a
+    # long-horizon instruction is the current one (the reflection names it: "Step 2 of 2: reach the green spoon").
+    goal_reader_reflection: bool = False
     # L_diff leaves the keypoints L_kp labels (0 and 1: the subgoal's object and target) alone (our addition, off by
     # default; action_expert.py): the DiT reads them detached, so only L_kp places them, while L_diff still trains
     # the reader's other keypoints and its trunk (docs/benchmark.md, "A reader trained alone" fits 1.3 px against the
@@ -159,6 +163,9 @@ class ActionExpertConfig:
         if self.goal_reader and (not self.observation_memory or self.observation_encoder != "conv"):
             raise ConfigError("action_expert.goal_reader: needs the conv observation memory "
                               "(action_expert.observation_memory=true, action_expert.observation_encoder=conv)")
+        if self.goal_reader_reflection and not self.goal_reader:
+            raise ConfigError("action_expert.goal_reader_reflection: needs the goal reader "
+                              "(action_expert.goal_reader=true)")
         if self.first_frame and (not self.observation_memory or self.observation_encoder != "conv"):
             raise ConfigError("action_expert.first_frame: needs the conv observation memory "
                               "(action_expert.observation_memory=true, action_expert.observation_encoder=conv)")

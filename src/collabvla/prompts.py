@@ -36,8 +36,10 @@ SPECIAL_TOKENS: tuple[str, ...] = (
 )
 
 
-def reader_goal(goal_text: str, human_tip: str | None = None) -> str:
+def reader_goal(goal_text: str, human_tip: str | None = None, reflection: str | None = None) -> str:
     """What the action expert's goal reader reads (``ActionExpertConfig.goal_reader``): the goal text without its
-    image marks, then the human's tips so far, in one line ("put the carrot on the plate the red carrot")."""
-    text = " ".join(goal_text.replace(GOAL_IMAGE_MARK, " ").split())
-    return f"{text} {human_tip.strip()}".strip() if human_tip and human_tip.strip() else text
+    image marks, then the human's tips so far, in one line ("put the carrot on the plate the red carrot"); with
+    ``reflection`` (``ActionExpertConfig.goal_reader_reflection``) the step's reflection first, so that the cut to
+    ``MAX_READER_GOAL_TOKENS`` never takes it ("Step 1 of 2: reach the red spoon. put the red spoon, then ...")."""
+    parts = [reflection, goal_text.replace(GOAL_IMAGE_MARK, " "), human_tip]
+    return " ".join(" ".join(p.split()) for p in parts if p and p.strip())

@@ -185,3 +185,34 @@ def test_first_frames_are_the_demos_frame_0_shifted_with_the_frame(root, monkeyp
             np.testing.assert_array_equal(first_image, random_shift_moved([ds.demos[d].frames[0]], 2)[0][0])
     plain = stage_dataset(scene_config(), [root], 1, seed=0, data=DataConfig(action_frames=2))
     assert plain[0].first_image is None and len(plain[0].action_frames) == 5
+
+
+def test_extra_action_frames_goals_lead_with_the_frames_rationale(root):
+    """action_expert.goal_reader_reflection: each extra frame's goal text starts with a rationale of that frame (as
+    a manipulation sample's reflection: it names the frame's plan, and before an ambiguity's answer it gives away
+    nothing more), then the instruction and the answers given before it."""
+    import dataclasses
+
+    from collabvla.data.reflection import tips_before
+    from collabvla.prompts import reader_goal
+
+    cfg = scene_config()
+    cfg = dataclasses.replace(cfg, action_expert=dataclasses.replace(
+        cfg.action_expert, observation_memory=True, observation_encoder="conv", goal_reader=True,
+        goal_reader_reflection=True))
+    ds = stage_dataset(cfg, [root], 1, seed=0, data=DataConfig(action_frames=64))
+    torch.manual_seed(0)
+    _, proprio, _, _, goals = ds[0].action_frames
+    for state, goal in zip(proprio, goals, strict=True):
+        hits = [(d, t) for d, t in ds.frame_pool if np.array_equal(ds.demos[d].proprio[t], state)]
+        ends = {reader_goal(ds.demos[d].instruction, tips_before(ds.demos[d], t)) for d, t in hits}
+        end = next(e for e in ends if goal.endswith(" " + e))
+        reflection = goal[: -len(end) - 1]
+        assert reflection and reflection[0].isupper()  # a rationale, capitalised
+        assert any(clause_of(ds.demos[d].plans[t]) in reflection.lower() for d, t in hits)
+
+
+def clause_of(plan: str) -> str:
+    from collabvla.data.phrasing import clause
+
+    return clause(plan).lower()

@@ -179,3 +179,39 @@ def test_conv_blocks_are_checked_and_built_into_the_expert():
     cfg = goal_config()
     cfg = dataclasses.replace(cfg, action_expert=dataclasses.replace(cfg.action_expert, conv_blocks=2))
     assert len(CollabVLA(cfg).action_expert.keypoints.blocks) == 2
+
+
+def test_reader_goal_leads_with_the_reflection_which_the_cut_never_takes():
+    long_goal = " ".join(["put the carrot on the plate"] * 20)
+    text = reader_goal(long_goal, "the red carrot", "Now reach the red carrot.")
+    assert text.startswith("Now reach the red carrot. put the carrot") and text.endswith("the red carrot")
+    assert reader_goal("put the carrot on the plate", None, "  ") == "put the carrot on the plate"
+    with pytest.raises(ConfigError, match="goal_reader_reflection"):
+        dataclasses.replace(CollabVLAConfig.preset("tiny").action_expert, goal_reader_reflection=True)
+
+
+def test_a_reader_of_the_reflection_reads_the_samples_and_the_policys_reflection(model, monkeypatch):
+    """goal_reader_reflection: training batches give the reader each sample's (teacher-forced) reflection before
+    its goal, and the policy the reflection it just decoded; without the option neither reaches the reader."""
+    from collabvla import CollabPolicy, Observation
+
+    cfg = dataclasses.replace(model.config, action_expert=dataclasses.replace(
+        model.config.action_expert, goal_reader_reflection=True))
+    reads = CollabVLA(cfg).eval()
+    reads.load_state_dict(model.state_dict())
+    rng = np.random.default_rng(0)
+    a, b = make_sample(rng, cfg), make_sample(rng, cfg)
+    b.goal_text, b.human_tip, b.reflection = a.goal_text, a.human_tip, a.reflection + " Then lift it."
+    with_reflection = reads.processor.collate([a, b])
+    assert not torch.equal(with_reflection["goal_ids"][0], with_reflection["goal_ids"][1])
+    plain = model.processor.collate([a, b])
+    assert torch.equal(plain["goal_ids"][0], plain["goal_ids"][1])
+    read = []
+    real = reads.sample_actions
+    monkeypatch.setattr(reads, "sample_actions", lambda *a, **k: read.append(k["goal_text"]) or real(*a, **k))
+    policy = CollabPolicy(reads)
+    policy.reset("pick up the cube")
+    size = cfg.image_size
+    step = policy.step(Observation(image=np.zeros((size, size, 3), np.uint8),
+                                   proprio=np.zeros(cfg.proprio_dim, np.float32)))
+    assert step.reflection and read == [reader_goal("pick up the cube", None, step.reflection)]

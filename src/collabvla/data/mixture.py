@@ -90,6 +90,7 @@ class StageDataset(torch.utils.data.Dataset):
         self.source_counts: dict[str, int] = dict(sorted(Counter(r.source for r in recipes).items()))
         self.chunk_size, self.image_size = config.chunk_size, config.image_size
         self.first_frame = config.action_expert.first_frame  # samples carry their episode's first frame
+        self.reader_reflection = config.action_expert.goal_reader_reflection  # extra frames' goals: + a rationale
         self.proprio_dim, self.action_dim = config.proprio_dim, config.action_dim
 
     def __len__(self) -> int:
@@ -186,10 +187,19 @@ class StageDataset(torch.utils.data.Dataset):
             proprio.append(demo.proprio[t])
             chunks.append(demo.action_chunk(t, self.chunk_size))
             keypoints.append(subgoal_keypoints(demo, t, moved))
-            goals.append(reader_goal(demo.instruction, R.tips_before(demo, t)))
+            goals.append(reader_goal(demo.instruction, R.tips_before(demo, t), self._frame_reflection(demo, t)))
         out = (np.stack(images), np.stack(proprio).astype(np.float32), np.stack(chunks).astype(np.float32),
                np.stack(keypoints), np.array(goals, dtype=object))
         return (*out, np.stack(firsts)) if self.first_frame else out
+
+    def _frame_reflection(self, demo: Demo, t: int) -> str | None:
+        """The reflection an extra frame's goal reader reads (``action_expert.goal_reader_reflection``; else None):
+        the frame's rationale as a manipulation sample's, hiding an ambiguity's answer before it is given, in a
+        phrasing drawn from torch's global generator like the frames themselves."""
+        if not self.reader_reflection:
+            return None
+        rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, ())))
+        return frame_rationale(demo, t, rng, reveal=not hides_answer(demo, t))
 
 
 # ---------------------------------------------------------------------------------------------- recipes

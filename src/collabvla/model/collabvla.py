@@ -52,7 +52,6 @@ from collabvla.model.heads import LOCALISATION_CLASSES, ActQueries, AskHead, Loc
 from collabvla.model.observation_encoder import keypoint_loss
 from collabvla.model.processor import IGNORE_INDEX, CollabProcessor, Sample
 from collabvla.model.tokenizer import add_special_tokens, build_offline_tokenizer, load_tokenizer
-from collabvla.prompts import reader_goal
 
 CONFIG_FILE, WEIGHTS_FILE, META_FILE, TOKENIZER_DIR = (
     "config.json",
@@ -841,7 +840,7 @@ class CollabVLA(nn.Module):
         observation = self.observation_input(pixels[1:2], patches[1:2], first)
         now = None if observation is None else observation[0]
         actions = self.sample_actions(latent, refl.pooled, generator, observation=now, proprio=sample.proprio,
-                                      goal_text=reader_goal(sample.goal_text, sample.human_tip))
+                                      goal_text=p.reader_text(sample.goal_text, sample.human_tip, refl.text))
         return Prediction(refl.text, prob, actions, latent, refl.pooled)
 
     # ------------------------------------------------------------------ save / load

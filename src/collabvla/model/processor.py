@@ -153,6 +153,12 @@ class CollabProcessor:
         ids += self._text(p.chat_assistant_start) + self._text(p.reflection_prefix)
         return ids
 
+    def reader_text(self, goal_text: str, human_tip: str | None, reflection: str | None) -> str:
+        """What the goal reader reads at a step (``prompts.reader_goal``): the goal and the tips, and the step's
+        ``reflection`` first when the config says so (``action_expert.goal_reader_reflection``)."""
+        read = reflection if self.config.action_expert.goal_reader_reflection else None
+        return prompts.reader_goal(goal_text, human_tip, read)
+
     def reader_goal_ids(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """Token ids (B, L) and mask (B, L) of the goal reader's texts (``prompts.reader_goal``), right-padded,
         each cut to ``prompts.MAX_READER_GOAL_TOKENS``."""
@@ -252,7 +258,7 @@ class CollabProcessor:
         reads_goal = self.config.action_expert.goal_reader
         if reads_goal:
             out["goal_ids"], out["goal_mask"] = self.reader_goal_ids(
-                [prompts.reader_goal(s.goal_text, s.human_tip) for s in samples])
+                [self.reader_text(s.goal_text, s.human_tip, s.reflection) for s in samples])
         if all(s.actions is not None for s in samples):
             out["actions"] = torch.as_tensor(np.stack([np.asarray(s.actions, np.float32) for s in samples]))
             out["action_mask"] = torch.tensor([bool(s.imitate) for s in samples])

@@ -40,7 +40,6 @@ from collabvla.policy.ensemble import ActionEnsemble
 from collabvla.policy.human import CUE_ONLY_TIP, HumanReply
 from collabvla.policy.rtc import ActionQueue, rtc_weights
 from collabvla.policy.types import Human, Observation, StepResult
-from collabvla.prompts import reader_goal
 
 MAX_REPLY_CHARS = 300
 FALLBACK_QUESTION = "I am not sure what to do next. Can you help?"
@@ -231,7 +230,8 @@ class CollabPolicy:
             actions = self.model.sample_actions(
                 st.latent, st.pooled, self._generator, cfg.diffusion_steps,
                 None if observation is None else observation[0], proprio, noise_scale=cfg.noise_scale,
-                goal_text=reader_goal(st.instruction, " ".join(st.tips) or None),
+                goal_text=self.model.processor.reader_text(st.instruction, " ".join(st.tips) or None,
+                                                           st.reflection_text),
                 prefix=None if prefix is None else prefix[0], prefix_weights=None if prefix is None else prefix[1],
             )
         actions = actions.float().cpu().numpy()
