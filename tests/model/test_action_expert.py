@@ -295,6 +295,9 @@ def test_first_frame_joins_the_memory_read_by_the_same_reader(inputs):
         dit(x, t, z, r, now, proprio)
     with pytest.raises(ConfigError, match="first_frame"):
         ActionExpertConfig(first_frame=True)
+    pixels = torch.cat([now, first], 1).requires_grad_(True)  # the reader learns on [NOW] alone
+    dit.train().loss(x, z, r, torch.Generator().manual_seed(0), observation=pixels, proprio=proprio).backward()
+    assert pixels.grad[:, :3].abs().sum() > 0 and torch.all(pixels.grad[:, 3:] == 0)
 
 
 @pytest.mark.parametrize("first_frame", [False, True])

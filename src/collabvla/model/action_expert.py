@@ -298,7 +298,9 @@ class ActionExpert(nn.Module):
         """The conv reader's keypoints (B, C, 2) of [NOW] pixels (B, 3, S, S) (``KeypointEncoder.locate``), under
         the goal code ``goal`` with the goal reader. With the first frame (``reads_first_frame``): pixels
         (B, 6, S, S), [NOW] then the first frame, and keypoints (B, 2C, 2), [NOW]'s then the first frame's, both
-        read by the same reader under the same goal."""
+        read by the same reader under the same goal; the first frame's without gradient (the reader learns on the
+        [NOW] frames, which include first frames, and a step then costs one more forward of the reader, not one
+        more forward and backward: ``benchmarks/stage1_step.py``)."""
         if not self.reads_pixels:
             raise ValueError("locate: needs action_expert.observation_encoder='conv' with the observation memory")
         if pixels.ndim != 4 or pixels.shape[1] != self.pixel_channels:
@@ -308,10 +310,10 @@ class ActionExpert(nn.Module):
         goal = None if goal is None else goal.to(self.dtype)
         if not self.reads_first_frame:
             return self.keypoints.locate(pixels.to(self.dtype), goal)
-        b = pixels.shape[0]
-        both = torch.cat(pixels.to(self.dtype).chunk(2, dim=1))  # (2B, 3, S, S): [NOW] rows, then first frames
-        points = self.keypoints.locate(both, None if goal is None else goal.repeat(2, 1))
-        return torch.cat([points[:b], points[b:]], dim=1)
+        now, first = pixels.to(self.dtype).chunk(2, dim=1)
+        with torch.no_grad():
+            first_points = self.keypoints.locate(first, None if goal is None else goal.detach())
+        return torch.cat([self.keypoints.locate(now, goal), first_points], dim=1)
 
     def denoise(
         self,
