@@ -18,7 +18,7 @@ from collabvla import cli_args
 from collabvla.cli import COMMANDS, build_parser, main
 from collabvla.config import ABLATIONS
 from collabvla.policy.human import HUMANS
-from collabvla.sim.names import FAULTS, TASKS
+from collabvla.sim.names import EXPERT_FAULTS, FAULTS, TASKS
 from collabvla.sim.variants import VARIANT_CHOICES
 
 RETIRED = {"--tasks": "--task", "--no-progress": "--quiet", "--no-video": "--video"}
@@ -68,7 +68,7 @@ def test_shared_options_take_their_choices_from_the_name_modules(options):
         if "--video" in opts:
             assert opts["--video"].nargs == 0 and not opts["--video"].default, name
         if "--fault" in opts:
-            assert opts["--fault"].choices is FAULTS, name
+            assert opts["--fault"].choices is (EXPERT_FAULTS if name == "collect" else FAULTS), name
     assert "--fault" in options["collect"] and "--fault" in options["eval"]
 
 

@@ -260,8 +260,9 @@ def add_ablation(parser: argparse.ArgumentParser, default: str | None) -> None:
     parser.add_argument("--ablation", default=default, choices=ABLATIONS, help="one of the paper's Sec. 4 ablations")
 
 
-def add_fault(parser: argparse.ArgumentParser, default: str | None, help: str) -> None:
-    """``--fault KIND``: an injected fault, one of ``collabvla.sim.names.FAULTS`` (``collabvla.sim.faults``)."""
-    from collabvla.sim.names import FAULTS
+def add_fault(parser: argparse.ArgumentParser, default: str | None, help: str, expert: bool = False) -> None:
+    """``--fault KIND``: an injected fault, one of ``collabvla.sim.names.FAULTS`` (``collabvla.sim.faults``), or with
+    ``expert`` (``collect``) one of ``EXPERT_FAULTS``, which adds the expert's own "miss"."""
+    from collabvla.sim.names import EXPERT_FAULTS, FAULTS
 
-    parser.add_argument("--fault", default=default, choices=FAULTS, help=help)
+    parser.add_argument("--fault", default=default, choices=EXPERT_FAULTS if expert else FAULTS, help=help)

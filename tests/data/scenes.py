@@ -38,6 +38,7 @@ def make_scene_record(
     family: str = "put_carrot_on_plate",
     success: bool = True,
     drops: int = 0,
+    fault: str | None = None,
 ) -> EpisodeRecord:
     """One drawn episode; ``drops``: the item falls that many times on the way to the target, each time the
     gripper opens above where it fell and picks it up again (what ``run_expert(..., fault="drop2")`` records)."""
@@ -156,7 +157,7 @@ def make_scene_record(
         steps=steps,
         success=success,
         subgoal_fraction=1.0 if success else 0.0,
-        fault="drop2" if drops else None,
+        fault=fault or ("drop2" if drops else None),
         failures=[{"subgoal_index": 0, "attempt": n + 1, "object": item, "step": k} for n, k in enumerate(onsets)],
     )
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -117,7 +119,7 @@ def test_keypoint_targets_sit_on_the_subgoal_object_and_move_with_the_shift(root
                 assert abs(x - found[0]) <= 1 and abs(y - found[1]) <= 1, (t, offset, field)
                 checked += 1
     assert checked >= 4
-    blind = type(demo)(**{**demo.__dict__, "boxes": None})
+    blind = dataclasses.replace(demo, boxes=None)
     assert not subgoal_keypoints(blind, 0).any()  # no recorded boxes: nothing visible
 
 

@@ -148,3 +148,64 @@ def test_the_families_that_regrasp_are_the_ones_named():
     from collabvla.sim.tasks import family_module
 
     assert REPLANNING_TASKS == tuple(t for t in TASKS if family_module(t).EXPERT.replans_drops)
+
+
+# ------------------------------------------------------------------ a missed grasp ("miss", the expert's own)
+def test_a_missed_grasp_aims_short_of_the_item_towards_the_hand():
+    from collabvla.sim.faults import MISS_DISTANCE, MissPlan
+
+    plan = MissPlan(subgoal_index=0, distance=0.04)
+    aim = plan.aim(np.array([0.1, 0.0]), np.array([0.1, 0.3]))
+    np.testing.assert_allclose(aim, [0.1, 0.04])
+    np.testing.assert_allclose(plan.aim(np.zeros(2), np.zeros(2)), [-0.04, 0.0])  # hand right above: along -x
+    drawn = [MissPlan.draw(3, np.random.default_rng(s)) for s in range(20)]
+    assert {p.subgoal_index for p in drawn} == {0, 1, 2}
+    assert all(MISS_DISTANCE[0] <= p.distance < MISS_DISTANCE[1] for p in drawn)
+
+
+def test_the_real_expert_notices_a_missed_grasp_and_grasps_again():
+    """fault="miss": the first close of the subgoal holds nothing, the expert notices it as it would lift, opens
+    and grasps again, and the episode succeeds; its recorded actions are the commanded ones (nothing forced)."""
+    from collabvla.sim.experts import close_cached_envs, run_expert
+
+    clean = run_expert("put_carrot_on_plate", "basic", 0)
+    rec = run_expert("put_carrot_on_plate", "basic", 0, fault="miss")
+    close_cached_envs()
+    item = rec.script["subgoals"][0]["object"]
+    assert rec.fault == "miss" and rec.success
+    assert [(f["subgoal_index"], f["attempt"], f["object"]) for f in rec.failures] == [(0, 1, item)]
+    grip = np.array([s.action[-1] for s in rec.steps])
+    first_close = int(np.argmax(grip < 0))
+    notice = rec.failures[0]["step"]
+    assert 0 < notice - first_close <= 6 and grip[notice] > 0  # closed on nothing, then opened again
+    assert len(rec.steps) > len(clean.steps)  # the second grasp costs steps
+    assert all(s.failures == 0 for s in rec.steps[:notice]) and all(s.failures == 1 for s in rec.steps[notice:])
+
+
+def test_a_miss_is_refused_where_no_expert_regrasps_and_in_eval(tmp_path):
+    from collabvla.eval.runner import EvalConfig
+    from collabvla.sim.experts import run_expert
+
+    with pytest.raises(ValueError, match="'miss' needs an expert that re-grasps"):
+        run_expert("pick_item", "basic", 0, fault="miss")
+    with pytest.raises(ValueError, match="'miss' needs an expert"):
+        CollectConfig(tasks=("pick_item",), variant="basic", episodes=1, out=tmp_path, fault_fraction=0.5,
+                      fault="miss")
+    with pytest.raises(ValueError, match="fault"):  # a policy cannot be made to miss: eval injects drops only
+        EvalConfig(tasks=("put_carrot_on_plate",), fault="miss")
+
+
+def test_a_miss_episode_that_fails_is_dropped_like_a_failed_demo(tmp_path):
+    """A miss is a demo of its recovery, so a failed one is dropped (and replaced) as a clean demo's failure is,
+    where an injected drop's failure is kept."""
+    from collabvla.cli import main
+
+    config = CollectConfig(tasks=("stack_block",), variant="basic", episodes=6, out=tmp_path / "d", image_size=32,
+                           fault_fraction=0.3, fault="miss")
+    report = collect(config, expert_fn=faulty_expert, progress=False)  # the stub fails every faulted episode
+    assert report.ok and report.written["stack_block"] == 6
+    dropped = report.failed_seeds["stack_block"]
+    assert dropped and all(faulted(s, 0.3) for s in dropped)
+    assert all(ep.meta["collabvla/success"] for ep in LeRobotEpisodes(tmp_path / "d"))
+    assert main(["collect", "--task", "pick_item", "--fault", "miss", "--fault-fraction", "0.2", "--episodes", "1",
+                 "--out", str(tmp_path / "e")]) == 2  # the Fetch families cannot re-grasp

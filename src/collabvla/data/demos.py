@@ -57,7 +57,8 @@ class Demo:
     subgoal_fraction: float = 1.0
     script: dict[str, Any] | None = None
     boxes: list[dict[str, tuple[int, int, int, int]]] | None = None  # per frame, at the resized scale
-    fault: str | None = None  # an injected fault ("drop", "drop2"; ``collabvla.sim.faults``), else None
+    # a fault of the episode ("drop", "drop2": injected; "miss": of the expert's plan; ``collabvla.sim.faults``)
+    fault: str | None = None
     # (T,) int: failures of the frame's subgoal noticed before it ("drop2": 1 after the first drop, 2 after the
     # second); None when the dataset does not say (zero everywhere)
     failures: np.ndarray | None = None
@@ -69,8 +70,30 @@ class Demo:
     @property
     def imitable(self) -> bool:
         """Whether the episode is a demo to imitate: it succeeded, and no fault was injected (a faulted episode's
-        recorded actions are the executed ones, forced gripper openings included)."""
+        recorded actions are the executed ones, forced gripper openings included), or its fault was a "miss" the
+        expert noticed and recovered from (then only its frames outside ``fault_frames`` are imitated)."""
+        if self.fault == "miss":
+            return self.success and bool(self.fault_frames.any())
         return self.success and self.fault is None
+
+    @functools.cached_property
+    def fault_frames(self) -> np.ndarray:
+        """(T,) bool: the frames of a "miss" demo's missed attempt, not to imitate: the frames of the subgoal whose
+        failure the expert noticed, up to the notice (its approach to the wrong place and the empty close); all
+        False for any other demo, and for a miss the expert never noticed (then ``imitable`` is False)."""
+        out = np.zeros(self.length, bool)
+        onsets = self.failure_onsets(1)
+        if self.fault != "miss" or not onsets:
+            return out
+        onset = onsets[0]
+        same = self.subgoal_index[:onset] == self.subgoal_index[onset]
+        out[:onset] = same & (self.failures[:onset] == 0)
+        return out
+
+    def imitable_frame(self, t: int, k: int = 1) -> bool:
+        """Whether frame ``t`` is one to imitate with a chunk of ``k`` actions: the demo is ``imitable`` and no
+        action of the chunk (frames t .. t+k-1) belongs to a missed attempt (``fault_frames``)."""
+        return self.imitable and not self.fault_frames[t : t + k].any()
 
     def failures_at(self, t: int) -> int:
         """Failures of frame ``t``'s subgoal noticed before frame ``t`` (0 without the annotation)."""

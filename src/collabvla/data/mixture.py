@@ -75,9 +75,12 @@ class StageDataset(torch.utils.data.Dataset):
         self.stage, self.split = stage, split
         self.image_shift = image_shift if split == "train" else 0
         self.action_frames = action_frames if split == "train" and stage == 1 else 0
-        # the frames the extra action frames are drawn from: every non-ask frame of a demo to imitate
+        # the frames the extra action frames are drawn from: every non-ask frame of a demo to imitate (outside a
+        # missed grasp's attempt, ``Demo.imitable_frame``)
+        k = config.chunk_size
         self.frame_pool = [
-            (d, t) for d, demo in enumerate(demos) if demo.imitable for t in range(demo.length) if not demo.ask[t]
+            (d, t) for d, demo in enumerate(demos) if demo.imitable for t in range(demo.length)
+            if not demo.ask[t] and demo.imitable_frame(t, k)
         ] if self.action_frames else []
         # balanced: each family's frames are drawn as often in all as any other family's (``family_weights``)
         self.frame_weights = (
@@ -260,6 +263,8 @@ def stage1_recipes(ctx: Context, config: CollabVLAConfig, rng: np.random.Generat
         if not demo.imitable:  # failed or faulted episodes feed Context Reflection, never imitation
             continue
         for t in range(demo.length):
+            if not demo.imitable_frame(t, config.chunk_size):  # a missed grasp's attempt ("miss" demos)
+                continue
             goal = G.choose_goal(
                 d, demo, t, rng, ratios, ctx.data.interleave_mention_prob, ctx.data.goal_image_final_prob
             )
@@ -269,7 +274,8 @@ def stage1_recipes(ctx: Context, config: CollabVLAConfig, rng: np.random.Generat
 
 def manipulation_recipes(ctx: Context, config: CollabVLAConfig, n: int, rng: np.random.Generator) -> list[Recipe]:
     ratios = _goal_ratios(config, ctx.data)
-    frames = [(d, t) for d, demo in enumerate(ctx.demos) if demo.imitable for t in range(demo.length)]
+    frames = [(d, t) for d, demo in enumerate(ctx.demos) if demo.imitable for t in range(demo.length)
+              if demo.imitable_frame(t, config.chunk_size)]
     if not frames or n <= 0:
         return []
     if ctx.data.balance_families:

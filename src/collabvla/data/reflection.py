@@ -20,8 +20,8 @@ perturbed_goal         0   (iii) the goal names another object than the one held
 real_ask               1   the expert's real ask event of an ambiguous episode (question phrased variously)
 tip                    0   the frames at and right after it, with the human's answer as tip, ask 0
 real_failure           0   an episode that failed (``collabvla/success`` false): what is not done yet, retry
-retry                  0   just after a subgoal's *first* noticed failure (an injected "drop2" fault): say what
-                           fell and retry on one's own
+retry                  0   just after a subgoal's *first* noticed failure (an injected "drop2" fault, or a
+                           "miss" demo's missed grasp): say what fell or was missed and retry on one's own
 repeated_failure       1   just after the *second* failure of the same subgoal: the reflection is the question
                            ("I dropped the carrot twice. How should I grasp it?")
 repeated_failure_tip   0   the same frame with the human's corrective hint as
@@ -115,6 +115,11 @@ RETRY = (
     "I dropped the {object}; {plan} again.",
     "The {object} fell. Retry: {plan}.",
     "Dropped it. Again: {plan}.",
+)
+MISSED = (  # the retry after a missed grasp (a "miss" demo): the hand closed beside the item
+    "I missed the {object}; {plan} again.",
+    "The gripper closed on nothing. Retry: {plan}.",
+    "Missed it. Open and again: {plan}.",
 )
 REPEATED_FAILURE = (  # each says "twice", "again" or "failed": what the scripted human recognises
     "I dropped the {object} twice. How should I grasp it?",
@@ -646,7 +651,7 @@ def _dropped(demo: Demo, t: int) -> tuple[str, dict]:
 def _make_retry(ctx: Context, d: int, t: int, rng: np.random.Generator) -> Recipe:
     demo = ctx.demos[d]
     item, _ = _dropped(demo, t)
-    text = say(rng, RETRY, object=item, plan=clause(plan_naming(demo, t, item)))
+    text = say(rng, MISSED if demo.fault == "miss" else RETRY, object=item, plan=clause(plan_naming(demo, t, item)))
     return _recipe("retry", ctx, d, t, demo.instruction, text, 0, info={"failures": demo.failures_at(t)})
 
 

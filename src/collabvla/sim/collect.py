@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from collabvla.data.lerobot_writer import LeRobotWriter, WriterConfig
 from collabvla.sim.episode import EpisodeRecord
-from collabvla.sim.names import FAULTS, FETCH_TASKS, REPLANNING_TASKS, TASKS
+from collabvla.sim.names import EXPERT_FAULTS, FETCH_TASKS, REPLANNING_TASKS, TASKS
 from collabvla.sim.variants import check_variant
 
 ExpertFn = Callable[..., EpisodeRecord]  # run_expert(task, variant, seed, image_size=...) -> EpisodeRecord
@@ -56,7 +56,9 @@ class CollectConfig:
     max_failures: int | None = None  # per task; None: max(10, episodes)
     resume: bool = False
     fault_fraction: float = 0.0  # share of episodes played with an injected fault and kept (sim.faults)
-    fault: str = "drop"  # the fault those episodes get: "drop" (a failure) or "drop2" (a repeated failure)
+    # the fault those episodes get: "drop" (a failure), "drop2" (a repeated failure) or "miss" (a missed grasp and
+    # its recovery, a demo to imitate; sim.names.EXPERT_FAULTS)
+    fault: str = "drop"
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -72,12 +74,12 @@ class CollectConfig:
                 raise ValueError(f"{name}: expected a positive integer, got {getattr(self, name)}")
         if not 0.0 <= self.fault_fraction < 1.0:
             raise ValueError(f"fault_fraction: expected a number in [0, 1), got {self.fault_fraction}")
-        if self.fault not in FAULTS:
-            raise ValueError(f"fault: expected one of {FAULTS}, got {self.fault!r}")
+        if self.fault not in EXPERT_FAULTS:
+            raise ValueError(f"fault: expected one of {EXPERT_FAULTS}, got {self.fault!r}")
         unable = [t for t in self.tasks if t not in REPLANNING_TASKS]
-        if self.fault == "drop2" and self.fault_fraction > 0 and unable:
+        if self.fault in ("drop2", "miss") and self.fault_fraction > 0 and unable:
             raise ValueError(
-                f"fault: 'drop2' needs an expert that re-grasps a dropped item; {unable[0]!r} has none "
+                f"fault: {self.fault!r} needs an expert that re-grasps a dropped item; {unable[0]!r} has none "
                 f"(families that can: {', '.join(REPLANNING_TASKS)})"
             )
         if self.max_failures is not None and self.max_failures < 0:
@@ -260,7 +262,8 @@ def collect(config: CollectConfig, expert_fn: ExpertFn | None = None, progress: 
     bar = tqdm(total=total, initial=sum(sched.written.values()), desc="collect", unit="demo", disable=not progress)
 
     def handle(job: _Job, record: EpisodeRecord, guard: _SigintGuard) -> None:
-        if not record.success and job.fault is None:  # a failed demo is dropped; an injected failure is kept
+        if not record.success and job.fault in (None, "miss"):  # a failed demo is dropped (a miss's is a demo too);
+            # an injected failure is kept
             sched.finished(job, success=False)
         else:
             with guard.writing():

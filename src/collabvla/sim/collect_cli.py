@@ -61,15 +61,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=fraction,
         default=0.0,
         metavar="P",
-        help="share of episodes played with an injected fault (the gripper drops the item) and kept for the "
-        "Context Reflection data, never imitated (default 0)",
+        help="share of episodes played with a fault (--fault): the injected drops are kept for the Context "
+        "Reflection data and never imitated; a miss is a demo of its recovery (default 0)",
     )
     add_fault(
         parser,
         None,
-        help="the fault of those episodes: drop (once; the episode fails, default) or drop2 (a repeated failure: "
-        "dropped on two successive grasps of one subgoal, the expert re-grasps, the third attempt is fault-free; "
-        "the Panda families only); needs --fault-fraction",
+        help="the fault of those episodes: drop (once; the episode fails, default), drop2 (a repeated failure: "
+        "dropped on two successive grasps of one subgoal, the expert re-grasps, the third attempt is fault-free) "
+        "or miss (the first grasp of one subgoal closes 3-5 cm short of the item; the expert opens and grasps "
+        "again; imitated but for the missed attempt); drop2 and miss: the Panda families only; needs "
+        "--fault-fraction",
+        expert=True,
     )
     parser.add_argument(
         "--max-failures",

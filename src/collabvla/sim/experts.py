@@ -29,9 +29,16 @@ from typing import Any, Protocol
 import numpy as np
 
 from collabvla.sim.episode import EpisodeRecord, StepRecord
-from collabvla.sim.faults import DROP_STEPS, DropInjector, check_fault, extra_steps  # noqa: F401 (re-exported)
+from collabvla.sim.faults import (  # noqa: F401 (DROP_STEPS re-exported)
+    DROP_STEPS,
+    DROPS,
+    DropInjector,
+    MissPlan,
+    check_fault,
+    extra_steps,
+)
 from collabvla.sim.human import SimulatedHuman
-from collabvla.sim.names import FAULTS, REPLANNING_TASKS  # noqa: F401 (FAULTS: re-exported)
+from collabvla.sim.names import EXPERT_FAULTS, FAULTS, REPLANNING_TASKS  # noqa: F401 (FAULTS: re-exported)
 
 GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, -1.0
 DEFAULT_ACTION_NOISE = 0.1
@@ -127,7 +134,9 @@ class ScriptedExpert:
         self._pending_answer: Any = None
         self._last_plan, self._last_index = "", 0
         self.finished = False
-        self.watch_drops = False  # notice drops on carrying moves (run_expert sets it for fault="drop2")
+        self.watch_drops = False  # notice drops on carrying moves (run_expert sets it for "drop2" and "miss")
+        self.miss: MissPlan | None = None  # fault="miss": the grasp that aims short of its item (run_expert)
+        self._missed = False  # that grasp has been planned
         self.failures: dict[int, int] = {}  # subgoal index -> noticed failures
         self.failure_events: list[dict[str, Any]] = []  # one per noticed failure: subgoal_index, attempt, object
 
@@ -145,6 +154,17 @@ class ScriptedExpert:
         return np.array([a[0], a[1], a[2], gripper], dtype=np.float32)
 
     # -------------------------------------------------------------- helpers for solve()
+    def miss_offset(self, subgoal_index: int, item: str) -> np.ndarray:
+        """(3,) world offset to add to a grasp of ``item`` for subgoal ``subgoal_index``: zeros, except for the
+        first grasp of the subgoal ``self.miss`` names (fault="miss"), which then aims short of the item
+        (``MissPlan.aim``, from where the hand is now). An expert that supports "miss" adds it to its grasp points."""
+        if self.miss is None or self._missed or subgoal_index != self.miss.subgoal_index:
+            return np.zeros(3)
+        self._missed = True
+        item_xy = self.env.object_position(item)[:2]
+        aim = self.miss.aim(item_xy, self.env.tcp_position()[:2])
+        return np.array([aim[0] - item_xy[0], aim[1] - item_xy[1], 0.0])
+
     @staticmethod
     def resolve_answer(answer: str | None, candidates: list[str]) -> str:
         """The candidate object an answer names: the one whose name, or failing that whose colour, it mentions."""
@@ -305,6 +325,10 @@ def run_expert(
     of the same subgoal; the expert notices each drop from simulator state and re-grasps, and its third carry is
     fault-free. Each step's ``failures`` and the record's ``failures`` say where the drops were noticed. Only
     the families of ``REPLANNING_TASKS`` can re-plan; the others raise ``ValueError``.
+    ``fault="miss"`` (the expert's own fault, ``collabvla.sim.faults.MissPlan``; the same families): the first grasp
+    of one subgoal aims 3-5 cm short of its item and closes on nothing; the expert notices the empty hand as it
+    lifts (a failure, counted as a drop's), opens and grasps again. The recorded actions are the commanded ones, as
+    in a clean demo: the episode is a recovery to imitate, its missed attempt left out (``Demo.fault_frames``).
     ``prefix`` (a :class:`Prefix`, e.g. a learned policy: ``collabvla.eval.takeover``) plays the first steps; the
     expert takes over from the state it left and only the expert's steps are recorded (``takeover_step``: how
     many steps the prefix took). A prefix that leaves an item in the hand or a subgoal done (``startable``) gets
@@ -316,14 +340,14 @@ def run_expert(
         raise ValueError(f"seed must be an int, got {seed!r}")
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
-    check_fault(fault)
+    check_fault(fault, allowed=EXPERT_FAULTS)
     if prefix is not None and fault is not None:
         raise ValueError("run_expert: prefix and fault do not go together (the injected drops assume the expert's "
                          "own carries from the first step)")
     module = family_module(task)
-    if fault == "drop2" and not module.EXPERT.replans_drops:
+    if fault in ("drop2", "miss") and not module.EXPERT.replans_drops:
         raise ValueError(
-            f"fault: 'drop2' needs an expert that re-grasps a dropped item: {task!r} has none; "
+            f"fault: {fault!r} needs an expert that re-grasps a dropped item: {task!r} has none; "
             f"families that can: {', '.join(REPLANNING_TASKS)}"
         )
     env = _env_for(task, variant, image_size) if reuse_env else None
@@ -345,12 +369,14 @@ def run_expert(
                                  fps=int(base.control_freq), robot=script.robot, takeover_step=taken)
         human = SimulatedHuman(script)
         expert = module.EXPERT(base, human)
-        expert.watch_drops = fault == "drop2"
+        expert.watch_drops = fault in ("drop2", "miss")
         rng = np.random.default_rng([int(seed), 0xA11CE])
+        if fault == "miss":
+            expert.miss = MissPlan.draw(len(script.subgoals), np.random.default_rng([int(seed), 0x1155]))
         mask = np.asarray(expert.noise_mask, dtype=np.float32)
         steps: list[StepRecord] = []
         names = [o.name for o in script.objects]
-        inject = DropInjector.for_fault(fault, rng) if fault is not None else None
+        inject = DropInjector.for_fault(fault, rng) if fault in DROPS else None
         faulted_subgoal: int | None = None  # "drop2": both drops on the subgoal of the first
         while True:
             out = expert.act()
@@ -366,7 +392,7 @@ def run_expert(
                 executed = inject(executed, carrying)
                 if inject.injected and faulted_subgoal is None:
                     faulted_subgoal = out.subgoal_index
-            recorded = executed if fault is not None else out.action
+            recorded = executed if inject is not None else out.action  # a miss is the expert's own command
             steps.append(
                 StepRecord(
                     image=obs["image"],

@@ -4,7 +4,8 @@ Used by all four Panda families. Per subgoal: (ask which item, in ambiguous "whi
 item -> down -> close -> lift -> (ask where, in ambiguous "where" episodes) -> above the target's slot ->
 down -> open -> up. Plan strings: "pick up the <item>" until the item is lifted, then the subgoal
 "put the <item> on the <target>". The Panda's fingers close along world y, so items lie along x. An item that
-falls from the hand (an injected "drop2" fault) is picked up again from where it lies.
+falls from the hand (an injected "drop2" fault), or was never grasped (a "miss" fault: the first grasp of a
+subgoal aims short of it), is picked up again from where it lies.
 """
 
 from __future__ import annotations
@@ -77,11 +78,12 @@ class PickPlaceExpert(ScriptedExpert):
 
     def pick(self, item: str, index: int):
         plan = f"pick up the {item}"
-        g = self.grasp_point(item)
+        miss = self.miss_offset(index, item)  # zeros but for a "miss" fault's grasp, which aims short of the item
+        g = self.grasp_point(item) + miss
         # fingers opened just wider than the item, so they do not catch a neighbour (e.g. a basket wall)
         opened = opening_command(self.item_width(item) + APPROACH_CLEARANCE)
         yield Move(g + [0, 0, ABOVE], opened, plan, index, tol=0.015, max_steps=25)
-        yield Move(self.grasp_point(item), opened, plan, index, tol=0.006, max_steps=15, noisy=False)
+        yield Move(self.grasp_point(item) + miss, opened, plan, index, tol=0.006, max_steps=15, noisy=False)
         yield Hold(GRIPPER_CLOSED, 4, plan, index)
         yield Move(self.grasp_point(item) * [1, 1, 0] + [0, 0, self.carry_z(item)], GRIPPER_CLOSED, plan, index,
                    tol=0.02, max_steps=15, carrying=item)

@@ -22,6 +22,10 @@ VARIANTS: tuple[str, ...] = ("basic", "long_horizon", "ambiguous", "clutter")
 # failure); "drop2" drops it on two successive carries of the same subgoal (a repeated failure: the expert
 # notices, re-grasps, and the third attempt is fault-free).
 FAULTS: tuple[str, ...] = ("drop", "drop2")
+# What a collection can give the scripted expert: the injected faults, and "miss", a fault of its own plan: the
+# first grasp of one subgoal closes beside the item; the expert notices the empty hand as it lifts, opens and
+# grasps again, so the episode is a recovery to imitate (its missed attempt left out; ``collabvla.sim.faults``).
+EXPERT_FAULTS: tuple[str, ...] = (*FAULTS, "miss")
 # The families whose expert notices a dropped item and re-grasps it (the Panda pick-and-place expert); the Fetch
-# experts cannot re-plan a subgoal yet, so "drop2" is refused for them.
+# experts cannot re-plan a subgoal yet, so "drop2" and "miss" are refused for them.
 REPLANNING_TASKS: tuple[str, ...] = WIDOWX_TASKS
