@@ -144,10 +144,12 @@ def test_the_real_expert_regrasps_after_each_drop_and_recovers():
 
 
 def test_the_families_that_regrasp_are_the_ones_named():
-    from collabvla.sim.names import REPLANNING_TASKS, TASKS
+    from collabvla.sim.names import MISS_TASKS, REPLANNING_TASKS, TASKS
     from collabvla.sim.tasks import family_module
 
     assert REPLANNING_TASKS == tuple(t for t in TASKS if family_module(t).EXPERT.replans_drops)
+    assert MISS_TASKS == tuple(t for t in TASKS if family_module(t).EXPERT.recovers_misses)
+    assert set(REPLANNING_TASKS) <= set(MISS_TASKS)
 
 
 # ------------------------------------------------------------------ a missed grasp ("miss", the expert's own)
@@ -163,13 +165,15 @@ def test_a_missed_grasp_aims_short_of_the_item_towards_the_hand():
     assert all(MISS_DISTANCE[0] <= p.distance < MISS_DISTANCE[1] for p in drawn)
 
 
-def test_the_real_expert_notices_a_missed_grasp_and_grasps_again():
-    """fault="miss": the first close of the subgoal holds nothing, the expert notices it as it would lift, opens
-    and grasps again, and the episode succeeds; its recorded actions are the commanded ones (nothing forced)."""
+@pytest.mark.parametrize(("task", "seed"), [("put_carrot_on_plate", 0), ("pick_item", 1)])
+def test_the_real_expert_notices_a_missed_grasp_and_grasps_again(task, seed):
+    """fault="miss" (a Panda and a Fetch family): the first close of the subgoal holds nothing, the expert notices
+    it as it would lift, opens and grasps again, and the episode succeeds; its recorded actions are the commanded
+    ones (nothing forced)."""
     from collabvla.sim.experts import close_cached_envs, run_expert
 
-    clean = run_expert("put_carrot_on_plate", "basic", 0)
-    rec = run_expert("put_carrot_on_plate", "basic", 0, fault="miss")
+    clean = run_expert(task, "basic", seed)
+    rec = run_expert(task, "basic", seed, fault="miss")
     close_cached_envs()
     item = rec.script["subgoals"][0]["object"]
     assert rec.fault == "miss" and rec.success
@@ -186,11 +190,11 @@ def test_a_miss_is_refused_where_no_expert_regrasps_and_in_eval(tmp_path):
     from collabvla.eval.runner import EvalConfig
     from collabvla.sim.experts import run_expert
 
-    with pytest.raises(ValueError, match="'miss' needs an expert that re-grasps"):
-        run_expert("pick_item", "basic", 0, fault="miss")
-    with pytest.raises(ValueError, match="'miss' needs an expert"):
-        CollectConfig(tasks=("pick_item",), variant="basic", episodes=1, out=tmp_path, fault_fraction=0.5,
-                      fault="miss")
+    with pytest.raises(ValueError, match="'miss' needs an expert that grasps again"):
+        run_expert("open_close_drawer", "basic", 0, fault="miss")
+    with pytest.raises(ValueError, match="'miss' needs an expert that re-grasps after a missed grasp"):
+        CollectConfig(tasks=("pick_item", "open_close_drawer"), variant="basic", episodes=1, out=tmp_path,
+                      fault_fraction=0.5, fault="miss")
     with pytest.raises(ValueError, match="fault"):  # a policy cannot be made to miss: eval injects drops only
         EvalConfig(tasks=("put_carrot_on_plate",), fault="miss")
 
@@ -207,5 +211,5 @@ def test_a_miss_episode_that_fails_is_dropped_like_a_failed_demo(tmp_path):
     dropped = report.failed_seeds["stack_block"]
     assert dropped and all(faulted(s, 0.3) for s in dropped)
     assert all(ep.meta["collabvla/success"] for ep in LeRobotEpisodes(tmp_path / "d"))
-    assert main(["collect", "--task", "pick_item", "--fault", "miss", "--fault-fraction", "0.2", "--episodes", "1",
-                 "--out", str(tmp_path / "e")]) == 2  # the Fetch families cannot re-grasp
+    assert main(["collect", "--task", "open_close_drawer", "--fault", "miss", "--fault-fraction", "0.2",
+                 "--episodes", "1", "--out", str(tmp_path / "e")]) == 2  # a knob is no item to grasp again

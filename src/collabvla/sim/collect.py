@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from collabvla.data.lerobot_writer import LeRobotWriter, WriterConfig
 from collabvla.sim.episode import EpisodeRecord
-from collabvla.sim.names import EXPERT_FAULTS, FETCH_TASKS, REPLANNING_TASKS, TASKS
+from collabvla.sim.names import EXPERT_FAULTS, FETCH_TASKS, MISS_TASKS, REPLANNING_TASKS, TASKS
 from collabvla.sim.variants import check_variant
 
 ExpertFn = Callable[..., EpisodeRecord]  # run_expert(task, variant, seed, image_size=...) -> EpisodeRecord
@@ -76,11 +76,13 @@ class CollectConfig:
             raise ValueError(f"fault_fraction: expected a number in [0, 1), got {self.fault_fraction}")
         if self.fault not in EXPERT_FAULTS:
             raise ValueError(f"fault: expected one of {EXPERT_FAULTS}, got {self.fault!r}")
-        unable = [t for t in self.tasks if t not in REPLANNING_TASKS]
+        able = MISS_TASKS if self.fault == "miss" else REPLANNING_TASKS
+        unable = [t for t in self.tasks if t not in able]
         if self.fault in ("drop2", "miss") and self.fault_fraction > 0 and unable:
             raise ValueError(
-                f"fault: {self.fault!r} needs an expert that re-grasps a dropped item; {unable[0]!r} has none "
-                f"(families that can: {', '.join(REPLANNING_TASKS)})"
+                f"fault: {self.fault!r} needs an expert that re-grasps "
+                f"{'after a missed grasp' if self.fault == 'miss' else 'a dropped item'}; {unable[0]!r} has none "
+                f"(families that can: {', '.join(able)})"
             )
         if self.max_failures is not None and self.max_failures < 0:
             raise ValueError(f"max_failures: expected >= 0, got {self.max_failures}")

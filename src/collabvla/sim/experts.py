@@ -38,7 +38,7 @@ from collabvla.sim.faults import (  # noqa: F401 (DROP_STEPS re-exported)
     extra_steps,
 )
 from collabvla.sim.human import SimulatedHuman
-from collabvla.sim.names import EXPERT_FAULTS, FAULTS, REPLANNING_TASKS  # noqa: F401 (FAULTS: re-exported)
+from collabvla.sim.names import EXPERT_FAULTS, FAULTS, MISS_TASKS, REPLANNING_TASKS  # noqa: F401 (FAULTS: re-exported)
 
 GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, -1.0
 DEFAULT_ACTION_NOISE = 0.1
@@ -121,6 +121,9 @@ class ScriptedExpert:
     settle_steps: int = 5  # still steps after the last command, for the last object to come to rest
     # whether solve() catches ItemDropped and re-grasps (run_expert refuses fault="drop2" for experts without)
     replans_drops: bool = False
+    # whether solve() notices an empty hand after a grasp and grasps again (fault="miss"; every expert that
+    # re-plans drops does)
+    recovers_misses: bool = False
 
     def __init__(self, env, human: SimulatedHuman) -> None:
         self.env = env  # the unwrapped CollabSimEnv
@@ -345,10 +348,15 @@ def run_expert(
         raise ValueError("run_expert: prefix and fault do not go together (the injected drops assume the expert's "
                          "own carries from the first step)")
     module = family_module(task)
-    if fault in ("drop2", "miss") and not module.EXPERT.replans_drops:
+    if fault == "drop2" and not module.EXPERT.replans_drops:
         raise ValueError(
-            f"fault: {fault!r} needs an expert that re-grasps a dropped item: {task!r} has none; "
+            f"fault: 'drop2' needs an expert that re-grasps a dropped item: {task!r} has none; "
             f"families that can: {', '.join(REPLANNING_TASKS)}"
+        )
+    if fault == "miss" and not module.EXPERT.recovers_misses:
+        raise ValueError(
+            f"fault: 'miss' needs an expert that grasps again after a missed grasp: {task!r} has none; "
+            f"families that can: {', '.join(MISS_TASKS)}"
         )
     env = _env_for(task, variant, image_size) if reuse_env else None
     if env is None:

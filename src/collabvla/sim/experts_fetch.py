@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from collabvla.sim.catalogue import CATEGORIES
-from collabvla.sim.experts import GRIPPER_CLOSED, Ask, Hold, Move, ScriptedExpert
+from collabvla.sim.experts import GRIPPER_CLOSED, Ask, Hold, ItemDropped, Move, ScriptedExpert
 from collabvla.sim.fetch import CARRY_HEIGHT, FETCH_REGION
 
 # Fetch's fingers open to 2 x 5 cm at +1, wider than the gaps between items: the expert opens to 2 x 3.5 cm.
@@ -47,6 +47,8 @@ ROUND_PLACE_CLEARANCE = 0.002
 APPROACH_CLEARANCE = 0.03  # the open fingertips pass this far over the top of the item they go down to
 FETCH_NOISE_SCALE = 0.5  # of run_expert's action noise, on the motion dimensions (module docstring)
 FETCH_MAX_SPEED = 0.03  # top tool-centre-point speed of every Fetch expert, metres per control step
+REGRASP_WAIT = 4  # still steps, fingers open, after noticing an empty hand (a "miss" fault), as the Panda expert's
+MAX_ATTEMPTS = 3  # grasps per subgoal before the expert gives up
 
 
 class FetchPickPlaceExpert(ScriptedExpert):
@@ -56,6 +58,9 @@ class FetchPickPlaceExpert(ScriptedExpert):
     # Top speed, metres per control step, as the Panda experts and the drawer: uncapped, a pick_item demo was
     # 12 steps, its reach to the item one or two saturated steps (docs/sim.md, "Expert speed").
     max_speed = FETCH_MAX_SPEED
+    # an empty hand after the grasp (a "miss" fault) is noticed on the lift and grasped again; a drop while
+    # carrying is not (its carries are not watched), so "drop2" stays refused
+    recovers_misses = True
 
     def grasp_point(self, name: str) -> np.ndarray:
         p = self.env.object_position(name)
@@ -93,18 +98,36 @@ class FetchPickPlaceExpert(ScriptedExpert):
 
     def pick(self, item: str, index: int):
         plan = f"pick up the {item}"
-        g = self.grasp_point(item)
+        miss = self.miss_offset(index, item)  # zeros but for a "miss" fault's grasp, which aims short of the item
+        g = self.grasp_point(item) + miss
         opening = self.grasp_opening(item)
         # approach from above at a height that clears the other objects (a tower, say) and the item itself (a
         # can is 8 cm tall: sweeping in 1 cm over its top, a noisy step tips it over), then go straight down
         own = self.env.object_top_z(item) + FINGER_REACH + APPROACH_CLEARANCE
         yield Move(np.array([g[0], g[1], max(g[2] + ABOVE, own, self.clear_z(item))]), opening, plan, index,
                    tol=0.012, max_steps=30)
-        yield Move(self.grasp_point(item), opening, plan, index, tol=0.008, max_steps=15)
+        yield Move(self.grasp_point(item) + miss, opening, plan, index, tol=0.008, max_steps=15)
         yield Hold(GRIPPER_CLOSED, 4, plan, index)
-        g = self.grasp_point(item)
+        g = self.grasp_point(item) + miss
         yield Move(np.array([g[0], g[1], self.carry_z(item)]), GRIPPER_CLOSED, plan, index, tol=0.02,
-                   max_steps=15)
+                   max_steps=15, carrying=item)
+
+    def pick_until_held(self, item: str, index: int):
+        """``pick``, again after an empty hand is noticed on the lift (``watch_drops``: a "miss" fault): open where
+        the hand is, wait, rise straight up (not to sweep the item over) and grasp again; at most
+        ``MAX_ATTEMPTS`` grasps, then the expert gives the episode up (returns False)."""
+        for attempt in range(MAX_ATTEMPTS):
+            try:
+                yield from self.pick(item, index)
+                return True
+            except ItemDropped:
+                if attempt == MAX_ATTEMPTS - 1:
+                    return False
+                opening, plan = self.grasp_opening(item), f"pick up the {item}"
+                yield Hold(opening, REGRASP_WAIT, plan, index)
+                up = self.env.tcp_position() * [1, 1, 0] + [0, 0, self.clear_z(item) + ABOVE / 2]
+                yield Move(up, opening, plan, index, tol=0.015, max_steps=10)
+        return False
 
     def set_down(self, item: str, xy, surface_z: float, plan: str, index: int):
         """Carry ``item`` over ``xy``, lower it until its bottom is just above ``surface_z``, let go, go up."""
@@ -151,7 +174,8 @@ class FetchPickPlaceExpert(ScriptedExpert):
                 answer = yield Ask(amb.question, f"ask which {category} to pick up", i)
                 item = self.resolve_answer(answer, amb.candidates)
             start_xy = self.env.object_position(item)[:2].copy()
-            yield from self.pick(item, i)
+            if not (yield from self.pick_until_held(item, i)):
+                return
             if amb is not None and amb.subgoal_index == i and amb.phase == "place":
                 category = self.script.object(amb.candidates[0]).category
                 answer = yield Ask(amb.question, f"ask which {category} to put the {item} {_prep(sg.relation)}", i)

@@ -43,6 +43,7 @@ class PickPlaceExpert(ScriptedExpert):
 
     max_speed = MAX_SPEED
     replans_drops = True
+    recovers_misses = True
 
     def grasp_point(self, name: str) -> np.ndarray:
         p = self.env.object_position(name)

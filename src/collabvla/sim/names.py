@@ -27,5 +27,8 @@ FAULTS: tuple[str, ...] = ("drop", "drop2")
 # grasps again, so the episode is a recovery to imitate (its missed attempt left out; ``collabvla.sim.faults``).
 EXPERT_FAULTS: tuple[str, ...] = (*FAULTS, "miss")
 # The families whose expert notices a dropped item and re-grasps it (the Panda pick-and-place expert); the Fetch
-# experts cannot re-plan a subgoal yet, so "drop2" and "miss" are refused for them.
+# experts cannot re-plan a subgoal yet, so "drop2" is refused for them.
 REPLANNING_TASKS: tuple[str, ...] = WIDOWX_TASKS
+# The families whose expert notices an empty hand after a grasp and grasps again ("miss"): every pick-and-place
+# family (the Panda expert, and the Fetch one on its lift); not the drawer, whose knob is no item.
+MISS_TASKS: tuple[str, ...] = tuple(t for t in TASKS if t != "open_close_drawer")
