@@ -34,6 +34,9 @@ def test_faulted_episodes_are_kept_as_failures(tmp_path):
 def test_fault_fraction_is_validated(tmp_path):
     with pytest.raises(ValueError, match="fault_fraction"):
         CollectConfig(tasks=("stack_block",), variant="basic", episodes=1, out=tmp_path, fault_fraction=1.5)
+    every = CollectConfig(tasks=("stack_block",), variant="basic", episodes=1, out=tmp_path, fault_fraction=1.0,
+                          fault="miss")  # a collection of recovery demos only
+    assert every.fault_fraction == 1.0 and all(faulted(s, 1.0) for s in range(200))
 
 
 def test_a_drop_fault_makes_the_real_expert_fail():

@@ -72,8 +72,8 @@ class CollectConfig:
         for name in ("episodes", "workers", "image_size"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {getattr(self, name)}")
-        if not 0.0 <= self.fault_fraction < 1.0:
-            raise ValueError(f"fault_fraction: expected a number in [0, 1), got {self.fault_fraction}")
+        if not 0.0 <= self.fault_fraction <= 1.0:  # 1: every episode (a collection of recovery demos, say)
+            raise ValueError(f"fault_fraction: expected a number in [0, 1], got {self.fault_fraction}")
         if self.fault not in EXPERT_FAULTS:
             raise ValueError(f"fault: expected one of {EXPERT_FAULTS}, got {self.fault!r}")
         able = MISS_TASKS if self.fault == "miss" else REPLANNING_TASKS

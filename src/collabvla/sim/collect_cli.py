@@ -15,10 +15,10 @@ from collabvla.cli_args import (
     add_quiet,
     add_task,
     add_variant,
-    fraction,
     int_range,
     non_negative_int,
     positive_int,
+    probability,
     usage_error,
 )
 from collabvla.sim import MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
@@ -58,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--fault-fraction",
-        type=fraction,
+        type=probability,
         default=0.0,
         metavar="P",
         help="share of episodes played with a fault (--fault): the injected drops are kept for the Context "
