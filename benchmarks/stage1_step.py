@@ -80,22 +80,32 @@ def samples(config: CollabVLAConfig, n: int, m: int, seed: int = 0) -> list[Samp
     return out
 
 
-def step_times(config: CollabVLAConfig, batch_size: int, steps: int) -> dict[str, float]:
-    """Median ms of a warm-up and of a joint step (forward, backward, AdamW step) of ``config``."""
+def trainer(config: CollabVLAConfig, batch_size: int):
+    """A stage-1 ``tiny`` of ``config`` (seeded), and a function that runs one optimiser step of it on one batch of
+    random samples (``frames_only``: a DiT-only warm-up step)."""
     torch.manual_seed(0)
     model = CollabVLA(config)
     model.set_stage(1)
     model.train()
     batch = model.processor.collate(samples(config, batch_size, frames_per_sample()))
     optimiser = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
-    out = {}
+
+    def step(frames_only: bool = False) -> None:
+        optimiser.zero_grad(set_to_none=True)
+        model(batch, frames_only=frames_only)["loss"].backward()
+        optimiser.step()
+
+    return step
+
+
+def step_times(config: CollabVLAConfig, batch_size: int, steps: int) -> dict[str, float]:
+    """Median ms of a warm-up and of a joint step (forward, backward, AdamW step) of ``config``."""
+    step, out = trainer(config, batch_size), {}
     for kind, frames_only in (("warm-up", True), ("joint", False)):
         times = []
         for i in range(steps + 2):
             t = time.perf_counter()
-            optimiser.zero_grad(set_to_none=True)
-            model(batch, frames_only=frames_only)["loss"].backward()
-            optimiser.step()
+            step(frames_only)
             if i >= 2:
                 times.append((time.perf_counter() - t) * 1000)
         out[kind] = statistics.median(times)
@@ -107,18 +117,7 @@ def profile(config: CollabVLAConfig, batch_size: int, steps: int) -> dict[str, f
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
 
-    torch.manual_seed(0)
-    model = CollabVLA(config)
-    model.set_stage(1)
-    model.train()
-    batch = model.processor.collate(samples(config, batch_size, frames_per_sample()))
-    optimiser = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
-
-    def step() -> None:
-        optimiser.zero_grad(set_to_none=True)
-        model(batch)["loss"].backward()
-        optimiser.step()
-
+    step = trainer(config, batch_size)
     step()
     with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(steps):
