@@ -129,7 +129,8 @@ def _exit_code(argv: list[str]) -> int:
 )
 def test_eval_refuses_flags_it_would_ignore_with_one_line_and_exit_2(tmp_path, capsys, argv, message):
     (tmp_path / "ckpt").mkdir()
-    (tmp_path / "ckpt" / "config.json").write_text("{}")  # never read: the flags are refused first
+    for name in cli_args.MODEL_FILES:  # never read: the flags are refused first
+        (tmp_path / "ckpt" / name).write_text("{}")
     base = ["eval", "--checkpoint", str(tmp_path / "ckpt"), "--out", str(tmp_path / "o")]
     assert _exit_code(base + argv) == 2
     err = capsys.readouterr().err
@@ -167,6 +168,37 @@ def test_collect_refuses_bad_fault_flags(tmp_path, capsys, argv, message):
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["eval", "--checkpoint", "{m}", "--task", "stack_block", "--out", "{d}"], "--checkpoint"),
+        (["run", "--checkpoint", "{m}", "--task", "stack_block"], "--checkpoint"),
+        (["calibrate", "--checkpoint", "{m}", "--rollouts", "stack_block", "--epsilon", "0.1"], "--checkpoint"),
+        (["collect", "--task", "stack_block", "--episodes", "1", "--out", "{d}", "--takeover", "{m}"], "--takeover"),
+    ],
+)
+@pytest.mark.parametrize("present", [(), ("config.json",)])
+def test_commands_refuse_a_folder_that_holds_no_model(tmp_path, capsys, argv, flag, present):
+    """eval, run, calibrate and collect --takeover share one check (cli_args.model_folder_problem)."""
+    folder = tmp_path / "m"
+    folder.mkdir()
+    for name in present:
+        (folder / name).write_text("{}")
+    argv = [a.format(m=folder, d=tmp_path / "d") for a in argv]
+    assert _exit_code(argv) == 2
+    err = capsys.readouterr().err
+    missing = next(name for name in cli_args.MODEL_FILES if name not in present)
+    assert f"{flag} {str(folder)!r}: not a model folder (missing {missing})" in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "d").exists()
+
+
+def test_model_files_are_what_save_pretrained_writes():
+    from collabvla.model.collabvla import CONFIG_FILE, WEIGHTS_FILE
+
+    assert cli_args.MODEL_FILES == (CONFIG_FILE, WEIGHTS_FILE)
 
 
 def test_task_lists_expand_all_and_keep_order():

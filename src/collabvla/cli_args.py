@@ -21,6 +21,7 @@ import argparse
 import math
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 ALL = "all"
@@ -125,6 +126,21 @@ def port(text: str) -> int:
     if not 0 <= value <= 65535:
         raise argparse.ArgumentTypeError(f"expected a port in 0..65535, got {value}")
     return value
+
+
+# ---- a model folder ---------------------------------------------------------------------------------------------
+
+# What ``CollabVLA.save_pretrained`` writes and ``from_pretrained`` needs (``collabvla.model.collabvla``'s
+# CONFIG_FILE and WEIGHTS_FILE, spelt here so that checking a path stays light).
+MODEL_FILES = ("config.json", "model.safetensors")
+
+
+def model_folder_problem(flag: str, folder: str | Path) -> str | None:
+    """The one-line usage error for a ``flag`` that names no saved model, or None when ``folder`` is one."""
+    for name in MODEL_FILES:
+        if not (Path(folder) / name).is_file():
+            return f"{flag} {str(folder)!r}: not a model folder (missing {name})"
+    return None
 
 
 # ---- task families ---------------------------------------------------------------------------------------------

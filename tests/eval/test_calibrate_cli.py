@@ -77,7 +77,7 @@ def test_bad_arguments_are_one_line_and_exit_2(checkpoint, dataset, capsys, extr
 
 def test_a_folder_that_is_not_a_checkpoint_or_a_dataset_is_refused(tmp_path, dataset, checkpoint, capsys):
     assert _calibrate(tmp_path, dataset, "--epsilon", "0.1") == 2
-    assert "not a checkpoint folder" in capsys.readouterr().err
+    assert "not a model folder" in capsys.readouterr().err
     assert _calibrate(checkpoint, tmp_path, "--epsilon", "0.1") == 2
     assert "not a LeRobot dataset" in capsys.readouterr().err
 

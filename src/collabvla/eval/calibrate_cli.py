@@ -27,7 +27,15 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
-from collabvla.cli_args import add_quiet, add_task, fraction, miss_level, positive_int, usage_error
+from collabvla.cli_args import (
+    add_quiet,
+    add_task,
+    fraction,
+    miss_level,
+    model_folder_problem,
+    positive_int,
+    usage_error,
+)
 
 PROG = "collabvla calibrate"
 ROLLOUT_SEED = 300_000  # episodes for calibration: away from demos (0, 50000, ...) and evaluation (100000, ...)
@@ -105,10 +113,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _input_error(args: argparse.Namespace) -> str | None:
-    checkpoint = Path(args.checkpoint)
-    for name in ("config.json", "model.safetensors"):
-        if not (checkpoint / name).is_file():
-            return f"--checkpoint {args.checkpoint!r}: not a checkpoint folder (missing {name})"
+    problem = model_folder_problem("--checkpoint", args.checkpoint)
+    if problem:
+        return problem
     if (args.data is None) == (args.rollouts is None):
         return "give --data DATA... (held-out samples) or --rollouts TASK... (closed-loop episodes), not both"
     given = [f for f, v in (("--samples", args.samples), ("--episodes", args.episodes),

@@ -22,6 +22,7 @@ from collabvla.cli_args import (
     add_task,
     add_variant,
     add_video,
+    model_folder_problem,
     non_negative_float,
     non_negative_int,
     positive_int,
@@ -171,9 +172,9 @@ def run(args: argparse.Namespace) -> int:
     problem = mode_error(args)
     if problem:
         return usage_error(PROG, problem)
-    if not (Path(args.checkpoint) / "config.json").is_file():
-        sys.stderr.write(f"{PROG}: error: no checkpoint at {args.checkpoint!r} (missing config.json)\n")
-        return 2
+    problem = model_folder_problem("--checkpoint", args.checkpoint)
+    if problem:
+        return usage_error(PROG, problem)
     for datasets in (args.context_reflection, args.open_loop):
         missing = [d for d in datasets or () if not (Path(d) / "meta" / "info.json").is_file()]
         if missing:

@@ -19,6 +19,7 @@ from collabvla.cli_args import (
     add_task,
     add_variant,
     add_video,
+    model_folder_problem,
     port,
     positive_int,
     probability,
@@ -67,9 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not (Path(args.checkpoint) / "config.json").is_file():
-        sys.stderr.write(f"{PROG}: error: no checkpoint at {args.checkpoint!r} (missing config.json)\n")
-        return 2
+    problem = model_folder_problem("--checkpoint", args.checkpoint)
+    if problem:
+        return usage_error(PROG, problem)
     from collabvla.eval.runner import EpisodeJob, EvalConfig, close_worker, load_worker, run_episode
 
     try:

@@ -16,6 +16,7 @@ from collabvla.cli_args import (
     add_task,
     add_variant,
     int_range,
+    model_folder_problem,
     non_negative_int,
     positive_int,
     probability,
@@ -70,8 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the fault of those episodes: drop (once; the episode fails, default), drop2 (a repeated failure: "
         "dropped on two successive grasps of one subgoal, the expert re-grasps, the third attempt is fault-free) "
         "or miss (the first grasp of one subgoal closes 3-5 cm short of the item; the expert opens and grasps "
-        "again; imitated but for the missed attempt); drop2 and miss: the Panda families only; needs "
-        "--fault-fraction",
+        "again; imitated but for the missed attempt); drop2: the Panda families only; miss: every family but "
+        "open_close_drawer; needs --fault-fraction",
         expert=True,
     )
     parser.add_argument(
@@ -113,8 +114,9 @@ def run(args: argparse.Namespace) -> int:
     if args.takeover is not None and args.fault_fraction > 0:
         return usage_error("collabvla collect", "--takeover: not with --fault-fraction (the injected drops assume "
                            "the expert's own carries)")
-    if args.takeover is not None and not (args.takeover / "config.json").is_file():
-        return usage_error("collabvla collect", f"--takeover: {args.takeover} is not a model folder (no config.json)")
+    problem = args.takeover and model_folder_problem("--takeover", args.takeover)
+    if problem:
+        return usage_error("collabvla collect", problem)
     expert_fn = None
     if args.takeover is not None:
         from collabvla.eval.takeover import Takeover
