@@ -16,12 +16,13 @@ lost`` (lifted, not in the hand at the end, the subgoal not done); ``closed over
 closed nearer the subgoal's target than its item, and the item was never lifted: the roles mixed up); ``closed,
 missed`` (it first closed nearer the item, and never lifted it); ``over the target`` (never closed, ends nearer
 the target than the item); ``hovered over the item`` (never closed, came within ``NEAR_CM`` of the item);
-``elsewhere``. With ``--keypoints`` (a model with the conv reader and goal reader) it also reads, on every
-policy step's frame, where the reader's keypoint 0 (the item's, ``ActionExpert.locate`` under the goal) lands
-against the item's projected box centre, in pixels: a reader that has lost the item there (e.g. hidden by the
-arm) differs from a DiT that knows where it is and goes elsewhere. The "target" modes need a first subgoal
-with a target object (not pick_item's); the drawer families' knob is not an object, so they are not diagnosed
-here.
+``elsewhere``. It also counts the episode's *re-grasps*: how often the gripper opened again after closing, before
+the item was first lifted (a policy trained on ``collect --fault miss`` demos should re-open after a missed close;
+one that never does scores 0). With ``--keypoints`` (a model with the conv reader and goal reader) it also reads,
+on every policy step's frame, where the reader's keypoint 0 (the item's, ``ActionExpert.locate`` under the goal)
+lands against the item's projected box centre, in pixels: a reader that has lost the item there (e.g. hidden by the
+arm) differs from a DiT that knows where it is and goes elsewhere. The "target" modes need a first subgoal with a
+target object (not pick_item's); the drawer families' knob is not an object, so they are not diagnosed here.
 """
 
 from __future__ import annotations
@@ -61,7 +62,9 @@ def main() -> int:
             f"{np.mean([r['min_xy_cm'] for r in rows]):.1f} cm (mean); at the first close (in {len(closed)} "
             f"episodes): xy {np.mean([r['close_xy_cm'] for r in closed]) if closed else float('nan'):.1f} cm, "
             f"z {np.mean([r['close_z_cm'] for r in closed]) if closed else float('nan'):+.1f} cm (mean); "
-            f"modes: {', '.join(f'{m} {n}' for m, n in modes.most_common())}",
+            f"modes: {', '.join(f'{m} {n}' for m, n in modes.most_common())}; re-grasped in "
+            f"{sum(r['regrasps'] > 0 for r in rows)} episodes ({sum(r['regrasps'] > 0 and r['success'] for r in rows)} "
+            f"of them succeeded)",
             flush=True,
         )
         if args.keypoints:
@@ -94,6 +97,13 @@ def failure_mode(success: bool, lifted: bool, in_hand_at_end: bool, min_xy_cm: f
     return "hovered over the item" if min_xy_cm < NEAR_CM else "elsewhere"
 
 
+def regrasps(closing: list[bool], lifted_at: int | None) -> int:
+    """How often the gripper opened again after closing (``closing``: per policy step, whether its first action
+    closes) before step ``lifted_at``, where the item was first lifted (None: never)."""
+    end = len(closing) if lifted_at is None else lifted_at
+    return sum(1 for j in range(1, end) if closing[j - 1] and not closing[j])
+
+
 def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
     trace: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, bool]] = []
     kp_px: list[float | None] = []
@@ -122,7 +132,9 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
     z = [float(t[0][2] - t[1][2]) * 100 for t in trace]
     close = next((j for j, t in enumerate(trace) if t[2][-1] < 0), None)
     in_hand = trace[-1][4]
-    lifted = max(float(t[1][2] - trace[0][1][2]) for t in trace) * 100 > LIFT_CM
+    rise = [float(t[1][2] - trace[0][1][2]) * 100 for t in trace]
+    lifted = max(rise) > LIFT_CM
+    lifted_at = next((j for j, h in enumerate(rise) if h > LIFT_CM), None)
     row = {
         "success": bool(log.success),
         "min_xy_cm": min(xy),
@@ -130,6 +142,7 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
         "close_z_cm": z[close] if close is not None else None,
         "pushed_cm": float(np.linalg.norm(trace[-1][1][:2] - trace[0][1][:2])) * 100,
         "close": close,
+        "regrasps": regrasps([bool(t[2][-1] < 0) for t in trace], lifted_at),
         "kp_px": kp_px if args.keypoints else [None] * len(trace),
     }
 
@@ -144,7 +157,7 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
         at = f"step {close}: xy {row['close_xy_cm']:.1f} cm, z {row['close_z_cm']:+.1f} cm"
     print(
         f"{task} seed {args.seed + i}: {row['mode']}; closest {row['min_xy_cm']:.1f} cm, first close {at}, "
-        f"item pushed {row['pushed_cm']:.1f} cm",
+        f"item pushed {row['pushed_cm']:.1f} cm, re-grasps {row['regrasps']}",
         flush=True,
     )
     if args.trace == i:
