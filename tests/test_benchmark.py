@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from collabvla.benchmark import STEPS, merged_results, plan_sizes
+from collabvla.benchmark import MISS_SEED, STEPS, merged_results, plan_sizes
 from collabvla.steps import Steps, stable_command
 
 
@@ -55,6 +55,26 @@ def test_extra_stage_1_settings_follow_the_recipe_and_a_bad_one_fails_at_once(tm
     assert main(["benchmark", "--dry-run", "--out", str(tmp_path / "c"), "--set", "model.action_expert.nope=1"]) == 2
     assert "unknown key 'nope'" in capsys.readouterr().err
     assert not (tmp_path / "c").exists()
+
+
+def test_missed_grasp_demos_are_collected_for_the_pick_and_place_families_and_train_stages_1_and_2(tmp_path, capsys):
+    """``--miss-demos N``: one more collection (the families whose expert can miss, never the drawer), read by
+    stages 1 and 2 and not by stage 0; without it (the default) no such step runs."""
+    from collabvla.cli import main
+
+    def dry_run(*argv: str) -> dict[str, str]:
+        assert main(["benchmark", "--dry-run", "--out", str(tmp_path / "b"), *argv]) == 0
+        out = capsys.readouterr().out
+        return {ln.split("]")[0].lstrip("["): ln for ln in out.splitlines() if ln.startswith("[")}
+
+    lines = dry_run("--task", "open_close_drawer", "put_carrot_on_plate", "--miss-demos", "5")
+    miss = lines["collect_miss"]
+    assert "--task put_carrot_on_plate --variant mix --fault miss --fault-fraction 1 --episodes 5" in miss
+    assert f"--seed {MISS_SEED}" in miss and str(tmp_path / "b" / "data" / "miss") in miss
+    folder = str(tmp_path / "b" / "data" / "miss")  # one robot: the dataset is the folder itself
+    assert folder in lines["stage1"] and folder in lines["stage2"] and "data/miss" not in lines["stage0"]
+    assert "collect_miss" not in dry_run("--task", "open_close_drawer", "put_carrot_on_plate")
+    assert "collect_miss" not in dry_run("--task", "open_close_drawer", "--miss-demos", "5")  # no family can miss
 
 
 def test_a_finished_step_is_skipped_and_a_changed_one_runs_again(tmp_path, capsys):

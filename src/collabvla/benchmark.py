@@ -3,7 +3,9 @@
 The whole recipe, each step an ordinary CLI command printed before it runs:
 
 1. ``collabvla collect``: expert demos of every family, ``mix`` episodes (the paper's 50/30/20 variants) and
-   ``ambiguous`` ones, into ``OUT/data/{mix,ambiguous}`` (one LeRobot dataset per robot);
+   ``ambiguous`` ones, into ``OUT/data/{mix,ambiguous}`` (one LeRobot dataset per robot); with ``--miss-demos
+   N`` also N demos per pick-and-place family of a missed grasp and its recovery (``OUT/data/miss``, read by
+   stages 1 and 2);
 2. ``collabvla train --stage 0``: visual pre-training of the random ``tiny`` backbone on those renderings
    (``OUT/stage0/backbone``), then ``--stage 1`` on it (frozen ``W0``) and ``--stage 2``;
 3. the No-Ask model (the stage-2 weights, question triggering disabled), in ``OUT/models/no_ask``;
@@ -29,7 +31,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from collabvla.cli_args import add_task, positive_float, positive_int, usage_error
+from collabvla.cli_args import add_task, non_negative_int, positive_float, positive_int, usage_error
 from collabvla.errors import ConfigError
 from collabvla.io import atomic_write_json, atomic_write_text
 from collabvla.sim.names import TASKS
@@ -38,7 +40,9 @@ from collabvla.steps import AblationCopy, Step, Steps, dataset_roots, expected_r
 DEFAULT_MINUTES = 150.0
 EVAL_SEED = 100_000  # evaluation episodes play seeds from here; collection uses seeds below it
 AMBIGUOUS_SEED = 50_000  # the ambiguous demos' seeds (the mix demos start at 0)
+MISS_SEED = 60_000  # the missed-grasp demos' seeds (``--miss-demos``)
 DEMO_VARIANTS = ("mix", "ambiguous")  # what `collect` records, one dataset folder each
+MISS_FOLDER = "miss"  # OUT/data/miss: ``mix`` demos whose first grasp of a subgoal misses and is made again
 # Work per nominal minute (rates measured on a quiet 2-core machine, see docs/benchmark.md). Stage 1's share was
 # re-sized from the first complete run at the default budget (2026-12-19: 4200 stage-1 steps, 75% warm-up, left
 # ~50 of the 150 minutes unused and reached 10% basic SR) towards the longest recipe measured (10000 steps, 40%
@@ -75,6 +79,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--set", action="append", default=[], dest="stage1_settings", metavar="PATH=VALUE",
         help="one more stage-1 setting after the recipe's (repeatable; as `collabvla train --set`), to measure a "
         "change of recipe; stage 2 inherits it through --init. A changed setting restarts stage 1 and what follows",
+    )
+    parser.add_argument(
+        "--miss-demos", type=non_negative_int, default=0, metavar="N",
+        help="also collect N demos per pick-and-place family of a missed grasp and its recovery (`collect --fault "
+        "miss --fault-fraction 1`, OUT/data/miss) and train stages 1 and 2 on them too (default 0: none)",
     )
 
 
@@ -135,6 +144,29 @@ def collect_steps(out: Path, tasks: list[str], demos: int, workers: int, seed: i
 def data_roots(out: Path, tasks: list[str]) -> list[str]:
     """The dataset folders :func:`collect_steps` writes under ``out/data``."""
     return [str(r) for v in DEMO_VARIANTS for r in expected_roots(out / "data" / v, tasks)]
+
+
+def miss_tasks(tasks: list[str]) -> list[str]:
+    """The families among ``tasks`` whose expert can miss a grasp and recover (all but the drawer)."""
+    from collabvla.sim.names import MISS_TASKS
+
+    return [t for t in tasks if t in MISS_TASKS]
+
+
+def miss_step(out: Path, tasks: list[str], demos: int, workers: int, seed: int) -> Step:
+    """``collabvla collect --fault miss --fault-fraction 1`` of the pick-and-place families among ``tasks``: every
+    demo's first grasp of one subgoal closes short of its item and the expert grasps again (docs/sim.md, "A
+    missed grasp and its recovery"); ``mix`` episodes from ``seed + MISS_SEED`` into ``out/data/miss``."""
+    folder = out / "data" / MISS_FOLDER
+    cmd = cli() + ["collect", "--task", *miss_tasks(tasks), "--variant", "mix", "--fault", "miss",
+                   "--fault-fraction", "1", "--episodes", str(demos), "--workers", str(workers), "--out",
+                   str(folder), "--seed", str(seed + MISS_SEED), "--quiet"]
+    return Step("collect_miss", tuple(cmd + (["--resume"] if dataset_roots(folder) else [])))
+
+
+def miss_roots(out: Path, tasks: list[str]) -> list[str]:
+    """The dataset folders :func:`miss_step` writes."""
+    return [str(r) for r in expected_roots(out / "data" / MISS_FOLDER, miss_tasks(tasks))]
 
 
 def stage_step(name: str, stage: int, out: Path, steps: int, threads: str, seed: int, extra: list[str]) -> Step:
@@ -213,6 +245,7 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         return usage_error("collabvla benchmark", str(exc))
     extra_stage1 = [a for setting in args.stage1_settings for a in ("--set", setting)]
+    misses = args.miss_demos if miss_tasks(list(args.task)) else 0
     sizes = plan_sizes(args.minutes, args.demos, args.episodes)
     out = Path(args.out)
     steps = Steps(out, "benchmark", args.dry_run)
@@ -222,18 +255,21 @@ def run(args: argparse.Namespace) -> int:
         f"steps {sizes['steps'][0]}/{sizes['steps'][1]}/{sizes['steps'][2]} (stages 0/1/2; the first "
         f"{sizes['warmup']} of stage 1 train the DiT alone), {sizes['episodes']} eval "
         f"episodes per family and variant; a {args.minutes:g}-minute budget on a quiet 2-core machine"
+        + (f"; {misses} missed-grasp demos per pick-and-place family" if misses else "")
     )
-    roots = data_roots(out, tasks)
+    roots = data_roots(out, tasks)  # stage 0 reads these; stages 1 and 2 also the missed-grasp demos
+    policy_roots = roots + (miss_roots(out, tasks) if misses else [])
     threads = str(choose_threads(idle_cpus()))
     stage_steps = sizes["steps"]
     checkpoints = {"collabvla": out / "stage2" / "model", "no_ask": out / "models" / "no_ask"}
     steps.execute([
         *collect_steps(out, tasks, sizes["demos"], args.workers, args.seed),
+        *([miss_step(out, tasks, misses, args.workers, args.seed)] if misses else []),
         stage_step("stage0", 0, out / "stage0", stage_steps[0], threads, args.seed, stage0_args(roots)),
         stage_step("stage1", 1, out / "stage1", stage_steps[1], threads, args.seed,
-                   stage1_args(roots, out / "stage0" / "backbone", sizes["warmup"]) + extra_stage1),
+                   stage1_args(policy_roots, out / "stage0" / "backbone", sizes["warmup"]) + extra_stage1),
         stage_step("stage2", 2, out / "stage2", stage_steps[2], threads, args.seed,
-                   stage2_args(roots, out / "stage1" / "model")),
+                   stage2_args(policy_roots, out / "stage1" / "model")),
         Step("no_ask", copy=AblationCopy(checkpoints["collabvla"], checkpoints["no_ask"], "no_ask",
                                          "the stage-2 weights with question triggering off")),
     ])
