@@ -100,10 +100,12 @@ def test_run_injects_the_fault_it_is_given_and_reports_the_drops(tmp_path, monke
 
     import collabvla.eval.runner as runner
     from collabvla.cli import main
+    from collabvla.cli_args import MODEL_FILES
     from collabvla.eval.metrics import EpisodeLog
 
     (tmp_path / "ckpt").mkdir()
-    (tmp_path / "ckpt" / "config.json").write_text("{}")
+    for name in MODEL_FILES:  # a model folder to the CLI's check; never loaded (load_worker is faked)
+        (tmp_path / "ckpt" / name).write_text("{}")
     seen = {}
 
     def fake_episode(worker, job, **_):
