@@ -133,8 +133,8 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
     close = next((j for j, t in enumerate(trace) if t[2][-1] < 0), None)
     in_hand = trace[-1][4]
     rise = [float(t[1][2] - trace[0][1][2]) * 100 for t in trace]
-    lifted = max(rise) > LIFT_CM
     lifted_at = next((j for j, h in enumerate(rise) if h > LIFT_CM), None)
+    lifted = lifted_at is not None
     row = {
         "success": bool(log.success),
         "min_xy_cm": min(xy),

@@ -132,13 +132,16 @@ def collect_steps(out: Path, tasks: list[str], demos: int, workers: int, seed: i
     """``collabvla collect`` of every family, ``mix`` demos from ``seed`` and ``ambiguous`` ones from ``seed +
     AMBIGUOUS_SEED``, into ``out/data/<variant>`` (resumed when a folder already holds episodes)."""
     seeds = {"mix": seed, "ambiguous": seed + AMBIGUOUS_SEED}
-    plan = []
-    for variant in DEMO_VARIANTS:
-        folder = out / "data" / variant
-        cmd = cli() + ["collect", "--task", *tasks, "--variant", variant, "--episodes", str(demos),
-                       "--workers", str(workers), "--out", str(folder), "--seed", str(seeds[variant]), "--quiet"]
-        plan.append(Step(f"collect_{variant}", tuple(cmd + (["--resume"] if dataset_roots(folder) else []))))
-    return plan
+    return [collect_step(f"collect_{v}", out / "data" / v, tasks, v, demos, workers, seeds[v]) for v in DEMO_VARIANTS]
+
+
+def collect_step(name: str, folder: Path, tasks: list[str], variant: str, demos: int, workers: int, seed: int,
+                 fault: tuple[str, ...] = ()) -> Step:
+    """One ``collabvla collect`` into ``folder`` (``fault``: its fault flags), resumed when it already holds
+    episodes."""
+    cmd = cli() + ["collect", "--task", *tasks, "--variant", variant, *fault, "--episodes", str(demos),
+                   "--workers", str(workers), "--out", str(folder), "--seed", str(seed), "--quiet"]
+    return Step(name, tuple(cmd + (["--resume"] if dataset_roots(folder) else [])))
 
 
 def data_roots(out: Path, tasks: list[str]) -> list[str]:
@@ -157,11 +160,8 @@ def miss_step(out: Path, tasks: list[str], demos: int, workers: int, seed: int) 
     """``collabvla collect --fault miss --fault-fraction 1`` of the pick-and-place families among ``tasks``: every
     demo's first grasp of one subgoal closes short of its item and the expert grasps again (docs/sim.md, "A
     missed grasp and its recovery"); ``mix`` episodes from ``seed + MISS_SEED`` into ``out/data/miss``."""
-    folder = out / "data" / MISS_FOLDER
-    cmd = cli() + ["collect", "--task", *miss_tasks(tasks), "--variant", "mix", "--fault", "miss",
-                   "--fault-fraction", "1", "--episodes", str(demos), "--workers", str(workers), "--out",
-                   str(folder), "--seed", str(seed + MISS_SEED), "--quiet"]
-    return Step("collect_miss", tuple(cmd + (["--resume"] if dataset_roots(folder) else [])))
+    return collect_step("collect_miss", out / "data" / MISS_FOLDER, miss_tasks(tasks), "mix", demos, workers,
+                        seed + MISS_SEED, fault=("--fault", "miss", "--fault-fraction", "1"))
 
 
 def miss_roots(out: Path, tasks: list[str]) -> list[str]:
@@ -245,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         return usage_error("collabvla benchmark", str(exc))
     extra_stage1 = [a for setting in args.stage1_settings for a in ("--set", setting)]
-    misses = args.miss_demos if miss_tasks(list(args.task)) else 0
+    misses = args.miss_demos if miss_tasks(tasks) else 0
     sizes = plan_sizes(args.minutes, args.demos, args.episodes)
     out = Path(args.out)
     steps = Steps(out, "benchmark", args.dry_run)
