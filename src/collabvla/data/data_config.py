@@ -56,6 +56,10 @@ class DataConfig:
         memory, without the VLM (``CollabVLA._frames_loss``; 0: off; needs ``observation_encoder="conv"``).
     balance_families: draw every task family's frames equally often (stage-1 samples, the extra action frames,
         stage-2 manipulation samples) instead of in proportion to its frame count (``mixture.family_weights``).
+    proprio_normalization: the bounds the proprio is mapped to [-1, 1] with (``norm_stats.NormStats``):
+        ``"min_max"`` (the default) or ``"quantile"`` (1st / 99th percentiles over every training frame, which
+        a few drifting demos cannot stretch). Saved with the model, so inference reads the proprio the same way;
+        a fine-tune (``--init``) keeps its checkpoint's. Actions always use min/max.
     """
 
     goal_ratios: tuple[tuple[str, float], ...] = (("text_goal", 0.4), ("goal_image", 0.3), ("interleaved", 0.3))
@@ -79,6 +83,7 @@ class DataConfig:
     image_shift: int = 0
     action_frames: int = 0
     balance_families: bool = False
+    proprio_normalization: str = "min_max"
 
     def __post_init__(self) -> None:
         for name in ("goal_ratios", "stage2_mix", "general_mix", "reflection_weights"):
@@ -106,5 +111,8 @@ class DataConfig:
         for name in ("image_shift", "action_frames"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ValueError(f"DataConfig.{name}: expected an int >= 0, got {getattr(self, name)!r}")
+        if self.proprio_normalization not in ("min_max", "quantile"):
+            raise ValueError("DataConfig.proprio_normalization: expected 'min_max' or 'quantile', got "
+                             f"{self.proprio_normalization!r}")
         if self.heldout_min_episodes < 0:
             raise ValueError(f"DataConfig.heldout_min_episodes: expected >= 0, got {self.heldout_min_episodes}")

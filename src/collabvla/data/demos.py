@@ -330,10 +330,15 @@ def load_demos(
     action_dim: int,
     camera: str | None = None,
     stats: dict[str, NormStats] | None = None,
+    proprio_normalization: str = "min_max",
 ) -> tuple[list[Demo], dict[str, NormStats]]:
     """Every episode of ``roots`` as ``Demo``s, normalised with the statistics pooled over the roots, or with
     ``stats`` (``{"action", "proprio"}``) when given: a trained model's own, so that a subset of its training data
-    is read in the units the model was trained in.
+    is read in the units the model was trained in (the given statistics' own ``mode`` then applies).
+
+    ``proprio_normalization`` (``DataConfig.proprio_normalization``): the proprio's bounds when the statistics
+    are computed here, ``"min_max"`` (pooled exactly from the datasets' statistics) or ``"quantile"`` (the 1st and
+    99th percentiles of every frame of ``roots`` together, ``NormStats.from_samples``). Actions always use min/max.
 
     Raises ``ValueError`` naming the dataset and the field when its action or proprio size differs from the
     config's (``config.action_dim`` / ``config.proprio_dim``) or it has no camera.
@@ -353,6 +358,13 @@ def load_demos(
         if not ds.camera_keys:
             raise ValueError(f"{root}: no camera feature (dtype video or image) in meta/info.json")
     pooled = data_norm_stats(roots)
+    if proprio_normalization == "quantile" and stats is None:
+        pooled["proprio"] = NormStats.from_samples(np.concatenate([
+            np.asarray(ep.columns[ds.state_key], dtype=np.float64).reshape(ep.length, -1)
+            for _, ds, episodes in opened for ep in episodes
+        ]), mode="quantile")
+    elif proprio_normalization != "min_max":
+        raise ValueError(f"proprio_normalization: expected 'min_max' or 'quantile', got {proprio_normalization!r}")
     if stats is not None:
         for key in ("action", "proprio"):
             if key not in stats or stats[key].dim != pooled[key].dim:

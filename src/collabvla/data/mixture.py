@@ -379,7 +379,8 @@ def build_dataset(
         raise ValueError("roots: expected at least one dataset folder")
     given = None if norm_stats is None else {k: NormStats.from_dict(norm_stats[k]) for k in ("action", "proprio")}
     all_demos, stats = load_demos(
-        [Path(r) for r in roots], config.image_size, config.proprio_dim, config.action_dim, data.camera, given
+        [Path(r) for r in roots], config.image_size, config.proprio_dim, config.action_dim, data.camera, given,
+        data.proprio_normalization,
     )
     keep = split_indices(all_demos, split, data.heldout_fraction, data.heldout_min_episodes)
     demos = [all_demos[i] for i in keep]
