@@ -149,6 +149,12 @@ class ActionExpertConfig:
     # keypoints, marked by a learned code, join the memory beside the [NOW] frame's, so the DiT still knows where
     # an item stood once the arm hides it (docs/model.md, "The first frame").
     first_frame: bool = False
+    # With the first frame: the chance, per training chunk, that the DiT reads a learned "absent" code in place
+    # of the [NOW] frame's keypoint tokens (our addition, 0 = off; action_expert.py). On demo frames the [NOW]
+    # reader is about as right as the first frame's, so nothing makes the DiT read the first frame; hiding [NOW]
+    # now and then does, for the states where the [NOW] reader loses the item (docs/benchmark.md). Never at
+    # inference; L_kp still trains the [NOW] reader on every frame.
+    now_keypoint_dropout: float = 0.0
     # The goal reader also reads the step's reflection, before the goal (our addition, off by default): the
     # teacher-forced one in training, the decoded one at inference, so the reader can tell which subgoal of a
     # long-horizon instruction is the current one (the reflection names it: "Step 2 of 2: reach the green spoon").
@@ -169,6 +175,12 @@ class ActionExpertConfig:
         if self.first_frame and (not self.observation_memory or self.observation_encoder != "conv"):
             raise ConfigError("action_expert.first_frame: needs the conv observation memory "
                               "(action_expert.observation_memory=true, action_expert.observation_encoder=conv)")
+        if not 0.0 <= self.now_keypoint_dropout < 1.0:
+            raise ConfigError(f"action_expert.now_keypoint_dropout: expected a value in [0, 1), got "
+                              f"{self.now_keypoint_dropout}")
+        if self.now_keypoint_dropout and not self.first_frame:
+            raise ConfigError("action_expert.now_keypoint_dropout: needs the first frame (action_expert.first_frame"
+                              "=true), which the DiT reads while the [NOW] frame's keypoints are hidden")
         if self.goal_reader_dim < 4 or self.goal_reader_dim % 4:
             raise ConfigError(f"action_expert.goal_reader_dim: must be a positive multiple of 4, got "
                               f"{self.goal_reader_dim}")

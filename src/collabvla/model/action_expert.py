@@ -190,6 +190,8 @@ class ActionExpert(nn.Module):
             self.num_observation_tokens = self.keypoints.num_tokens
             if config.first_frame:  # the first frame's keypoint tokens, marked as that frame's
                 self.first_frame_code = nn.Parameter(torch.randn(d) * 0.02)
+                if config.now_keypoint_dropout:  # what the DiT reads for a hidden [NOW] frame's keypoint tokens
+                    self.now_absent_code = nn.Parameter(torch.randn(d) * 0.02)
                 self.num_observation_tokens += self.keypoints.num_tokens
             if proprio_dim:  # the robot state as one more token, as pi0's action expert reads it
                 self.proprio_in = nn.Linear(proprio_dim, d)
@@ -259,7 +261,8 @@ class ActionExpert(nn.Module):
                 points = self.locate(observation, goal)
             if self.reads_first_frame:
                 now, first = (self._labelled_detached(p) for p in points.chunk(2, dim=1))
-                obs = torch.cat([self.keypoints(now), self.keypoints(first) + self.first_frame_code], dim=1)
+                obs = torch.cat([self._now_dropped(self.keypoints(now)), self.keypoints(first) + self.first_frame_code],
+                                dim=1)
             else:
                 obs = self.keypoints(self._labelled_detached(points))
             if hasattr(self, "proprio_in"):
@@ -275,6 +278,16 @@ class ActionExpert(nn.Module):
                 raise ValueError(f"observation: the observation memory needs (B, {n}, dim) features, got {got}")
             obs = self.observation_in(observation.to(memory.dtype)) + self.observation_pos[None]
         return torch.cat([memory, obs], dim=1)
+
+    def _now_dropped(self, tokens: torch.Tensor) -> torch.Tensor:
+        """The [NOW] frame's keypoint tokens (B, C, d) as the DiT reads them: in training, with
+        ``now_keypoint_dropout`` p, each row's replaced by the learned absent code with chance p (drawn from
+        torch's global generator); unchanged in eval mode and with p = 0."""
+        p = self.config.now_keypoint_dropout
+        if not (p and self.training):
+            return tokens
+        hidden = torch.rand(tokens.shape[0], 1, 1, device=tokens.device) < p
+        return torch.where(hidden, self.now_absent_code.to(tokens.dtype).expand_as(tokens), tokens)
 
     def _labelled_detached(self, points: torch.Tensor) -> torch.Tensor:
         """Keypoints (B, C, 2) as the DiT reads them: with ``detach_labelled_keypoints`` the first
