@@ -85,8 +85,17 @@ def test_stage_dataset_reads_proprio_with_pooled_percentiles(root):
     again = stage_dataset(scene_config(), [root], 1, norm_stats=ds.norm_stats)
     assert again.norm_stats["proprio"] == saved
     np.testing.assert_allclose(again.demos[0].proprio, demo.proprio)
+    # ... also when the run's own DataConfig asks for quantiles (a fine-tune, --init, of a quantile run)
+    resumed = stage_dataset(scene_config(), [root], 1, data=DataConfig(proprio_normalization="quantile"),
+                            norm_stats={**ds.norm_stats, "proprio": default_proprio(root)})
+    assert "mode" not in resumed.norm_stats["proprio"]
     default = stage_dataset(scene_config(), [root], 1)
     assert default.norm_stats["proprio"].get("mode", "min_max") == "min_max"
+
+
+def default_proprio(root) -> dict:
+    """The min/max proprio statistics of the scene dataset (a model trained without the option)."""
+    return stage_dataset(scene_config(), [root], 1).norm_stats["proprio"]
 
 
 def test_policy_normalises_proprio_in_the_checkpoints_mode(root):

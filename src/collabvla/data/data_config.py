@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 from collabvla.data import goals as G
 from collabvla.data import reflection as R
+from collabvla.data.norm_stats import MODES as NORM_MODES
 
 STAGE2_SOURCES = ("context_reflection", "manipulation", "general")
 GENERAL_SOURCES = ("scene_qa", "caption", "llava")
@@ -111,8 +112,8 @@ class DataConfig:
         for name in ("image_shift", "action_frames"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ValueError(f"DataConfig.{name}: expected an int >= 0, got {getattr(self, name)!r}")
-        if self.proprio_normalization not in ("min_max", "quantile"):
-            raise ValueError("DataConfig.proprio_normalization: expected 'min_max' or 'quantile', got "
+        if self.proprio_normalization not in NORM_MODES:
+            raise ValueError(f"DataConfig.proprio_normalization: expected one of {NORM_MODES}, got "
                              f"{self.proprio_normalization!r}")
         if self.heldout_min_episodes < 0:
             raise ValueError(f"DataConfig.heldout_min_episodes: expected >= 0, got {self.heldout_min_episodes}")

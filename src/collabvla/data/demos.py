@@ -24,6 +24,7 @@ from PIL import Image
 
 from collabvla.data import lerobot_layout as L
 from collabvla.data.lerobot_reader import Episode, LeRobotEpisodes
+from collabvla.data.norm_stats import MODES as NORM_MODES
 from collabvla.data.norm_stats import NormStats
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -357,14 +358,14 @@ def load_demos(
             )
         if not ds.camera_keys:
             raise ValueError(f"{root}: no camera feature (dtype video or image) in meta/info.json")
+    if proprio_normalization not in NORM_MODES:
+        raise ValueError(f"proprio_normalization: expected one of {NORM_MODES}, got {proprio_normalization!r}")
     pooled = data_norm_stats(roots)
-    if proprio_normalization == "quantile" and stats is None:
+    if proprio_normalization == "quantile" and stats is None:  # percentiles do not pool: read every frame
         pooled["proprio"] = NormStats.from_samples(np.concatenate([
             np.asarray(ep.columns[ds.state_key], dtype=np.float64).reshape(ep.length, -1)
             for _, ds, episodes in opened for ep in episodes
         ]), mode="quantile")
-    elif proprio_normalization != "min_max":
-        raise ValueError(f"proprio_normalization: expected 'min_max' or 'quantile', got {proprio_normalization!r}")
     if stats is not None:
         for key in ("action", "proprio"):
             if key not in stats or stats[key].dim != pooled[key].dim:
