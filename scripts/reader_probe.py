@@ -14,6 +14,12 @@ the successful demos without an ambiguity (the goal the reader reads is then the
   the states a trained policy left the arm in, e.g. low beside the item or in front of it, which the scripted
   demos never show. With ``--train-visited`` the even-numbered takeover demos are trained on, the odd measured.
 
+``--extra`` adds more datasets to train on (never measured), every first-subgoal frame of theirs with the item
+in view, a missed attempt's frames included: e.g. the missed-grasp demos of ``collabvla collect --fault miss``,
+whose arm closes 3-5 cm beside the item before it grasps again, the state the policy's misses leave it in.
+``--scenes`` adds the frames of ``scripts/scene_frames.py`` (new scenes, the arm reaching around the item) to
+train on, and ``--scenes-eval`` measures another such file as a fourth set (``scenes``).
+
 ``--steps 0`` measures the checkpoint's own reader (trained with the DiT in stage 1; ``train`` and ``held-out``
 are then both its training data when ``--data`` is) and prints the means per episode variant. Otherwise a fresh
 ``KeypointEncoder`` with its ``GoalEncoder`` (``collabvla.model.observation_encoder``: the checkpoint's width
@@ -76,6 +82,9 @@ def main() -> int:
     parser.add_argument("--data", nargs="+", required=True, help="LeRobot dataset folders to train on")
     parser.add_argument("--visited", nargs="*", default=[], help="takeover demos (collect --takeover)")
     parser.add_argument("--train-visited", action="store_true", help="train on the even takeover demos")
+    parser.add_argument("--extra", nargs="*", default=[], help="more datasets to train on (e.g. collect --fault miss)")
+    parser.add_argument("--scenes", nargs="*", default=[], help="scripts/scene_frames.py files to train on")
+    parser.add_argument("--scenes-eval", help="a scripts/scene_frames.py file to measure (other seeds)")
     parser.add_argument("--blocks", type=int, default=0, help="action_expert.conv_blocks (default 0)")
     parser.add_argument("--channels", type=positive_int, default=None, help="default: the checkpoint's")
     parser.add_argument("--steps", type=non_negative_int, default=3000,
@@ -130,13 +139,34 @@ def main() -> int:
         return Frames(model.processor.pixels(pixels).float(), torch.from_numpy(np.stack(targets)),
                       torch.tensor(goals), list(texts), np.stack(pixels), others, labels)
 
+    def scene_frames(paths: list[str]) -> Frames:
+        parts = [np.load(p) for p in paths]
+        images = np.concatenate([d["images"] for d in parts])
+        item = np.concatenate([d["item"] for d in parts])
+        others = np.concatenate([d["others"] for d in parts])
+        instructions = np.concatenate([d["instruction"] for d in parts])
+        families = np.concatenate([d["family"] for d in parts])
+        keep = item[:, 2] > 0
+        texts: dict[str, int] = {}
+        goals = [texts.setdefault(model.processor.reader_text(str(i), None, None), len(texts))
+                 for i in instructions[keep]]
+        return Frames(model.processor.pixels(list(images[keep])).float(), torch.from_numpy(item[keep, :2]),
+                      torch.tensor(goals), list(texts), images[keep],
+                      [o[o[:, 2] > 0, :2] for o in others[keep]], [f"{f} scene" for f in families[keep]])
+
     sets = {"train": frames(args.data, lambda j: j % 10 != 0), "held-out": frames(args.data, lambda j: j % 10 == 0)}
+    if args.scenes_eval:
+        sets["scenes"] = scene_frames([args.scenes_eval])
     if args.visited:
         sets["visited"] = frames(args.visited, (lambda j: j % 2 == 1) if args.train_visited else (lambda j: True),
                                  VISITED_FRAMES)
     train = [sets["train"]] + ([frames(args.visited, lambda j: j % 2 == 0)] if args.train_visited else [])
+    extra = ([frames(args.extra, lambda j: True)] if args.extra else []) + (
+        [scene_frames(args.scenes)] if args.scenes else [])
     print(", ".join(f"{name} {len(s)} frames" for name, s in sets.items())
-          + (f", visited trained on {len(train[1])}" if args.train_visited else ""), flush=True)
+          + (f", visited trained on {len(train[1])}" if args.train_visited else "")
+          + "".join(f", extra trained on {len(e)}" for e in extra), flush=True)
+    train += extra
 
     ae = cfg.action_expert
     if args.steps:

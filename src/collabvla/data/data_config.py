@@ -57,6 +57,10 @@ class DataConfig:
         memory, without the VLM (``CollabVLA._frames_loss``; 0: off; needs ``observation_encoder="conv"``).
     balance_families: draw every task family's frames equally often (stage-1 samples, the extra action frames,
         stage-2 manipulation samples) instead of in proportion to its frame count (``mixture.family_weights``).
+    keypoint_scenes / keypoint_scene_frames: files of ``scripts/scene_frames.py`` (new scenes, the arm driven around
+        the subgoal's item, keypoint labels from simulator state; ``scene_frames``) and how many of their frames
+        each stage-1 sample adds to L_kp (0: off; needs ``action_frames`` and ``model.loss.keypoints``): the
+        reader learns the item's place on scenes and arm poses the demos never show. They train only L_kp.
     proprio_normalization: the bounds the proprio is mapped to [-1, 1] with (``norm_stats.NormStats``):
         ``"min_max"`` (the default) or ``"quantile"`` (1st / 99th percentiles over every training frame, which
         a few drifting demos cannot stretch). Saved with the model, so inference reads the proprio the same way;
@@ -85,6 +89,8 @@ class DataConfig:
     action_frames: int = 0
     balance_families: bool = False
     proprio_normalization: str = "min_max"
+    keypoint_scenes: tuple[str, ...] = ()
+    keypoint_scene_frames: int = 0
 
     def __post_init__(self) -> None:
         for name in ("goal_ratios", "stage2_mix", "general_mix", "reflection_weights"):
@@ -109,9 +115,11 @@ class DataConfig:
                 raise ValueError(f"DataConfig.{name}: expected a positive int, got {getattr(self, name)!r}")
         if self.stage2_scale <= 0:
             raise ValueError(f"DataConfig.stage2_scale: expected > 0, got {self.stage2_scale}")
-        for name in ("image_shift", "action_frames"):
+        for name in ("image_shift", "action_frames", "keypoint_scene_frames"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ValueError(f"DataConfig.{name}: expected an int >= 0, got {getattr(self, name)!r}")
+        if self.keypoint_scene_frames and not self.keypoint_scenes:
+            raise ValueError("DataConfig.keypoint_scene_frames: needs keypoint_scenes (scripts/scene_frames.py files)")
         if self.proprio_normalization not in NORM_MODES:
             raise ValueError(f"DataConfig.proprio_normalization: expected one of {NORM_MODES}, got "
                              f"{self.proprio_normalization!r}")

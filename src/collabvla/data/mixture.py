@@ -42,6 +42,7 @@ from collabvla.data.keypoint_targets import subgoal_keypoints
 from collabvla.data.llava import LlavaItem, load_llava_jsonl
 from collabvla.data.norm_stats import NormStats
 from collabvla.data.rationales import frame_rationale, hides_answer
+from collabvla.data.scene_frames import SceneFrames, load_scene_frames
 from collabvla.data.scene_labels import frame_objects, stage0_recipes
 from collabvla.data.scene_qa import caption_recipes, scene_qa_recipes
 from collabvla.data.splits import split_indices
@@ -71,6 +72,8 @@ class StageDataset(torch.utils.data.Dataset):
         action_frames: int = 0,
         dialogue_samples: list[Sample] | None = None,
         balance_families: bool = False,
+        scene_frames: SceneFrames | None = None,
+        scene_frame_count: int = 0,
     ) -> None:
         self.stage, self.split = stage, split
         self.image_shift = image_shift if split == "train" else 0
@@ -87,6 +90,9 @@ class StageDataset(torch.utils.data.Dataset):
             torch.as_tensor(family_weights([demos[d].family for d, _ in self.frame_pool]))
             if balance_families and self.frame_pool else None
         )
+        # DataConfig.keypoint_scene_frames: frames of new scenes for L_kp alone, drawn with the extra action frames
+        self.scene_frames = scene_frames if self.action_frames and scene_frame_count else None
+        self.scene_frame_count = scene_frame_count if self.scene_frames is not None else 0
         self.demos, self.recipes, self.llava_items = demos, recipes, llava_items
         self.dialogue_samples = dialogue_samples or []
         self.norm_stats = norm_stats
@@ -154,6 +160,8 @@ class StageDataset(torch.utils.data.Dataset):
         if r.actions == "perturbed":
             chunk = R.perturb_actions(chunk, r.noise_seed)
         frames = self.extra_frames() if self.action_frames and self.frame_pool else None
+        scenes = (self.scene_frames.draw(self.scene_frame_count, self.image_shift)
+                  if frames is not None and self.scene_frames is not None else None)
         return Sample(
             image=image,
             proprio=demo.proprio[r.t],
@@ -167,6 +175,7 @@ class StageDataset(torch.utils.data.Dataset):
             ask=float(r.ask),
             imitate=imitate,
             action_frames=frames,
+            keypoint_frames=scenes,
         )
 
     def extra_frames(self) -> tuple[np.ndarray, ...]:
@@ -444,6 +453,9 @@ def build_dataset(
         action_frames=data.action_frames,
         dialogue_samples=dialogue,
         balance_families=data.balance_families,
+        scene_frames=(load_scene_frames(data.keypoint_scenes, config.image_size)
+                      if stage == 1 and split == "train" and data.keypoint_scene_frames else None),
+        scene_frame_count=data.keypoint_scene_frames,
     )
 
 

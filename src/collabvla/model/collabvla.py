@@ -459,7 +459,9 @@ class CollabVLA(nn.Module):
         which costs ~20x the DiT and its reader, so the action path sees several times more frames per step.
 
         Also L_kp (``LossWeights.keypoints``; 0 when that weight is 0): the reader's keypoints 0 and 1 against
-        the frames' subgoal object and target (``frame_keypoints``), on the same located keypoints."""
+        the frames' subgoal object and target (``frame_keypoints``), on the same located keypoints, and on the
+        batch's scene frames when it has them (``scene_pixels`` / ``scene_keypoints``,
+        ``DataConfig.keypoint_scene_frames``: L_kp only, no actions), one mean over every visible row."""
         if not self.action_expert.reads_pixels:
             raise InputError("batch: 'frame_actions' needs action_expert.observation_encoder='conv'")
         dev = self.device
@@ -479,7 +481,14 @@ class CollabVLA(nn.Module):
             return diff, diff.new_zeros(())
         if "frame_keypoints" not in batch:
             raise InputError("batch: loss.keypoints > 0 needs 'frame_keypoints' (the extra frames' keypoint targets)")
-        return diff, keypoint_loss(points.float(), batch["frame_keypoints"].to(dev).float())
+        targets = batch["frame_keypoints"].to(dev).float()
+        if "scene_pixels" in batch:  # DataConfig.keypoint_scene_frames: new scenes' frames, for L_kp alone
+            # (with the first frame, a scene frame is its own first frame: it has no episode)
+            scene = self.action_expert.locate(self.observation_input(batch["scene_pixels"], None, None),
+                                              self._batch_goal(batch, "scene_goal"))
+            points = torch.cat([points, scene])
+            targets = torch.cat([targets, batch["scene_keypoints"].to(dev).float()])
+        return diff, keypoint_loss(points.float(), targets)
 
     def goal_code(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor | None:
         """The goal reader's code (B, goal_reader_dim) of goal-reader token ids and mask (B, L)

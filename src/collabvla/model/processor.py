@@ -53,6 +53,10 @@ class Sample:
     # [, their episodes' first frames (M, S, S, 3)]]]); collated into frame_pixels / frame_proprio /
     # frame_actions [/ frame_keypoints [/ frame_goal_ids, _mask [/ frame_first_pixels]]]
     action_frames: tuple[np.ndarray, ...] | None = None
+    # stage 1 with DataConfig.keypoint_scene_frames: frames of new scenes for L_kp alone, (images (M, S, S, 3)
+    # uint8, keypoint targets (M, 2, 3), goal-reader texts (M,) str); collated into scene_pixels / scene_keypoints
+    # [/ scene_goal_ids, _mask]
+    keypoint_frames: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def check_image(image: object, field: str, image_size: int | None = None) -> np.ndarray:
@@ -275,6 +279,12 @@ class CollabProcessor:
                 out["frame_goal_ids"], out["frame_goal_mask"] = self.reader_goal_ids([str(t) for t in parts[4]])
             if len(parts) > 5 and self.config.action_expert.first_frame:
                 out["frame_first_pixels"] = self.pixels(list(parts[5]))
+        if all(s.keypoint_frames is not None for s in samples):
+            parts = [np.concatenate(p) for p in zip(*(s.keypoint_frames for s in samples), strict=True)]
+            out["scene_pixels"] = self.pixels(list(parts[0]))
+            out["scene_keypoints"] = torch.as_tensor(parts[1])
+            if reads_goal:
+                out["scene_goal_ids"], out["scene_goal_mask"] = self.reader_goal_ids([str(t) for t in parts[2]])
         if all(s.objects is not None for s in samples):
             rows_m = [np.asarray(s.objects, np.float32).reshape(-1, 5) for s in samples]
             m = max(1, max(len(r) for r in rows_m))

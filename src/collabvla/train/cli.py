@@ -189,6 +189,12 @@ def _run(args: argparse.Namespace) -> int:
             "model.loss.keypoints: pulls the conv reader's keypoints on stage 1's extra action frames; set "
             "data.action_frames > 0 (and model.action_expert.observation_encoder=conv)"
         )
+    if stage == 1 and run_config.data.keypoint_scene_frames and not (
+            run_config.model.loss.keypoints and run_config.data.action_frames):
+        raise ConfigError(
+            "data.keypoint_scene_frames: the scene frames train L_kp beside the extra action frames; set "
+            "model.loss.keypoints > 0 and data.action_frames > 0"
+        )
     dataset = _dataset(run_config)
     if ckpt is not None:  # a resumed run takes every weight from its checkpoint
         from collabvla.train.stages import fresh_model
@@ -292,7 +298,8 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def _absolute_paths(run_config: RunConfig) -> RunConfig:
-    """The run's own paths (data folders, ``init``, LLaVA files) made absolute, so its folder re-creates it anywhere."""
+    """The run's own paths (data folders, ``init``, LLaVA files, scene frames) made absolute, so its folder
+    re-creates it anywhere."""
 
     def absolute(path: str) -> str:
         return str(Path(path).resolve())
@@ -301,6 +308,7 @@ def _absolute_paths(run_config: RunConfig) -> RunConfig:
         run_config.data,
         llava_files=tuple(map(absolute, run_config.data.llava_files)),
         dialogue_logs=tuple(map(absolute, run_config.data.dialogue_logs)),
+        keypoint_scenes=tuple(map(absolute, run_config.data.keypoint_scenes)),
     )
     return dataclasses.replace(
         run_config,
