@@ -51,6 +51,7 @@ from collabvla.data.demos import load_demos
 from collabvla.data.keypoint_targets import subgoal_keypoints
 from collabvla.data.norm_stats import NormStats
 from collabvla.data.rationales import frame_rationale
+from collabvla.data.scene_frames import load_scene_frames
 from collabvla.model.collabvla import CollabVLA
 from collabvla.model.observation_encoder import GoalEncoder, KeypointEncoder, keypoint_loss
 
@@ -140,19 +141,17 @@ def main() -> int:
                       torch.tensor(goals), list(texts), np.stack(pixels), others, labels)
 
     def scene_frames(paths: list[str]) -> Frames:
-        parts = [np.load(p) for p in paths]
-        images = np.concatenate([d["images"] for d in parts])
-        item = np.concatenate([d["item"] for d in parts])
-        others = np.concatenate([d["others"] for d in parts])
-        instructions = np.concatenate([d["instruction"] for d in parts])
-        families = np.concatenate([d["family"] for d in parts])
-        keep = item[:, 2] > 0
+        scenes = load_scene_frames(paths, cfg.image_size)  # checked as stage 1 reads them
+        others = np.concatenate([np.load(p)["others"] for p in paths])  # (the measure's other objects)
+        families = np.concatenate([np.load(p)["family"] for p in paths])
+        keep = scenes.targets[:, 0, 2] > 0
         texts: dict[str, int] = {}
         goals = [texts.setdefault(model.processor.reader_text(str(i), None, None), len(texts))
-                 for i in instructions[keep]]
-        return Frames(model.processor.pixels(list(images[keep])).float(), torch.from_numpy(item[keep, :2]),
-                      torch.tensor(goals), list(texts), images[keep],
-                      [o[o[:, 2] > 0, :2] for o in others[keep]], [f"{f} scene" for f in families[keep]])
+                 for i in scenes.instructions[keep]]
+        return Frames(model.processor.pixels(list(scenes.images[keep])).float(),
+                      torch.from_numpy(scenes.targets[keep, 0, :2]), torch.tensor(goals), list(texts),
+                      scenes.images[keep], [o[o[:, 2] > 0, :2] for o in others[keep]],
+                      [f"{f} scene" for f in families[keep]])
 
     sets = {"train": frames(args.data, lambda j: j % 10 != 0), "held-out": frames(args.data, lambda j: j % 10 == 0)}
     if args.scenes_eval:

@@ -91,8 +91,7 @@ class StageDataset(torch.utils.data.Dataset):
             if balance_families and self.frame_pool else None
         )
         # DataConfig.keypoint_scene_frames: frames of new scenes for L_kp alone, drawn with the extra action frames
-        self.scene_frames = scene_frames if self.action_frames and scene_frame_count else None
-        self.scene_frame_count = scene_frame_count if self.scene_frames is not None else 0
+        self.scene_frames, self.scene_frame_count = scene_frames, scene_frame_count
         self.demos, self.recipes, self.llava_items = demos, recipes, llava_items
         self.dialogue_samples = dialogue_samples or []
         self.norm_stats = norm_stats
@@ -454,7 +453,8 @@ def build_dataset(
         dialogue_samples=dialogue,
         balance_families=data.balance_families,
         scene_frames=(load_scene_frames(data.keypoint_scenes, config.image_size)
-                      if stage == 1 and split == "train" and data.keypoint_scene_frames else None),
+                      if stage == 1 and split == "train" and data.action_frames and data.keypoint_scene_frames
+                      else None),
         scene_frame_count=data.keypoint_scene_frames,
     )
 
