@@ -17,7 +17,7 @@ the successful demos without an ambiguity (the goal the reader reads is then the
 ``--extra`` adds more datasets to train on (never measured), every first-subgoal frame of theirs with the item
 in view, a missed attempt's frames included: e.g. the missed-grasp demos of ``collabvla collect --fault miss``,
 whose arm closes 3-5 cm beside the item before it grasps again, the state the policy's misses leave it in.
-``--scenes`` adds the frames of ``scripts/scene_frames.py`` (new scenes, the arm reaching around the item) to
+``--scenes`` adds the frames of ``collabvla scene-frames`` (new scenes, the arm reaching around the item) to
 train on, and ``--scenes-eval`` measures another such file as a fourth set (``scenes``).
 
 ``--steps 0`` measures the checkpoint's own reader (trained with the DiT in stage 1; ``train`` and ``held-out``
@@ -84,8 +84,8 @@ def main() -> int:
     parser.add_argument("--visited", nargs="*", default=[], help="takeover demos (collect --takeover)")
     parser.add_argument("--train-visited", action="store_true", help="train on the even takeover demos")
     parser.add_argument("--extra", nargs="*", default=[], help="more datasets to train on (e.g. collect --fault miss)")
-    parser.add_argument("--scenes", nargs="*", default=[], help="scripts/scene_frames.py files to train on")
-    parser.add_argument("--scenes-eval", help="a scripts/scene_frames.py file to measure (other seeds)")
+    parser.add_argument("--scenes", nargs="*", default=[], help="`collabvla scene-frames` files to train on")
+    parser.add_argument("--scenes-eval", help="a `collabvla scene-frames` file to measure (other seeds)")
     parser.add_argument("--blocks", type=int, default=0, help="action_expert.conv_blocks (default 0)")
     parser.add_argument("--channels", type=positive_int, default=None, help="default: the checkpoint's")
     parser.add_argument("--steps", type=non_negative_int, default=3000,

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from collabvla.benchmark import MISS_SEED, STEPS, merged_results, plan_sizes
+from collabvla.benchmark import MISS_SEED, SCENE_SEED, STEPS, merged_results, plan_sizes
 from collabvla.steps import Steps, stable_command
 
 
@@ -75,6 +75,27 @@ def test_missed_grasp_demos_are_collected_for_the_pick_and_place_families_and_tr
     assert folder in lines["stage1"] and folder in lines["stage2"] and "data/miss" not in lines["stage0"]
     assert "collect_miss" not in dry_run("--task", "open_close_drawer", "put_carrot_on_plate")
     assert "collect_miss" not in dry_run("--task", "open_close_drawer", "--miss-demos", "5")  # no family can miss
+
+
+def test_scene_frames_are_rendered_for_the_pick_and_place_families_and_read_by_stage_1_only(tmp_path, capsys):
+    """``--scene-frames N``: one ``collabvla scene-frames`` step (never the drawer) before stage 0, whose file
+    stage 1 reads as ``data.keypoint_scenes``; without it (the default) no such step runs."""
+    from collabvla.cli import main
+
+    def dry_run(*argv: str) -> dict[str, str]:
+        assert main(["benchmark", "--dry-run", "--out", str(tmp_path / "b"), *argv]) == 0
+        out = capsys.readouterr().out
+        return {ln.split("]")[0].lstrip("["): ln for ln in out.splitlines() if ln.startswith("[")}
+
+    lines = dry_run("--task", "open_close_drawer", "put_carrot_on_plate", "--scene-frames", "7", "--seed", "3")
+    path = tmp_path / "b" / "data" / "scenes.npz"
+    step = lines["scene_frames"]
+    assert f"scene-frames --task put_carrot_on_plate --scenes 7 --seed {SCENE_SEED + 3}" in step and str(path) in step
+    assert f"--set data.keypoint_scenes={path} --set data.keypoint_scene_frames=8" in lines["stage1"]
+    assert "scenes.npz" not in lines["stage0"] + lines["stage2"]
+    assert list(lines).index("scene_frames") < list(lines).index("stage0")
+    assert "scene_frames" not in dry_run("--task", "open_close_drawer", "put_carrot_on_plate")
+    assert "scene_frames" not in dry_run("--task", "open_close_drawer", "--scene-frames", "7")  # no item to label
 
 
 def test_a_finished_step_is_skipped_and_a_changed_one_runs_again(tmp_path, capsys):

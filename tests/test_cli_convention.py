@@ -23,7 +23,7 @@ from collabvla.sim.variants import VARIANT_CHOICES
 
 RETIRED = {"--tasks": "--task", "--no-progress": "--quiet", "--no-video": "--video"}
 # Commands that draw progress bars: each has --quiet.
-WITH_PROGRESS = ("collect", "eval", "train")
+WITH_PROGRESS = ("collect", "eval", "train", "scene-frames")
 
 
 def _parsers(parser: argparse.ArgumentParser):

@@ -5,7 +5,9 @@ The whole recipe, each step an ordinary CLI command printed before it runs:
 1. ``collabvla collect``: expert demos of every family, ``mix`` episodes (the paper's 50/30/20 variants) and
    ``ambiguous`` ones, into ``OUT/data/{mix,ambiguous}`` (one LeRobot dataset per robot); with ``--miss-demos
    N`` also N demos per pick-and-place family of a missed grasp and its recovery (``OUT/data/miss``, read by
-   stages 1 and 2);
+   stages 1 and 2); with ``--scene-frames N`` also ``collabvla scene-frames`` of N new scenes per pick-and-place
+   family (``OUT/data/scenes.npz``: the arm driven around the item, labelled for the reader's keypoint loss, read
+   by stage 1 through ``data.keypoint_scenes``);
 2. ``collabvla train --stage 0``: visual pre-training of the random ``tiny`` backbone on those renderings
    (``OUT/stage0/backbone``), then ``--stage 1`` on it (frozen ``W0``) and ``--stage 2``;
 3. the No-Ask model (the stage-2 weights, question triggering disabled), in ``OUT/models/no_ask``;
@@ -41,6 +43,8 @@ DEFAULT_MINUTES = 150.0
 EVAL_SEED = 100_000  # evaluation episodes play seeds from here; collection uses seeds below it
 AMBIGUOUS_SEED = 50_000  # the ambiguous demos' seeds (the mix demos start at 0)
 MISS_SEED = 60_000  # the missed-grasp demos' seeds (``--miss-demos``)
+SCENE_SEED = 70_000  # the scene frames' seeds (``--scene-frames``)
+SCENE_FRAMES_PER_SAMPLE = 8  # data.keypoint_scene_frames with --scene-frames (64 per step at batch 8)
 DEMO_VARIANTS = ("mix", "ambiguous")  # what `collect` records, one dataset folder each
 MISS_FOLDER = "miss"  # OUT/data/miss: ``mix`` demos whose first grasp of a subgoal misses and is made again
 # Work per nominal minute (rates measured on a quiet 2-core machine, see docs/benchmark.md). Stage 1's share was
@@ -84,6 +88,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--miss-demos", type=non_negative_int, default=0, metavar="N",
         help="also collect N demos per pick-and-place family of a missed grasp and its recovery (`collect --fault "
         "miss --fault-fraction 1`, OUT/data/miss) and train stages 1 and 2 on them too (default 0: none)",
+    )
+    parser.add_argument(
+        "--scene-frames", type=non_negative_int, default=0, metavar="N",
+        help="also render N new scenes per pick-and-place family with the arm around the item (`collabvla "
+        f"scene-frames`, OUT/data/scenes.npz) and add {SCENE_FRAMES_PER_SAMPLE} of their frames to every stage-1 "
+        "sample for the reader's keypoint loss (default 0: none)",
     )
 
 
@@ -169,6 +179,24 @@ def miss_roots(out: Path, tasks: list[str]) -> list[str]:
     return [str(r) for r in expected_roots(out / "data" / MISS_FOLDER, miss_tasks(tasks))]
 
 
+def scene_frames_step(out: Path, tasks: list[str], scenes: int, workers: int, seed: int) -> Step:
+    """``collabvla scene-frames`` of the pick-and-place families among ``tasks``, ``scenes`` new scenes each from
+    ``seed + SCENE_SEED``, into ``out/data/scenes.npz``."""
+    cmd = cli() + ["scene-frames", "--task", *miss_tasks(tasks), "--scenes", str(scenes), "--seed",
+                   str(seed + SCENE_SEED), "--workers", str(workers), "--out", str(scene_frames_path(out)), "--quiet"]
+    return Step("scene_frames", tuple(cmd))
+
+
+def scene_frames_path(out: Path) -> Path:
+    return out / "data" / "scenes.npz"
+
+
+def scene_frames_settings(out: Path) -> list[str]:
+    """Stage 1's flags that read :func:`scene_frames_step`'s file."""
+    return ["--set", f"data.keypoint_scenes={scene_frames_path(out)}",
+            "--set", f"data.keypoint_scene_frames={SCENE_FRAMES_PER_SAMPLE}"]
+
+
 def stage_step(name: str, stage: int, out: Path, steps: int, threads: str, seed: int, extra: list[str]) -> Step:
     """One ``collabvla train`` step of this recipe (its scheduler; ``--resume`` when interrupted)."""
     return Step(name, tuple(train_command(cli(), stage, out, steps, threads, seed, extra, SCHEDULER)))
@@ -246,6 +274,7 @@ def run(args: argparse.Namespace) -> int:
         return usage_error("collabvla benchmark", str(exc))
     extra_stage1 = [a for setting in args.stage1_settings for a in ("--set", setting)]
     misses = args.miss_demos if miss_tasks(tasks) else 0
+    scenes = args.scene_frames if miss_tasks(tasks) else 0
     sizes = plan_sizes(args.minutes, args.demos, args.episodes)
     out = Path(args.out)
     steps = Steps(out, "benchmark", args.dry_run)
@@ -256,6 +285,7 @@ def run(args: argparse.Namespace) -> int:
         f"{sizes['warmup']} of stage 1 train the DiT alone), {sizes['episodes']} eval "
         f"episodes per family and variant; a {args.minutes:g}-minute budget on a quiet 2-core machine"
         + (f"; {misses} missed-grasp demos per pick-and-place family" if misses else "")
+        + (f"; {scenes} scenes of scene frames per pick-and-place family" if scenes else "")
     )
     roots = data_roots(out, tasks)  # stage 0 reads these; stages 1 and 2 also the missed-grasp demos
     policy_roots = roots + (miss_roots(out, tasks) if misses else [])
@@ -265,9 +295,11 @@ def run(args: argparse.Namespace) -> int:
     steps.execute([
         *collect_steps(out, tasks, sizes["demos"], args.workers, args.seed),
         *([miss_step(out, tasks, misses, args.workers, args.seed)] if misses else []),
+        *([scene_frames_step(out, tasks, scenes, args.workers, args.seed)] if scenes else []),
         stage_step("stage0", 0, out / "stage0", stage_steps[0], threads, args.seed, stage0_args(roots)),
         stage_step("stage1", 1, out / "stage1", stage_steps[1], threads, args.seed,
-                   stage1_args(policy_roots, out / "stage0" / "backbone", sizes["warmup"]) + extra_stage1),
+                   stage1_args(policy_roots, out / "stage0" / "backbone", sizes["warmup"])
+                   + (scene_frames_settings(out) if scenes else []) + extra_stage1),
         stage_step("stage2", 2, out / "stage2", stage_steps[2], threads, args.seed,
                    stage2_args(policy_roots, out / "stage1" / "model")),
         Step("no_ask", copy=AblationCopy(checkpoints["collabvla"], checkpoints["no_ask"], "no_ask",

@@ -18,6 +18,10 @@ from collabvla.cli_args import ArgumentParser
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("collabvla.sim.collect_cli", "run the scripted experts and write a LeRobot v3 dataset"),
+    "scene-frames": (
+        "collabvla.sim.scene_frames_cli",
+        "render new scenes with the arm around the item, labelled for the reader's keypoint loss (.npz)",
+    ),
     "data": ("collabvla.data.cli", "inspect training data (counts per source, contact sheet)"),
     "train": ("collabvla.train.cli", "train stage 0 (visual pre-training), 1 (action grounding) or 2 (reflection)"),
     "eval": ("collabvla.eval.cli", "closed-loop evaluation in Collab-Sim with a simulated human"),

@@ -57,7 +57,7 @@ class DataConfig:
         memory, without the VLM (``CollabVLA._frames_loss``; 0: off; needs ``observation_encoder="conv"``).
     balance_families: draw every task family's frames equally often (stage-1 samples, the extra action frames,
         stage-2 manipulation samples) instead of in proportion to its frame count (``mixture.family_weights``).
-    keypoint_scenes / keypoint_scene_frames: files of ``scripts/scene_frames.py`` (new scenes, the arm driven around
+    keypoint_scenes / keypoint_scene_frames: files of ``collabvla scene-frames`` (new scenes, the arm driven around
         the subgoal's item, keypoint labels from simulator state; ``scene_frames``) and how many of their frames
         each stage-1 sample adds to L_kp (0: off; needs ``action_frames`` and ``model.loss.keypoints``): the
         reader learns the item's place on scenes and arm poses the demos never show. They train only L_kp.
@@ -119,7 +119,7 @@ class DataConfig:
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ValueError(f"DataConfig.{name}: expected an int >= 0, got {getattr(self, name)!r}")
         if self.keypoint_scene_frames and not self.keypoint_scenes:
-            raise ValueError("DataConfig.keypoint_scene_frames: needs keypoint_scenes (scripts/scene_frames.py files)")
+            raise ValueError("DataConfig.keypoint_scene_frames: needs keypoint_scenes (`collabvla scene-frames` files)")
         if self.proprio_normalization not in NORM_MODES:
             raise ValueError(f"DataConfig.proprio_normalization: expected one of {NORM_MODES}, got "
                              f"{self.proprio_normalization!r}")

@@ -3,9 +3,10 @@
 The action expert's conv reader learns where the subgoal's item is (L_kp, ``LossWeights.keypoints``) from the
 demos' frames, which show the gripper low only over the item and only the scenes collected; on the states a
 trained policy visits (the arm beside the item or in front of it) and on new scenes it lands far from the item
-(docs/benchmark.md, "The reader on the states the policy visits"). ``scripts/scene_frames.py`` renders frames of
-new scenes with the arm driven around the first subgoal's item, with keypoint labels from simulator state (the
-projected boxes' centres, as ``keypoint_targets.subgoal_keypoints``); stage 1 adds
+(docs/benchmark.md, "The reader on the states the policy visits"). ``collabvla scene-frames``
+(``sim.scene_frames``) renders frames of new scenes with the arm driven around the first subgoal's item, with
+keypoint labels from simulator state (the projected boxes' centres, as ``keypoint_targets.subgoal_keypoints``);
+stage 1 adds
 ``DataConfig.keypoint_scene_frames`` of them to every sample, and they train only L_kp: they have no action to
 imitate.
 
@@ -63,7 +64,7 @@ def load_scene_frames(paths: Sequence[str | Path], image_size: int) -> SceneFram
     for path in paths:
         path = Path(path)
         if not path.is_file():
-            raise ValueError(f"{path}: no such scene-frames file (scripts/scene_frames.py writes them)")
+            raise ValueError(f"{path}: no such scene-frames file (`collabvla scene-frames` writes them)")
         with np.load(path, allow_pickle=False) as data:
             missing = [k for k in KEYS if k not in data]
             if missing:
