@@ -142,8 +142,9 @@ def main() -> int:
 
     def scene_frames(paths: list[str]) -> Frames:
         scenes = load_scene_frames(paths, cfg.image_size)  # checked as stage 1 reads them
-        others = np.concatenate([np.load(p)["others"] for p in paths])  # (the measure's other objects)
-        families = np.concatenate([np.load(p)["family"] for p in paths])
+        columns = [np.load(p) for p in paths]  # what the measure reads beyond what stage 1 does
+        others = np.concatenate([c["others"] for c in columns])
+        families = np.concatenate([c["family"] for c in columns])
         keep = scenes.targets[:, 0, 2] > 0
         texts: dict[str, int] = {}
         goals = [texts.setdefault(model.processor.reader_text(str(i), None, None), len(texts))

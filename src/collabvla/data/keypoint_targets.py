@@ -22,6 +22,13 @@ from collabvla.data.rationales import hides_answer
 KEYPOINT_TARGETS = ("object", "target")  # the subgoal fields keypoints 0 and 1 locate
 
 
+def box_centre(box: tuple[int, int, int, int], size: float, shift: tuple[int, int] = (0, 0)) -> tuple[float, float]:
+    """The centre (x, y) in [-1, 1] image coordinates (the soft-argmax's) of a pixel box ``(x0, y0, x1, y1)`` of
+    a ``size``-pixel image, moved by ``shift`` = (down, right) pixels."""
+    x0, y0, x1, y1 = box
+    return (x0 + x1 + 2 * shift[1]) / size - 1, (y0 + y1 + 2 * shift[0]) / size - 1
+
+
 def subgoal_keypoints(demo: Demo, t: int, shift: tuple[int, int] = (0, 0)) -> np.ndarray:
     """(2, 3) rows ``[x, y, visible]``: the centres of frame ``t``'s subgoal object and target in [-1, 1] image
     coordinates (the soft-argmax's), moved by ``shift`` = (down, right) pixels; rows of an object that is not in
@@ -36,7 +43,6 @@ def subgoal_keypoints(demo: Demo, t: int, shift: tuple[int, int] = (0, 0)) -> np
         box = boxes.get(name) if name and name not in unknown else None
         if box is None:
             continue
-        x0, y0, x1, y1 = box
-        out[row] = [(x0 + x1 + 2 * shift[1]) / size - 1, (y0 + y1 + 2 * shift[0]) / size - 1, 1.0]
+        out[row] = [*box_centre(box, size, shift), 1.0]
     return out
 

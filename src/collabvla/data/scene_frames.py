@@ -5,10 +5,9 @@ demos' frames, which show the gripper low only over the item and only the scenes
 trained policy visits (the arm beside the item or in front of it) and on new scenes it lands far from the item
 (docs/benchmark.md, "The reader on the states the policy visits"). ``collabvla scene-frames``
 (``sim.scene_frames``) renders frames of new scenes with the arm driven around the first subgoal's item, with
-keypoint labels from simulator state (the projected boxes' centres, as ``keypoint_targets.subgoal_keypoints``);
-stage 1 adds
-``DataConfig.keypoint_scene_frames`` of them to every sample, and they train only L_kp: they have no action to
-imitate.
+keypoint labels from simulator state (the projected boxes' centres, ``keypoint_targets.box_centre``, as the
+demos' labels); stage 1 adds ``DataConfig.keypoint_scene_frames`` of them to every sample, and they train only
+L_kp: they have no action to imitate.
 
 File format (``.npz``): ``images`` (N, S, S, 3) uint8, ``item`` and ``target`` (N, 3) rows ``[x, y, visible]`` in
 [-1, 1] image coordinates, ``instruction`` (N,) strings (what the goal reader reads); ``others`` and ``family``

@@ -232,7 +232,8 @@ class _SigintGuard:
             raise KeyboardInterrupt
 
 
-def _init_worker() -> None:
+def init_worker() -> None:
+    """A render or expert worker process: Ctrl-C is the parent's, and one thread each."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; workers are terminated
     # one thread per worker (torch reads these when the expert first imports it; importing it here costs seconds)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -325,7 +326,7 @@ def _run_pool(config, expert, sched, handle, guard) -> None:
     same on every run and machine; a worker may wait for a slow job ahead of its own, which the window of
     jobs kept in flight (4 per worker) mostly hides."""
     results: queue.Queue = queue.Queue()
-    pool = mp.get_context("spawn").Pool(config.workers, initializer=_init_worker)
+    pool = mp.get_context("spawn").Pool(config.workers, initializer=init_worker)
     order: collections.deque[_Job] = collections.deque()  # jobs handed out and not yet handled (each is unique)
     arrived: dict[_Job, EpisodeRecord] = {}  # finished jobs waiting for their turn
     try:

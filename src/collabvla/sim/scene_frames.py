@@ -22,13 +22,14 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import signal
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from collabvla.data.keypoint_targets import box_centre
+from collabvla.sim.collect import init_worker
 from collabvla.sim.names import TASKS
 
 REACHES = 3  # reaches per scene
@@ -59,12 +60,6 @@ class SceneFramesConfig:
             raise ValueError(f"scenes and workers: expected >= 1, got {self.scenes} and {self.workers}")
 
 
-def box_centre(box, size: int) -> list[float]:
-    """A pixel box ``(x0, y0, x1, y1)`` of an ``size``-pixel image -> its centre ``[x, y, 1]`` in [-1, 1]."""
-    x0, y0, x1, y1 = box
-    return [(x0 + x1) / size - 1.0, (y0 + y1) / size - 1.0, 1.0]
-
-
 def reach_point(base, item: str, rng: np.random.Generator) -> np.ndarray:
     """A random point 1.5-10 cm beside the item and 1-12 cm above its top."""
     angle, radius = rng.uniform(0, 2 * np.pi), rng.uniform(0.015, 0.10)
@@ -91,11 +86,11 @@ def drive(env, subgoal, goal: np.ndarray, gripper: float, steps: int, record: bo
         boxes = base.object_boxes()
         if not record or step < 1 or subgoal.object not in boxes:
             continue
-        others = [box_centre(b, size) for n, b in boxes.items() if n not in (subgoal.object, subgoal.target)]
+        others = [[*box_centre(b, size), 1.0] for n, b in boxes.items() if n not in (subgoal.object, subgoal.target)]
         rows.append({
             "image": obs["image"],
-            "item": box_centre(boxes[subgoal.object], size),
-            "target": box_centre(boxes[subgoal.target], size) if subgoal.target in boxes else [0.0, 0.0, 0.0],
+            "item": [*box_centre(boxes[subgoal.object], size), 1.0],
+            "target": [*box_centre(boxes[subgoal.target], size), 1.0] if subgoal.target in boxes else [0.0, 0.0, 0.0],
             "others": (others + [[0.0, 0.0, 0.0]] * MAX_OTHERS)[:MAX_OTHERS],
         })
     return rows
@@ -132,12 +127,6 @@ def _job(args: tuple[str, list[int], int]) -> tuple[int, list[dict]]:
     return render_scenes(*args)
 
 
-def _init_worker() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; workers are terminated
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-
-
 def scene_frames(config: SceneFramesConfig, on_job: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
     """Render every family's scenes (``config.workers`` processes) into the file format's arrays, families in
     ``config.tasks`` order and scenes in seed order. ``on_job(scenes)`` is called as each job of scenes ends."""
@@ -155,7 +144,7 @@ def scene_frames(config: SceneFramesConfig, on_job: Callable[[int], None] | None
         for job in jobs:
             take(_job(job), job)
     else:
-        pool = mp.get_context("spawn").Pool(config.workers, initializer=_init_worker)
+        pool = mp.get_context("spawn").Pool(config.workers, initializer=init_worker)
         try:
             for job, result in zip(jobs, pool.imap(_job, jobs), strict=True):  # in order, whoever finishes first
                 take(result, job)
