@@ -2,8 +2,8 @@
 
 Run with the project's venv: ``.venv/bin/python scripts/check_lerobot_compat.py``. It
 
-1. writes two small synthetic datasets (frames as MP4 and as PNG in the parquet) plus the expected
-   arrays, with our writer;
+1. writes small synthetic datasets (frames as MP4 and as PNG in the parquet, and each again with a second,
+   wrist camera: ``observation.images.wrist``) plus the expected arrays, with our writer;
 2. makes sure a separate throwaway venv with ``lerobot[dataset]==0.6.1`` exists (default
    ``/work/lerobot_venv``; created when missing - lerobot 0.6 needs Python >= 3.12 and its own torch and
    torchvision, which must never enter the project's venv);
@@ -33,22 +33,30 @@ PYTHON_CANDIDATES = ("python3.13", "python3.12")
 
 # -- outer: the project's venv ----------------------------------------------------------------------------
 def write_samples(out: Path) -> list[Path]:
-    """Two datasets (mp4, png) of three synthetic episodes, with ``expected.npz`` beside each."""
+    """Four datasets (mp4, png; each with one camera and with a wrist camera too) of three synthetic episodes,
+    with ``expected.npz`` beside each."""
     import numpy as np
 
     from collabvla.data.lerobot_writer import LeRobotWriter, WriterConfig
     from collabvla.data.synthetic import make_record
 
     roots = []
-    for image_format in ("mp4", "png"):
-        root = out / f"collabvla_{image_format}"
+    for image_format, wrist in (("mp4", False), ("png", False), ("mp4", True), ("png", True)):
+        name = f"collabvla_{image_format}{'_wrist' if wrist else ''}"
+        root = out / name
         writer = LeRobotWriter(root, WriterConfig(image_format=image_format))
-        records = [make_record(seed=i, length=15 + 3 * i, image_size=64, instruction=f"task {i % 2}") for i in range(3)]
+        records = [
+            make_record(seed=i, length=15 + 3 * i, image_size=64, instruction=f"task {i % 2}", wrist_camera=wrist)
+            for i in range(3)
+        ]
         for r in records:
             writer.add_episode(r)
+        cameras = {"observation.images.front": [s.image for r in records for s in r.steps]}
+        if wrist:
+            cameras["observation.images.wrist"] = [s.wrist_image for r in records for s in r.steps]
         np.savez(
-            out / f"collabvla_{image_format}.expected.npz",
-            frames=np.concatenate([np.stack([s.image for s in r.steps]) for r in records]),
+            out / f"{name}.expected.npz",
+            **{f"frames/{key}": np.stack(frames) for key, frames in cameras.items()},
             action=np.concatenate([np.stack([s.action for s in r.steps]) for r in records]),
             state=np.concatenate([np.stack([s.proprio for s in r.steps]) for r in records]),
             plan=np.array([s.plan for r in records for s in r.steps]),
@@ -164,12 +172,15 @@ def inner(roots: list[Path]) -> int:
             if expected is None:
                 report(all(len(v) == len(ds) for v in frames.values()), f"{label}: decoded every frame")
                 continue
-            got = np.stack(frames[cams[0]])
-            diff = int(np.abs(got.astype(int) - expected["frames"].astype(int)).max())
-            report(
-                got.shape == expected["frames"].shape and diff <= 1,
-                f"{label}: every frame decodes, max abs pixel difference {diff} (<= 1 from float rounding)",
-            )
+            want_cams = sorted(k[len("frames/") :] for k in expected.files if k.startswith("frames/"))
+            report(sorted(cams) == want_cams, f"{label}: cameras {cams}, written {want_cams}")
+            for cam in want_cams:
+                got, want = np.stack(frames.get(cam) or [np.zeros(0)]), expected[f"frames/{cam}"]
+                diff = int(np.abs(got.astype(int) - want.astype(int)).max()) if got.shape == want.shape else -1
+                report(
+                    got.shape == want.shape and diff <= 1,
+                    f"{label}: every {cam} frame decodes, max abs pixel difference {diff} (<= 1 from float rounding)",
+                )
             report(np.array_equal(np.stack(actions), expected["action"]), f"{label}: actions exact")
             report(np.array_equal(np.stack(states), expected["state"]), f"{label}: proprio exact")
             report(

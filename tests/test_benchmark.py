@@ -57,15 +57,33 @@ def test_extra_stage_1_settings_follow_the_recipe_and_a_bad_one_fails_at_once(tm
     assert not (tmp_path / "c").exists()
 
 
+def dry_run_steps(out, capsys, *argv: str) -> dict[str, str]:
+    """``collabvla benchmark --dry-run --out OUT ARGV``'s printed steps: {step name: its command line}."""
+    from collabvla.cli import main
+
+    assert main(["benchmark", "--dry-run", "--out", str(out), *argv]) == 0
+    printed = capsys.readouterr().out
+    return {ln.split("]")[0].lstrip("["): ln for ln in printed.splitlines() if ln.startswith("[")}
+
+
+def test_a_gripper_camera_is_recorded_by_every_collection_and_read_from_stage_1_on(tmp_path, capsys):
+    """``--wrist-camera``: every demo collection records it, stage 1 builds its reader (stage 2 inherits it through
+    ``--init``), stage 0 does not read it; without it (the default) nothing names it."""
+    lines = dry_run_steps(tmp_path / "b", capsys, "--task", "put_carrot_on_plate", "--miss-demos", "2",
+                          "--wrist-camera")
+    for step in ("collect_mix", "collect_ambiguous", "collect_miss"):
+        assert "--wrist-camera" in lines[step]
+    assert "--set model.action_expert.wrist_camera=true" in lines["stage1"]
+    assert "wrist_camera" not in lines["stage0"] + lines["stage2"]
+    default = "".join(dry_run_steps(tmp_path / "b", capsys, "--task", "put_carrot_on_plate").values())
+    assert "wrist-camera" not in default and "wrist_camera" not in default
+
+
 def test_missed_grasp_demos_are_collected_for_the_pick_and_place_families_and_train_stages_1_and_2(tmp_path, capsys):
     """``--miss-demos N``: one more collection (the families whose expert can miss, never the drawer), read by
     stages 1 and 2 and not by stage 0; without it (the default) no such step runs."""
-    from collabvla.cli import main
-
     def dry_run(*argv: str) -> dict[str, str]:
-        assert main(["benchmark", "--dry-run", "--out", str(tmp_path / "b"), *argv]) == 0
-        out = capsys.readouterr().out
-        return {ln.split("]")[0].lstrip("["): ln for ln in out.splitlines() if ln.startswith("[")}
+        return dry_run_steps(tmp_path / "b", capsys, *argv)
 
     lines = dry_run("--task", "open_close_drawer", "put_carrot_on_plate", "--miss-demos", "5")
     miss = lines["collect_miss"]
@@ -80,12 +98,8 @@ def test_missed_grasp_demos_are_collected_for_the_pick_and_place_families_and_tr
 def test_scene_frames_are_rendered_for_the_pick_and_place_families_and_read_by_stage_1_only(tmp_path, capsys):
     """``--scene-frames N``: one ``collabvla scene-frames`` step (never the drawer) before stage 0, whose file
     stage 1 reads as ``data.keypoint_scenes``; without it (the default) no such step runs."""
-    from collabvla.cli import main
-
     def dry_run(*argv: str) -> dict[str, str]:
-        assert main(["benchmark", "--dry-run", "--out", str(tmp_path / "b"), *argv]) == 0
-        out = capsys.readouterr().out
-        return {ln.split("]")[0].lstrip("["): ln for ln in out.splitlines() if ln.startswith("[")}
+        return dry_run_steps(tmp_path / "b", capsys, *argv)
 
     lines = dry_run("--task", "open_close_drawer", "put_carrot_on_plate", "--scene-frames", "7", "--seed", "3")
     path = tmp_path / "b" / "data" / "scenes.npz"

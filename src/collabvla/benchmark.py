@@ -44,6 +44,8 @@ EVAL_SEED = 100_000  # evaluation episodes play seeds from here; collection uses
 AMBIGUOUS_SEED = 50_000  # the ambiguous demos' seeds (the mix demos start at 0)
 MISS_SEED = 60_000  # the missed-grasp demos' seeds (``--miss-demos``)
 SCENE_SEED = 70_000  # the scene frames' seeds (``--scene-frames``)
+WRIST_COLLECT_FLAGS = ("--wrist-camera",)  # --wrist-camera: what every collection adds
+WRIST_STAGE1_SETTINGS = ("--set", "model.action_expert.wrist_camera=true")  # and stage 1 (stage 2 by --init)
 SCENE_FRAMES_PER_SAMPLE = 8  # data.keypoint_scene_frames with --scene-frames (64 per step at batch 8)
 DEMO_VARIANTS = ("mix", "ambiguous")  # what `collect` records, one dataset folder each
 MISS_FOLDER = "miss"  # OUT/data/miss: ``mix`` demos whose first grasp of a subgoal misses and is made again
@@ -88,6 +90,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--miss-demos", type=non_negative_int, default=0, metavar="N",
         help="also collect N demos per pick-and-place family of a missed grasp and its recovery (`collect --fault "
         "miss --fault-fraction 1`, OUT/data/miss) and train stages 1 and 2 on them too (default 0: none)",
+    )
+    parser.add_argument(
+        "--wrist-camera", action="store_true",
+        help="also record a camera on the gripper (`collect --wrist-camera`) and give stages 1 and 2 a reader of its "
+        "frames (model.action_expert.wrist_camera=true); the evaluations then render it too",
     )
     parser.add_argument(
         "--scene-frames", type=non_negative_int, default=0, metavar="N",
@@ -138,18 +145,21 @@ def cli() -> list[str]:
     return [sys.executable, "-m", "collabvla.cli"]
 
 
-def collect_steps(out: Path, tasks: list[str], demos: int, workers: int, seed: int) -> list[Step]:
+def collect_steps(out: Path, tasks: list[str], demos: int, workers: int, seed: int,
+                  flags: tuple[str, ...] = ()) -> list[Step]:
     """``collabvla collect`` of every family, ``mix`` demos from ``seed`` and ``ambiguous`` ones from ``seed +
-    AMBIGUOUS_SEED``, into ``out/data/<variant>`` (resumed when a folder already holds episodes)."""
+    AMBIGUOUS_SEED``, into ``out/data/<variant>`` (resumed when a folder already holds episodes); ``flags``: more
+    collect flags (``--wrist-camera``)."""
     seeds = {"mix": seed, "ambiguous": seed + AMBIGUOUS_SEED}
-    return [collect_step(f"collect_{v}", out / "data" / v, tasks, v, demos, workers, seeds[v]) for v in DEMO_VARIANTS]
+    return [collect_step(f"collect_{v}", out / "data" / v, tasks, v, demos, workers, seeds[v], flags)
+            for v in DEMO_VARIANTS]
 
 
 def collect_step(name: str, folder: Path, tasks: list[str], variant: str, demos: int, workers: int, seed: int,
-                 fault: tuple[str, ...] = ()) -> Step:
-    """One ``collabvla collect`` into ``folder`` (``fault``: its fault flags), resumed when it already holds
-    episodes."""
-    cmd = cli() + ["collect", "--task", *tasks, "--variant", variant, *fault, "--episodes", str(demos),
+                 flags: tuple[str, ...] = ()) -> Step:
+    """One ``collabvla collect`` into ``folder`` (``flags``: its fault or camera flags), resumed when it already
+    holds episodes."""
+    cmd = cli() + ["collect", "--task", *tasks, "--variant", variant, *flags, "--episodes", str(demos),
                    "--workers", str(workers), "--out", str(folder), "--seed", str(seed), "--quiet"]
     return Step(name, tuple(cmd + (["--resume"] if dataset_roots(folder) else [])))
 
@@ -166,12 +176,13 @@ def miss_tasks(tasks: list[str]) -> list[str]:
     return [t for t in tasks if t in MISS_TASKS]
 
 
-def miss_step(out: Path, tasks: list[str], demos: int, workers: int, seed: int) -> Step:
+def miss_step(out: Path, tasks: list[str], demos: int, workers: int, seed: int, flags: tuple[str, ...] = ()) -> Step:
     """``collabvla collect --fault miss --fault-fraction 1`` of the pick-and-place families among ``tasks``: every
     demo's first grasp of one subgoal closes short of its item and the expert grasps again (docs/sim.md, "A
-    missed grasp and its recovery"); ``mix`` episodes from ``seed + MISS_SEED`` into ``out/data/miss``."""
+    missed grasp and its recovery"); ``mix`` episodes from ``seed + MISS_SEED`` into ``out/data/miss``; ``flags``:
+    more collect flags (``--wrist-camera``)."""
     return collect_step("collect_miss", out / "data" / MISS_FOLDER, miss_tasks(tasks), "mix", demos, workers,
-                        seed + MISS_SEED, fault=("--fault", "miss", "--fault-fraction", "1"))
+                        seed + MISS_SEED, ("--fault", "miss", "--fault-fraction", "1", *flags))
 
 
 def miss_roots(out: Path, tasks: list[str]) -> list[str]:
@@ -273,6 +284,9 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         return usage_error("collabvla benchmark", str(exc))
     extra_stage1 = [a for setting in args.stage1_settings for a in ("--set", setting)]
+    camera = WRIST_COLLECT_FLAGS if args.wrist_camera else ()  # collect flags of every demo collection
+    if args.wrist_camera:
+        extra_stage1 = [*WRIST_STAGE1_SETTINGS, *extra_stage1]
     misses = args.miss_demos if miss_tasks(tasks) else 0
     scenes = args.scene_frames if miss_tasks(tasks) else 0
     sizes = plan_sizes(args.minutes, args.demos, args.episodes)
@@ -286,6 +300,7 @@ def run(args: argparse.Namespace) -> int:
         f"episodes per family and variant; a {args.minutes:g}-minute budget on a quiet 2-core machine"
         + (f"; {misses} missed-grasp demos per pick-and-place family" if misses else "")
         + (f"; {scenes} scenes of scene frames per pick-and-place family" if scenes else "")
+        + ("; with a wrist camera" if args.wrist_camera else "")
     )
     roots = data_roots(out, tasks)  # stage 0 reads these; stages 1 and 2 also the missed-grasp demos
     policy_roots = roots + (miss_roots(out, tasks) if misses else [])
@@ -293,8 +308,8 @@ def run(args: argparse.Namespace) -> int:
     stage_steps = sizes["steps"]
     checkpoints = {"collabvla": out / "stage2" / "model", "no_ask": out / "models" / "no_ask"}
     steps.execute([
-        *collect_steps(out, tasks, sizes["demos"], args.workers, args.seed),
-        *([miss_step(out, tasks, misses, args.workers, args.seed)] if misses else []),
+        *collect_steps(out, tasks, sizes["demos"], args.workers, args.seed, camera),
+        *([miss_step(out, tasks, misses, args.workers, args.seed, camera)] if misses else []),
         *([scene_frames_step(out, tasks, scenes, args.workers, args.seed)] if scenes else []),
         stage_step("stage0", 0, out / "stage0", stage_steps[0], threads, args.seed, stage0_args(roots)),
         stage_step("stage1", 1, out / "stage1", stage_steps[1], threads, args.seed,

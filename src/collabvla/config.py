@@ -159,6 +159,13 @@ class ActionExpertConfig:
     # teacher-forced one in training, the decoded one at inference, so the reader can tell which subgoal of a
     # long-horizon instruction is the current one (the reflection names it: "Step 2 of 2: reach the green spoon").
     goal_reader_reflection: bool = False
+    # The conv memory also reads a wrist camera's frame (our addition, off by default; action_expert.py): a second
+    # conv reader of its own (goal-FiLMed like the first), whose keypoints, marked by a learned code, join the
+    # memory beside the policy camera's. From the gripper the item's offset to the fingers is what the frame
+    # shows, the quantity a delta action needs, where the policy camera's reader loses the item as the arm comes
+    # near it (docs/benchmark.md, "How the grasps fail"). Samples then carry ``wrist_image``
+    # (``collabvla collect --wrist-camera``, ``sim.make(..., wrist_camera=True)``).
+    wrist_camera: bool = False
     # L_diff leaves the keypoints L_kp labels (0 and 1: the subgoal's object and target) alone (our addition, off by
     # default; action_expert.py): the DiT reads them detached, so only L_kp places them, while L_diff still trains
     # the reader's other keypoints and its trunk (docs/benchmark.md, "A reader trained alone" fits 1.3 px against the
@@ -174,6 +181,9 @@ class ActionExpertConfig:
                               "(action_expert.goal_reader=true)")
         if self.first_frame and (not self.observation_memory or self.observation_encoder != "conv"):
             raise ConfigError("action_expert.first_frame: needs the conv observation memory "
+                              "(action_expert.observation_memory=true, action_expert.observation_encoder=conv)")
+        if self.wrist_camera and (not self.observation_memory or self.observation_encoder != "conv"):
+            raise ConfigError("action_expert.wrist_camera: needs the conv observation memory "
                               "(action_expert.observation_memory=true, action_expert.observation_encoder=conv)")
         if not 0.0 <= self.now_keypoint_dropout < 1.0:
             raise ConfigError(f"action_expert.now_keypoint_dropout: expected a value in [0, 1), got "

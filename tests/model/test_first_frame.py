@@ -81,9 +81,9 @@ def test_the_policy_remembers_the_episodes_first_frame(model, monkeypatch):
     seen: list[torch.Tensor] = []
     real = model.observation_input
 
-    def spy(pixels, patches, first=None):
+    def spy(pixels, patches, first=None, wrist=None):
         seen.append(first.clone())
-        return real(pixels, patches, first)
+        return real(pixels, patches, first, wrist)
 
     monkeypatch.setattr(model, "observation_input", spy)
     rng = np.random.default_rng(2)

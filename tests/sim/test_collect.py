@@ -174,6 +174,110 @@ def test_collect_real_expert_episode_reads_back(tmp_path):
     assert np.isfinite(ep.columns["action"]).all() and ep.columns["plan"][0]
 
 
+def wrist_expert(task: str, variant: str, seed: int, image_size: int = 64, wrist_camera: bool = False):
+    """A stand-in that records the wrist camera when asked (as ``run_expert(wrist_camera=True)``)."""
+    return make_record(
+        seed=seed,
+        length=5,
+        image_size=image_size,
+        task=task,
+        variant=variant,
+        instruction=f"{task} #{seed}",
+        wrist_camera=wrist_camera,
+    )
+
+
+def test_wrist_camera_is_passed_only_when_set_and_written(tmp_path):
+    calls = []
+
+    def expert(task, variant, seed, **kwargs):
+        calls.append(kwargs)
+        return wrist_expert(task, variant, seed, **kwargs)
+
+    report = collect(_config(tmp_path, tasks=("stack_block",), episodes=2, wrist_camera=True), expert, progress=False)
+    assert report.ok and calls == [{"image_size": 32, "wrist_camera": True}] * 2
+    ds = LeRobotEpisodes(tmp_path / "demos")
+    assert ds.camera_keys == ["observation.images.front", "observation.images.wrist"]
+    assert ds[1].frames["observation.images.wrist"].shape == (5, 32, 32, 3)
+    calls.clear()
+    collect(_config(tmp_path / "b", tasks=("stack_block",), episodes=1), expert, progress=False)
+    assert calls == [{"image_size": 32}]  # off: an expert function without the keyword keeps working
+    assert LeRobotEpisodes(tmp_path / "b" / "demos").camera_keys == ["observation.images.front"]
+
+
+@pytest.mark.parametrize("wrist_first", [True, False])
+def test_resume_with_another_camera_set_fails_before_playing(tmp_path, capsys, wrist_first):
+    out = tmp_path / "demos"
+    collect(
+        _config(tmp_path, tasks=("stack_block",), episodes=1, wrist_camera=wrist_first), wrist_expert, progress=False
+    )
+    calls = []
+
+    def expert(task, variant, seed, **kwargs):
+        calls.append(seed)
+        return wrist_expert(task, variant, seed, **kwargs)
+
+    config = _config(tmp_path, tasks=("stack_block",), episodes=2, resume=True, wrist_camera=not wrist_first)
+    with pytest.raises(ValueError, match="wrist camera .*--wrist-camera") as err:
+        collect(config, expert, progress=False)
+    assert str(out) in str(err.value) and not calls
+    # the CLI says so in one line (before any expert runs: none is made here)
+    argv = [
+        "collect",
+        "--task",
+        "stack_block",
+        "--variant",
+        "basic",
+        "--episodes",
+        "2",
+        "--out",
+        str(out),
+        "--resume",
+        "--quiet",
+        *(["--wrist-camera"] if not wrist_first else []),
+    ]
+    assert cli_main(argv) == 2
+    err_text = capsys.readouterr().err
+    assert "observation.images.wrist" in err_text and len(err_text.strip().splitlines()) == 1
+    assert len(LeRobotEpisodes(out)) == 1
+
+
+@pytest.mark.slow
+def test_collect_real_expert_episode_with_wrist_camera(tmp_path):
+    """One real Panda episode with the wrist camera through the CLI: both cameras read back, and differ."""
+    code = cli_main(
+        [
+            "collect",
+            "--task",
+            "put_carrot_on_plate",
+            "--variant",
+            "basic",
+            "--episodes",
+            "1",
+            "--out",
+            str(tmp_path / "real"),
+            "--image-size",
+            "32",
+            "--quiet",
+            "--max-failures",
+            "2",
+            "--wrist-camera",
+        ]
+    )
+    assert code == 0
+    ep = LeRobotEpisodes(tmp_path / "real")[0]
+    front, wrist = ep.frames["observation.images.front"], ep.frames["observation.images.wrist"]
+    assert front.shape == wrist.shape == (ep.length, 32, 32, 3)
+    assert np.abs(front.astype(int) - wrist.astype(int)).mean() > 5  # another view, not a copy
+    assert wrist.std() > 5  # not a blank frame
+    from collabvla.data.demos import load_demos
+
+    proprio_dim = int(ep.columns["observation.state"].shape[1])
+    demo = load_demos([tmp_path / "real"], 32, proprio_dim, 4, wrist_camera=True)[0][0]
+    np.testing.assert_array_equal(demo.wrist_frames, wrist)
+    np.testing.assert_array_equal(demo.frames, front)
+
+
 def slow_expert(task: str, variant: str, seed: int, image_size: int = 64):
     import time
 

@@ -148,3 +148,30 @@ def test_run_expert_record(envs):
     assert rec.meta()["length"] == len(rec.steps)
     again = run_expert("put_spoon_on_cloth", "ambiguous", seed=1, image_size=64)
     np.testing.assert_array_equal(np.stack([s.action for s in rec.steps]), np.stack([s.action for s in again.steps]))
+
+
+@pytest.mark.parametrize("task", ["put_carrot_on_plate", "pick_item"])  # one family per robot
+def test_a_wrist_camera_looks_down_at_the_table_under_the_gripper(task):
+    """``wrist_camera=True``: one more frame, the policy camera's size, from the gripper; the policy camera's frame
+    is the same as without it; a step moves the view with the arm. Fetch renders no stock camera of its own."""
+    import sapien
+
+    env = sim.make(task, variant="basic", seed=3, image_size=64, wrist_camera=True)
+    plain = sim.make(task, variant="basic", seed=3, image_size=64)
+    try:
+        obs, _ = env.reset()
+        ref, _ = plain.reset()
+        assert set(obs) == {"image", "proprio", "instruction", "wrist_image"} and "wrist_image" not in ref
+        assert env.observation_space["wrist_image"].shape == obs["wrist_image"].shape == (64, 64, 3)
+        assert np.array_equal(obs["image"], ref["image"])
+        assert list(env.unwrapped._sensors) == ["policy_camera", "wrist_camera"]
+        camera = env.unwrapped._sensors["wrist_camera"].camera.global_pose
+        view = sapien.Pose(p=camera.p[0].numpy(), q=camera.q[0].numpy()).to_transformation_matrix()[:3, 0]
+        assert view[2] < -0.9  # SAPIEN cameras look along their x axis: here nearly straight down
+        before = obs["wrist_image"]
+        for _ in range(3):
+            obs, *_ = env.step(np.array([0.5, 0.5, 0.0, 1.0], np.float32))
+        assert np.abs(obs["wrist_image"].astype(int) - before).mean() > 1
+    finally:
+        env.close()
+        plain.close()

@@ -63,6 +63,9 @@ class Demo:
     # (T,) int: failures of the frame's subgoal noticed before it ("drop2": 1 after the first drop, 2 after the
     # second); None when the dataset does not say (zero everywhere)
     failures: np.ndarray | None = None
+    # (T, S, S, 3) uint8: the wrist camera's frames (``observation.images.wrist``), resized as ``frames``; only
+    # with ``load_demos(wrist_camera=True)``, else None
+    wrist_frames: np.ndarray | None = None
 
     @property
     def length(self) -> int:
@@ -282,6 +285,11 @@ def open_dataset(root: str | Path) -> tuple[LeRobotEpisodes, tuple[Episode, ...]
     return _decoded(_dataset_stamp(Path(root)))
 
 
+def main_camera(camera_keys: list[str]) -> str:
+    """The camera whose frames a demo is made of: the first one that is not the wrist camera (or the only one)."""
+    return next((k for k in camera_keys if k != L.WRIST_KEY), camera_keys[0])
+
+
 def _strings(episode: Episode, key: str, default: str) -> list[str]:
     col = episode.columns.get(key)
     if col is None:
@@ -332,6 +340,7 @@ def load_demos(
     camera: str | None = None,
     stats: dict[str, NormStats] | None = None,
     proprio_normalization: str = "min_max",
+    wrist_camera: bool = False,
 ) -> tuple[list[Demo], dict[str, NormStats]]:
     """Every episode of ``roots`` as ``Demo``s, normalised with the statistics pooled over the roots, or with
     ``stats`` (``{"action", "proprio"}``) when given: a trained model's own, so that a subset of its training data
@@ -341,8 +350,14 @@ def load_demos(
     are computed here, ``"min_max"`` (pooled exactly from the datasets' statistics) or ``"quantile"`` (the 1st and
     99th percentiles of every frame of ``roots`` together, ``NormStats.from_samples``). Actions always use min/max.
 
+    ``camera``: the camera feature whose frames are ``Demo.frames``; when None (or not in a dataset), the dataset's
+    first camera other than the wrist camera (so a dataset that also records the wrist gives the same frames).
+    ``wrist_camera``: also read the wrist camera (``observation.images.wrist``, ``collabvla collect --wrist-camera``)
+    into ``Demo.wrist_frames``, resized as the frames.
+
     Raises ``ValueError`` naming the dataset and the field when its action or proprio size differs from the
-    config's (``config.action_dim`` / ``config.proprio_dim``) or it has no camera.
+    config's (``config.action_dim`` / ``config.proprio_dim``), it has no camera, or ``wrist_camera`` is set and it
+    has no wrist camera.
     """
     opened = [(root, *open_dataset(root)) for root in roots]
     for root, ds, _ in opened:
@@ -358,6 +373,11 @@ def load_demos(
             )
         if not ds.camera_keys:
             raise ValueError(f"{root}: no camera feature (dtype video or image) in meta/info.json")
+        if wrist_camera and L.WRIST_KEY not in ds.camera_keys:
+            raise ValueError(
+                f"{root}: no wrist camera feature '{L.WRIST_KEY}' in meta/info.json (cameras: "
+                f"{', '.join(ds.camera_keys)}); collect the dataset with `collabvla collect --wrist-camera`"
+            )
     if proprio_normalization not in NORM_MODES:
         raise ValueError(f"proprio_normalization: expected one of {NORM_MODES}, got {proprio_normalization!r}")
     pooled = data_norm_stats(roots)
@@ -373,10 +393,11 @@ def load_demos(
         pooled = {"action": stats["action"], "proprio": stats["proprio"]}
     demos: list[Demo] = []
     for root, ds, episodes in opened:
-        cam = camera if camera in ds.camera_keys else ds.camera_keys[0]
+        cam = camera if camera in ds.camera_keys else main_camera(ds.camera_keys)
         for ep in episodes:
             raw = ep.frames[cam]
             frames = resize_frames(raw, image_size)
+            wrist = resize_frames(ep.frames[L.WRIST_KEY], image_size) if wrist_camera else None
             actions_raw = np.asarray(ep.columns[ds.action_key], dtype=np.float32).reshape(ep.length, -1)
             proprio_raw = np.asarray(ep.columns[ds.state_key], dtype=np.float32).reshape(ep.length, -1)
             boxes = None
@@ -409,6 +430,7 @@ def load_demos(
                     boxes=boxes,
                     fault=(ep.sidecar or {}).get("fault"),
                     failures=_failures(ep),
+                    wrist_frames=wrist,
                 )
             )
     return demos, pooled

@@ -10,7 +10,9 @@ Read off lerobot 0.6.1 (``lerobot/datasets/utils.py``, ``feature_utils.py``); se
                                         collabvla/variant, collabvla/seed, collabvla/success,
                                         collabvla/subgoal_fraction)
     data/chunk-XXX/file-YYY.parquet     one row per frame, columns exactly the non-video features
-    videos/<camera key>/chunk-XXX/file-YYY.mp4   camera streams (``dtype: "video"``)
+    videos/<camera key>/chunk-XXX/file-YYY.mp4   camera streams (``dtype: "video"``), one folder per camera:
+                                        observation.images.front, and observation.images.wrist when the
+                                        episodes carry the wrist camera (``collabvla collect --wrist-camera``)
     meta/scripts/episode_NNNNNN.json    ours: the hidden script, episode meta and object boxes
 """
 
@@ -44,6 +46,7 @@ DEFAULT_FEATURES: dict[str, dict[str, Any]] = {
 
 # our feature keys
 CAMERA_KEY_PREFIX = "observation.images."
+WRIST_CAMERA = "wrist"  # the camera on the gripper (``StepRecord.wrist_image``), beside the writer's main camera
 STATE_KEY = "observation.state"  # proprioception p^t
 ACTION_KEY = "action"
 # per-frame training annotations from the scripted experts (string/int/bool columns)
@@ -74,6 +77,14 @@ KNOWN_DTYPES = NUMERIC_DTYPES | VISUAL_DTYPES | {"string"}
 def chunk_and_file(index: int, chunks_size: int = CHUNKS_SIZE) -> dict[str, int]:
     """Our files hold one episode each: episode ``index`` lives in chunk ``index // chunks_size``."""
     return {"chunk_index": index // chunks_size, "file_index": index % chunks_size}
+
+
+def camera_key(camera: str) -> str:
+    """The feature key of camera ``camera``: ``observation.images.<camera>``."""
+    return CAMERA_KEY_PREFIX + camera
+
+
+WRIST_KEY = camera_key(WRIST_CAMERA)  # "observation.images.wrist"
 
 
 def camera_feature(dtype: str, height: int, width: int, video_info: dict[str, Any] | None = None) -> dict:

@@ -1,6 +1,10 @@
 """Writes Collab-Sim ``EpisodeRecord``s as a LeRobot v3.0 dataset, one finished episode at a time.
 
-Design (docs/data.md, "Crash safety"): every episode gets its own data parquet (and MP4), at
+Cameras: the steps' ``image`` is the main camera, ``observation.images.<WriterConfig.camera>``; when the steps
+also carry ``wrist_image`` (``collabvla collect --wrist-camera``) it is a second camera,
+``observation.images.wrist``, stored the same way. A dataset's camera set is fixed by its first episode.
+
+Design (docs/data.md, "Crash safety"): every episode gets its own data parquet (and MP4 per camera), at
 ``chunk = index // 1000, file = index % 1000`` - a valid v3 layout, since LeRobot locates each episode's
 rows and frames through ``meta/episodes``. After an episode's files are in place, ``meta/episodes``,
 ``meta/tasks.parquet``, ``meta/stats.json`` and ``meta/info.json`` are rewritten, every file through a
@@ -46,10 +50,17 @@ class WriterConfig:
             raise ValueError(f"image_format: expected 'mp4' or 'png', got {self.image_format!r}")
         if not self.camera or "/" in self.camera:
             raise ValueError(f"camera: expected a non-empty name without '/', got {self.camera!r}")
+        if self.camera == L.WRIST_CAMERA:
+            raise ValueError(f"camera: {L.WRIST_CAMERA!r} is the wrist camera's name (StepRecord.wrist_image)")
 
     @property
     def camera_key(self) -> str:
-        return L.CAMERA_KEY_PREFIX + self.camera
+        return L.camera_key(self.camera)
+
+    @property
+    def camera_fields(self) -> dict[str, str]:
+        """``StepRecord`` frame field -> the camera feature key it is written as (the main camera first)."""
+        return {"image": self.camera_key, "wrist_image": L.WRIST_KEY}
 
 
 class LeRobotWriter:
@@ -76,6 +87,13 @@ class LeRobotWriter:
     @property
     def num_frames(self) -> int:
         return int(self._episodes[-1]["dataset_to_index"]) if self._episodes else 0
+
+    @property
+    def camera_keys(self) -> list[str]:
+        """The dataset's camera feature keys (fixed by its first episode; empty before it)."""
+        if self._info is None:
+            return []
+        return [k for k, ft in self._info["features"].items() if ft["dtype"] in L.VISUAL_DTYPES]
 
     def episode_rows(self) -> list[dict[str, Any]]:
         """meta/episodes rows written so far (with our ``collabvla/*`` columns: family, variant, seed...)."""
@@ -117,8 +135,7 @@ class LeRobotWriter:
         start = self.num_frames
         fps = self._info["fps"]
         task_index = self._tasks.setdefault(record.instruction, len(self._tasks))
-        frames = arrays.pop("frames")
-        key = self.config.camera_key
+        cameras = self._cameras(arrays)  # camera key -> (T, H, W, 3) frames
 
         columns: dict[str, pa.Array] = {}
         frame_index = np.arange(length, dtype=np.int64)
@@ -136,10 +153,11 @@ class LeRobotWriter:
         columns[L.QUESTION_KEY] = pa.array([s.question or "" for s in record.steps], pa.string())
         columns[L.ANSWER_KEY] = pa.array([s.answer or "" for s in record.steps], pa.string())
         if self.config.image_format == "png":
-            columns[key] = pa.array(
-                [{"bytes": _png_bytes(f), "path": None} for f in frames],
-                pa.struct([("bytes", pa.binary()), ("path", pa.string())]),
-            )
+            for key, frames in cameras.items():
+                columns[key] = pa.array(
+                    [{"bytes": _png_bytes(f), "path": None} for f in frames],
+                    pa.struct([("bytes", pa.binary()), ("path", pa.string())]),
+                )
         table = pa.table({name: columns[name] for name in self._data_columns()})
 
         data_path = self.root / L.DATA_PATH.format(**cf)
@@ -156,13 +174,14 @@ class LeRobotWriter:
             "dataset_to_index": start + length,
         }
         if self.config.image_format == "mp4":
-            video_path = self.root / L.VIDEO_PATH.format(video_key=key, **cf)
-            atomic_write(video_path, lambda tmp: encode_video(tmp, frames, fps), fsync=True)
-            placed.append(video_path)
-            row[f"videos/{key}/chunk_index"] = cf["chunk_index"]
-            row[f"videos/{key}/file_index"] = cf["file_index"]
-            row[f"videos/{key}/from_timestamp"] = 0.0
-            row[f"videos/{key}/to_timestamp"] = length / fps
+            for key, frames in cameras.items():
+                video_path = self.root / L.VIDEO_PATH.format(video_key=key, **cf)
+                atomic_write(video_path, lambda tmp, frames=frames: encode_video(tmp, frames, fps), fsync=True)
+                placed.append(video_path)
+                row[f"videos/{key}/chunk_index"] = cf["chunk_index"]
+                row[f"videos/{key}/file_index"] = cf["file_index"]
+                row[f"videos/{key}/from_timestamp"] = 0.0
+                row[f"videos/{key}/to_timestamp"] = length / fps
         row["meta/episodes/chunk_index"] = 0
         row["meta/episodes/file_index"] = 0
         row.update(
@@ -196,9 +215,13 @@ class LeRobotWriter:
             L.ACTION_KEY: feature_stats(arrays[L.ACTION_KEY]),
             L.SUBGOAL_KEY: feature_stats(arrays[L.SUBGOAL_KEY]),
             L.ASK_KEY: feature_stats(arrays[L.ASK_KEY]),
-            key: image_stats(frames),
+            **{key: image_stats(frames) for key, frames in cameras.items()},
         }
         return row, stats
+
+    def _cameras(self, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The episode's frames per camera feature key, for the frame fields ``arrays`` holds."""
+        return {key: arrays[name] for name, key in self.config.camera_fields.items() if name in arrays}
 
     def _data_columns(self) -> list[str]:
         assert self._info is not None
@@ -234,20 +257,7 @@ class LeRobotWriter:
         atomic_write_json(self.root / L.INFO_PATH, info, indent=2, end="\n", fsync=True)
 
     def _new_info(self, record: EpisodeRecord, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
-        height, width = arrays["frames"].shape[1:3]
         cam_dtype = "video" if self.config.image_format == "mp4" else "image"
-        video_info = None
-        if cam_dtype == "video":
-            video_info = {
-                "video.height": int(height),
-                "video.width": int(width),
-                "video.codec": "h264",
-                "video.pix_fmt": "rgb24",
-                "video.is_depth_map": False,
-                "video.fps": int(record.fps),
-                "video.channels": 3,
-                "has_audio": False,
-            }
         features: dict[str, Any] = json.loads(json.dumps(L.DEFAULT_FEATURES))
         features[L.STATE_KEY] = {"dtype": "float32", "shape": [arrays[L.STATE_KEY].shape[1]], "names": None}
         features[L.ACTION_KEY] = {"dtype": "float32", "shape": [arrays[L.ACTION_KEY].shape[1]], "names": None}
@@ -256,7 +266,21 @@ class LeRobotWriter:
         features[L.ASK_KEY] = {"dtype": "bool", "shape": [1], "names": None}
         features[L.QUESTION_KEY] = {"dtype": "string", "shape": [1], "names": None}
         features[L.ANSWER_KEY] = {"dtype": "string", "shape": [1], "names": None}
-        features[self.config.camera_key] = L.camera_feature(cam_dtype, int(height), int(width), video_info)
+        for key, frames in self._cameras(arrays).items():
+            height, width = frames.shape[1:3]
+            video_info = None
+            if cam_dtype == "video":
+                video_info = {
+                    "video.height": int(height),
+                    "video.width": int(width),
+                    "video.codec": "h264",
+                    "video.pix_fmt": "rgb24",
+                    "video.is_depth_map": False,
+                    "video.fps": int(record.fps),
+                    "video.channels": 3,
+                    "has_audio": False,
+                }
+            features[key] = L.camera_feature(cam_dtype, int(height), int(width), video_info)
         return {
             "codebase_version": L.CODEBASE_VERSION,
             "robot_type": record.robot,
@@ -276,18 +300,30 @@ class LeRobotWriter:
     def _check_compatible(self, record: EpisodeRecord, arrays: dict[str, np.ndarray]) -> None:
         assert self._info is not None
         features = self._info["features"]
-        expected = {
-            "frames": tuple(features[self.config.camera_key]["shape"]),
-            L.STATE_KEY: tuple(features[L.STATE_KEY]["shape"]),
-            L.ACTION_KEY: tuple(features[L.ACTION_KEY]["shape"]),
-        }
+        cameras = self.camera_keys
+        fields = self.config.camera_fields  # step field -> camera key
+        for name, key in fields.items():
+            if (name in arrays) != (key in cameras):
+                what = (
+                    f"this episode records camera {key!r}, the dataset at {self.root} does not"
+                    if name in arrays
+                    else f"missing, but the dataset at {self.root} records camera {key!r} at every frame"
+                )
+                raise ValueError(
+                    f"EpisodeRecord.steps[*].{name}: {what} (its cameras: {', '.join(cameras)}); a dataset keeps the "
+                    "cameras of its first episode: write this episode to another folder"
+                )
+        expected = {name: tuple(features[fields[name]]["shape"]) for name in fields if name in arrays}
+        expected[L.STATE_KEY] = tuple(features[L.STATE_KEY]["shape"])
+        expected[L.ACTION_KEY] = tuple(features[L.ACTION_KEY]["shape"])
         for name, shape in expected.items():
             got = arrays[name].shape[1:]
             if got != shape:
-                field = {"frames": "image", L.STATE_KEY: "proprio", L.ACTION_KEY: "action"}[name]
+                field = {L.STATE_KEY: "proprio", L.ACTION_KEY: "action"}.get(name, name)
+                other = "image size" if name in fields else "embodiment"
                 raise ValueError(
                     f"EpisodeRecord.steps[*].{field}: shape {got} differs from this dataset's {shape} "
-                    f"({self.root}); write another embodiment to another folder"
+                    f"({self.root}); write another {other} to another folder"
                 )
         if int(record.fps) != self._info["fps"]:
             raise ValueError(f"EpisodeRecord.fps: {record.fps} differs from this dataset's {self._info['fps']}")
@@ -299,11 +335,15 @@ class LeRobotWriter:
         if not info_path.exists():
             raise FileNotFoundError(f"{info_path}: missing; cannot resume this folder")
         info = json.loads(info_path.read_text())
-        key = self.config.camera_key
         want = "video" if self.config.image_format == "mp4" else "image"
-        got = info.get("features", {}).get(key, {}).get("dtype")
-        if got != want:
-            raise ValueError(f"{info_path}: field {key!r}: dataset stores frames as {got!r}, this writer as {want!r}")
+        features = info.get("features", {})
+        cameras = [k for k, ft in features.items() if ft.get("dtype") in L.VISUAL_DTYPES]
+        for key in dict.fromkeys([self.config.camera_key, *cameras]):  # the main camera, then every other
+            got = features.get(key, {}).get("dtype")
+            if got != want:
+                raise ValueError(
+                    f"{info_path}: field {key!r}: dataset stores frames as {got!r}, this writer as {want!r}"
+                )
         self._info = info
         remove_temp_files(self.root)
         if episodes_path.exists():
@@ -331,12 +371,13 @@ class LeRobotWriter:
         """Delete data/video/script files of episodes that meta/episodes does not list."""
         assert self._info is not None
         n = self.num_episodes
+        video_keys = [k for k, ft in self._info["features"].items() if ft["dtype"] == "video"]
         keep = set()
         for i in range(n):
             cf = L.chunk_and_file(i, self._info["chunks_size"])
             keep.add(self.root / L.DATA_PATH.format(**cf))
             keep.add(self.root / L.SCRIPT_PATH.format(episode_index=i))
-            keep.add(self.root / L.VIDEO_PATH.format(video_key=self.config.camera_key, **cf))
+            keep.update(self.root / L.VIDEO_PATH.format(video_key=key, **cf) for key in video_keys)
         candidates = [
             *(self.root / "data").glob("chunk-*/file-*.parquet"),
             *(self.root / "videos").glob("*/chunk-*/file-*.mp4"),
@@ -354,7 +395,8 @@ def _png_bytes(frame: np.ndarray) -> bytes:
 
 
 def _episode_arrays(record: EpisodeRecord) -> dict[str, np.ndarray]:
-    """The per-step arrays of ``record``, validated (ValueError naming the step and field)."""
+    """The per-step arrays of ``record``, validated (ValueError naming the step and field): ``image`` and, when the
+    steps carry it, ``wrist_image`` (T, H, W, 3) uint8, then the feature arrays."""
     if not isinstance(record, EpisodeRecord):
         raise ValueError(f"record: expected an EpisodeRecord, got {type(record).__name__}")
     if not record.steps:
@@ -363,20 +405,15 @@ def _episode_arrays(record: EpisodeRecord) -> dict[str, np.ndarray]:
         raise ValueError("EpisodeRecord.instruction: expected a non-empty string")
     if int(record.fps) <= 0:
         raise ValueError(f"EpisodeRecord.fps: expected a positive integer, got {record.fps}")
+    arrays = {"image": _frames(record, "image")}
+    if any(s.wrist_image is not None for s in record.steps):
+        arrays["wrist_image"] = _frames(record, "wrist_image")
     first = record.steps[0]
-    image_shape = np.shape(first.image)
-    if len(image_shape) != 3 or image_shape[2] != 3:
-        raise ValueError(f"EpisodeRecord.steps[0].image: expected (H, W, 3), got {image_shape}")
     dims = {"proprio": np.shape(first.proprio), "action": np.shape(first.action)}
     for name, shape in dims.items():
         if len(shape) != 1 or shape[0] == 0:
             raise ValueError(f"EpisodeRecord.steps[0].{name}: expected a non-empty 1-D array, got shape {shape}")
     for i, s in enumerate(record.steps):
-        image = np.asarray(s.image)
-        if image.shape != image_shape or image.dtype != np.uint8:
-            raise ValueError(
-                f"EpisodeRecord.steps[{i}].image: expected {image_shape} uint8, got {image.shape} {image.dtype}"
-            )
         for name, shape in dims.items():
             value = np.asarray(getattr(s, name))
             if value.shape != shape:
@@ -386,9 +423,30 @@ def _episode_arrays(record: EpisodeRecord) -> dict[str, np.ndarray]:
         if not isinstance(s.plan, str):
             raise ValueError(f"EpisodeRecord.steps[{i}].plan: expected a string, got {type(s.plan).__name__}")
     return {
-        "frames": np.stack([np.asarray(s.image) for s in record.steps]),
+        **arrays,
         L.STATE_KEY: np.stack([np.asarray(s.proprio, dtype=np.float32) for s in record.steps]),
         L.ACTION_KEY: np.stack([np.asarray(s.action, dtype=np.float32) for s in record.steps]),
         L.SUBGOAL_KEY: np.array([int(s.subgoal_index) for s in record.steps], dtype=np.int64),
         L.ASK_KEY: np.array([bool(s.ask) for s in record.steps], dtype=bool),
     }
+
+
+def _frames(record: EpisodeRecord, name: str) -> np.ndarray:
+    """The camera frames of step field ``name`` (``image``, ``wrist_image``), (T, H, W, 3) uint8: every step must
+    have one, of step 0's shape (ValueError naming the step and field)."""
+    values = [getattr(s, name) for s in record.steps]
+    if any(v is None for v in values):
+        i = next(t for t, v in enumerate(values) if v is None)
+        j = next((t for t, v in enumerate(values) if v is not None), None)
+        also = "" if j is None else f" while steps[{j}] has one (a camera is recorded at every step or at none)"
+        raise ValueError(f"EpisodeRecord.steps[{i}].{name}: missing (None){also}")
+    shape = np.shape(values[0])
+    if len(shape) != 3 or shape[2] != 3:
+        raise ValueError(f"EpisodeRecord.steps[0].{name}: expected (H, W, 3), got {shape}")
+    for i, value in enumerate(values):
+        image = np.asarray(value)
+        if image.shape != shape or image.dtype != np.uint8:
+            raise ValueError(
+                f"EpisodeRecord.steps[{i}].{name}: expected {shape} uint8, got {image.shape} {image.dtype}"
+            )
+    return np.stack([np.asarray(v) for v in values])

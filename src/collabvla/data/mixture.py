@@ -98,6 +98,7 @@ class StageDataset(torch.utils.data.Dataset):
         self.source_counts: dict[str, int] = dict(sorted(Counter(r.source for r in recipes).items()))
         self.chunk_size, self.image_size = config.chunk_size, config.image_size
         self.first_frame = config.action_expert.first_frame  # samples carry their episode's first frame
+        self.wrist = config.action_expert.wrist_camera  # samples carry their step's wrist frame
         self.reader_reflection = config.action_expert.goal_reader_reflection  # extra frames' goals: + a rationale
         self.proprio_dim, self.action_dim = config.proprio_dim, config.action_dim
 
@@ -153,8 +154,11 @@ class StageDataset(torch.utils.data.Dataset):
         # shuffled or foreign [PAST] frames, perturbed goals) and their chunks may be perturbed
         imitate = self.stage == 1 or r.source == "manipulation"
         first = demo.frames[0] if self.first_frame else None
-        if imitate and self.image_shift:  # one shift for the sample's frames: one camera
+        wrist = self.wrist_frame(demo, r.t)
+        if imitate and self.image_shift:  # one shift for the sample's frames of one camera, another for the wrist's
             image, past, first = random_shift([image, past, first], self.image_shift)
+            if wrist is not None:
+                (wrist,) = random_shift([wrist], self.image_shift)
         chunk = demo.action_chunk(r.t, self.chunk_size)
         if r.actions == "perturbed":
             chunk = R.perturb_actions(chunk, r.noise_seed)
@@ -167,6 +171,7 @@ class StageDataset(torch.utils.data.Dataset):
             goal_text=r.goal_text,
             past_image=past,
             first_image=first,
+            wrist_image=wrist,
             goal_images=goal_images,
             human_tip=r.human_tip,
             reflection=r.reflection,
@@ -177,17 +182,29 @@ class StageDataset(torch.utils.data.Dataset):
             keypoint_frames=scenes,
         )
 
-    def extra_frames(self) -> tuple[np.ndarray, ...]:
+    def wrist_frame(self, demo: Demo, t: int) -> np.ndarray | None:
+        """The wrist camera's frame ``t`` of ``demo`` when the config reads one (``action_expert.wrist_camera``;
+        ``load_demos(wrist_camera=True)`` loaded them), else None."""
+        if not self.wrist:
+            return None
+        if demo.wrist_frames is None:
+            raise ValueError(f"demo {demo.key}: action_expert.wrist_camera needs its wrist frames (collect with "
+                             "--wrist-camera)")
+        return demo.wrist_frames[t]
+
+    def extra_frames(self) -> tuple[np.ndarray | None, ...]:
         """``action_frames`` random demo frames (drawn from torch's global generator, like ``random_shift``):
         images (M, S, S, 3) uint8, proprio (M, P), action chunks (M, k, A), the keypoint targets (M, 2, 3) of
         ``subgoal_keypoints``, each image randomly shifted (and its targets with it), and what the goal reader
         reads at each frame (M,) (``prompts.reader_goal``: the instruction and the answers given before it); with
-        ``action_expert.first_frame`` also each frame's episode's first frame (M, S, S, 3), shifted as the frame."""
+        ``action_expert.first_frame`` also each frame's episode's first frame (M, S, S, 3), shifted as the frame
+        (None without it), and with ``action_expert.wrist_camera`` each frame's wrist frame after it (shifted
+        on its own)."""
         if self.frame_weights is None:
             picks = torch.randint(0, len(self.frame_pool), (self.action_frames,)).tolist()
         else:
             picks = torch.multinomial(self.frame_weights, self.action_frames, replacement=True).tolist()
-        images, proprio, chunks, keypoints, goals, firsts = [], [], [], [], [], []
+        images, proprio, chunks, keypoints, goals, firsts, wrists = [], [], [], [], [], [], []
         for i in picks:
             d, t = self.frame_pool[i]
             demo = self.demos[d]
@@ -195,12 +212,16 @@ class StageDataset(torch.utils.data.Dataset):
                                                        self.image_shift)
             images.append(image)
             firsts.append(first)
+            if self.wrist:
+                wrists.append(random_shift([self.wrist_frame(demo, t)], self.image_shift)[0])
             proprio.append(demo.proprio[t])
             chunks.append(demo.action_chunk(t, self.chunk_size))
             keypoints.append(subgoal_keypoints(demo, t, moved))
             goals.append(reader_goal(demo.instruction, R.tips_before(demo, t), self._frame_reflection(demo, t)))
         out = (np.stack(images), np.stack(proprio).astype(np.float32), np.stack(chunks).astype(np.float32),
                np.stack(keypoints), np.array(goals, dtype=object))
+        if self.wrist:
+            return (*out, np.stack(firsts) if self.first_frame else None, np.stack(wrists))
         return (*out, np.stack(firsts)) if self.first_frame else out
 
     def _frame_reflection(self, demo: Demo, t: int) -> str | None:
@@ -388,7 +409,7 @@ def build_dataset(
     given = None if norm_stats is None else {k: NormStats.from_dict(norm_stats[k]) for k in ("action", "proprio")}
     all_demos, stats = load_demos(
         [Path(r) for r in roots], config.image_size, config.proprio_dim, config.action_dim, data.camera, given,
-        data.proprio_normalization,
+        data.proprio_normalization, wrist_camera=config.action_expert.wrist_camera,
     )
     keep = split_indices(all_demos, split, data.heldout_fraction, data.heldout_min_episodes)
     demos = [all_demos[i] for i in keep]

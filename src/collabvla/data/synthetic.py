@@ -1,7 +1,8 @@
 """Synthetic ``EpisodeRecord``s for tests and format checks (no simulator needed).
 
 Smooth frames with a moving coloured box, random proprio/actions, plans, an ask event, object boxes and a
-script dict.
+script dict; with ``wrist_camera=True`` also a wrist camera frame per step (another pattern, drawn without the
+random generator, so the rest of the record is the same as without it).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ def make_record(
     variant: str = "ambiguous",
     success: bool = True,
     instruction: str | None = None,
+    wrist_camera: bool = False,
 ) -> EpisodeRecord:
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:image_size, 0:image_size]
@@ -32,6 +34,11 @@ def make_record(
         image = background.copy()
         x0 = (t * 2 + seed) % (image_size - 6)
         image[8:14, x0 : x0 + 6] = colour
+        wrist = None
+        if wrist_camera:  # the gripper's view: the box large and sliding the other way over a flipped background
+            wrist = background[::-1].copy()
+            w0 = image_size - 12 - (t + seed) % (image_size - 12)
+            wrist[image_size // 2 - 6 : image_size // 2 + 6, w0 : w0 + 12] = 255 - colour
         steps.append(
             StepRecord(
                 image=image,
@@ -43,6 +50,7 @@ def make_record(
                 question="Which plate, the blue or the red one?" if t == ask_at else None,
                 answer="the blue one" if t == ask_at else None,
                 object_boxes={"carrot": (x0, 8, x0 + 6, 14), "plate_blue": (2, 20, 10, 28)},
+                wrist_image=wrist,
             )
         )
     script = {

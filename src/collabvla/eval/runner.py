@@ -215,6 +215,7 @@ def run_episode(
                 variant=variant,
                 image_size=worker.model.config.image_size,
                 render_mode="rgb_array" if cfg.video else None,
+                wrist_camera=worker.model.config.action_expert.wrist_camera,
             )
         env = worker.envs[key]
         t0 = time.perf_counter()  # Time covers the episode alone, from reset on: never the env's creation
@@ -354,8 +355,9 @@ def _observation(obs: dict, tip: Any, executed: int | None = None):
     from collabvla.policy.human import CUE_ONLY_TIP
     from collabvla.policy.types import Observation
 
+    wrist = obs.get("wrist_image")  # sim.make(..., wrist_camera=True) only
     if tip is None:
-        return Observation(image=obs["image"], proprio=obs["proprio"], executed_actions=executed)
+        return Observation(image=obs["image"], proprio=obs["proprio"], executed_actions=executed, wrist_image=wrist)
     marked = tip.draw(obs["image"])
     return Observation(
         image=obs["image"],
@@ -363,6 +365,7 @@ def _observation(obs: dict, tip: Any, executed: int | None = None):
         goal_images=() if marked is None else (marked,),
         human_tip=tip.text or CUE_ONLY_TIP,
         executed_actions=executed,
+        wrist_image=wrist,
     )
 
 

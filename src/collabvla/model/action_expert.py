@@ -193,6 +193,11 @@ class ActionExpert(nn.Module):
                 if config.now_keypoint_dropout:  # what the DiT reads for a hidden [NOW] frame's keypoint tokens
                     self.now_absent_code = nn.Parameter(torch.randn(d) * 0.02)
                 self.num_observation_tokens += self.keypoints.num_tokens
+            if config.wrist_camera:  # a reader of its own for the wrist camera's frame, its tokens marked as its
+                self.wrist_keypoints = KeypointEncoder(d, config.conv_channels, config.conv_keypoints, goal_dim,
+                                                       config.conv_blocks)
+                self.wrist_code = nn.Parameter(torch.randn(d) * 0.02)
+                self.num_observation_tokens += self.wrist_keypoints.num_tokens
             if proprio_dim:  # the robot state as one more token, as pi0's action expert reads it
                 self.proprio_in = nn.Linear(proprio_dim, d)
                 self.num_observation_tokens += 1
@@ -221,6 +226,12 @@ class ActionExpert(nn.Module):
         return hasattr(self, "first_frame_code")
 
     @property
+    def reads_wrist(self) -> bool:
+        """Whether the conv memory also reads a wrist camera's frame (``ActionExpertConfig.wrist_camera``): its
+        pixels are then stacked last on the pixel input's channels, after [NOW] (and the first frame)."""
+        return hasattr(self, "wrist_keypoints")
+
+    @property
     def reads_goal(self) -> bool:
         """Whether the conv reader is FiLMed by a goal code (``ActionExpertConfig.goal_reader``)."""
         return hasattr(self, "goal_encoder")
@@ -243,8 +254,9 @@ class ActionExpert(nn.Module):
 
         ``observation``: with the observation memory, the [NOW] frame's patch features (B, P, d_vision)
         (``"patches"``) or its pixels (B, 3, S, S) (``"conv"``; (B, 6, S, S) with the first frame stacked after it,
-        ``reads_first_frame``; it also reads ``proprio`` (B, proprio_dim) as one token when built with
-        ``proprio_dim``); ignored when the memory is off. ``points``: ``"conv"``
+        ``reads_first_frame``, and 3 more channels last with the wrist camera's frame, ``reads_wrist``; it also
+        reads ``proprio`` (B, proprio_dim) as one token when built with ``proprio_dim``); ignored when the memory
+        is off. ``points``: ``"conv"``
         only, the pixels' keypoints when already located (``locate``), which are then not read again; ``goal``:
         with the goal reader, the goal code (``encode_goal``) the pixels are read under."""
         latent = self.memory_in(latent_actions.to(self.dtype))
@@ -259,12 +271,13 @@ class ActionExpert(nn.Module):
                                  "pixels, got None")
             if points is None:
                 points = self.locate(observation, goal)
+            views = points.split(self.config.conv_keypoints, dim=1)  # [NOW], then the first frame, then the wrist
+            obs = [self._now_dropped(self.keypoints(self._labelled_detached(views[0])))]
             if self.reads_first_frame:
-                now, first = (self._labelled_detached(p) for p in points.chunk(2, dim=1))
-                obs = torch.cat([self._now_dropped(self.keypoints(now)), self.keypoints(first) + self.first_frame_code],
-                                dim=1)
-            else:
-                obs = self.keypoints(self._labelled_detached(points))
+                obs.append(self.keypoints(self._labelled_detached(views[1])) + self.first_frame_code)
+            if self.reads_wrist:
+                obs.append(self.wrist_keypoints(views[-1]) + self.wrist_code)
+            obs = torch.cat(obs, dim=1)
             if hasattr(self, "proprio_in"):
                 if proprio is None or proprio.shape != (obs.shape[0], self.proprio_in.in_features):
                     got = None if proprio is None else tuple(proprio.shape)
@@ -304,8 +317,9 @@ class ActionExpert(nn.Module):
 
     @property
     def pixel_channels(self) -> int:
-        """Channels of the conv memory's pixel input: 3 ([NOW]), or 6 ([NOW] and the first frame)."""
-        return 6 if self.reads_first_frame else 3
+        """Channels of the conv memory's pixel input: 3 for [NOW], 3 more for the first frame and 3 more for the
+        wrist camera's frame when it reads them (stacked in that order)."""
+        return 3 * (1 + self.reads_first_frame + self.reads_wrist)
 
     def locate(self, pixels: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
         """The conv reader's keypoints (B, C, 2) of [NOW] pixels (B, 3, S, S) (``KeypointEncoder.locate``), under
@@ -313,20 +327,23 @@ class ActionExpert(nn.Module):
         (B, 6, S, S), [NOW] then the first frame, and keypoints (B, 2C, 2), [NOW]'s then the first frame's, both
         read by the same reader under the same goal; the first frame's without gradient (the reader learns on the
         [NOW] frames, which include first frames, and a step then costs one more forward of the reader, not one
-        more forward and backward: ``benchmarks/stage1_step.py``)."""
+        more forward and backward: ``benchmarks/stage1_step.py``). With the wrist camera (``reads_wrist``): its
+        frame's 3 channels last, read by the wrist reader (with gradient), its C keypoints last."""
         if not self.reads_pixels:
             raise ValueError("locate: needs action_expert.observation_encoder='conv' with the observation memory")
         if pixels.ndim != 4 or pixels.shape[1] != self.pixel_channels:
+            parts = ["[NOW]"] + ["the first frame"] * self.reads_first_frame + ["the wrist frame"] * self.reads_wrist
             raise ValueError(f"observation: the conv observation memory needs (B, {self.pixel_channels}, S, S) pixels"
-                             f"{' ([NOW] and the first frame)' if self.reads_first_frame else ''}, got "
-                             f"{tuple(pixels.shape)}")
+                             f" ({', '.join(parts)}), got {tuple(pixels.shape)}")
         goal = None if goal is None else goal.to(self.dtype)
-        if not self.reads_first_frame:
-            return self.keypoints.locate(pixels.to(self.dtype), goal)
-        now, first = pixels.to(self.dtype).chunk(2, dim=1)
-        with torch.no_grad():
-            first_points = self.keypoints.locate(first, None if goal is None else goal.detach())
-        return torch.cat([self.keypoints.locate(now, goal), first_points], dim=1)
+        views = pixels.to(self.dtype).split(3, dim=1)
+        points = [self.keypoints.locate(views[0], goal)]
+        if self.reads_first_frame:
+            with torch.no_grad():
+                points.append(self.keypoints.locate(views[1], None if goal is None else goal.detach()))
+        if self.reads_wrist:
+            points.append(self.wrist_keypoints.locate(views[-1], goal))
+        return torch.cat(points, dim=1)
 
     def denoise(
         self,

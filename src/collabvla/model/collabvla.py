@@ -472,7 +472,8 @@ class CollabVLA(nn.Module):
         if self.action_expert.reads_first_frame and "frame_first_pixels" not in batch:
             raise InputError("batch: action_expert.first_frame needs 'frame_first_pixels' (the extra frames' "
                              "first frames)")
-        pixels = self.observation_input(batch["frame_pixels"], None, batch.get("frame_first_pixels"))
+        pixels = self.observation_input(batch["frame_pixels"], None, batch.get("frame_first_pixels"),
+                                        batch.get("frame_wrist_pixels"))
         points = self.action_expert.locate(pixels, self._batch_goal(batch, "frame_goal"))
         diff = self.action_expert.loss(
             actions, null_latent, null_reflection, generator, proprio=batch["frame_proprio"].to(dev), points=points,
@@ -483,10 +484,12 @@ class CollabVLA(nn.Module):
             raise InputError("batch: loss.keypoints > 0 needs 'frame_keypoints' (the extra frames' keypoint targets)")
         targets = batch["frame_keypoints"].to(dev).float()
         if "scene_pixels" in batch:  # DataConfig.keypoint_scene_frames: new scenes' frames, for L_kp alone
-            # (with the first frame, a scene frame is its own first frame: it has no episode)
-            scene = self.action_expert.locate(self.observation_input(batch["scene_pixels"], None, None),
-                                              self._batch_goal(batch, "scene_goal"))
-            points = torch.cat([points, scene])
+            # (L_kp labels the [NOW] reader's first keypoints only, so the scene frames go through that reader
+            # alone: they have no episode for a first frame, and no wrist camera)
+            scene = self.action_expert.keypoints.locate(batch["scene_pixels"].to(dev, self.action_expert.dtype),
+                                                        self._batch_goal(batch, "scene_goal"))
+            n = targets.shape[1]
+            points = torch.cat([points[:, :n], scene[:, :n]])
             targets = torch.cat([targets, batch["scene_keypoints"].to(dev).float()])
         return diff, keypoint_loss(points.float(), targets)
 
@@ -538,7 +541,8 @@ class CollabVLA(nn.Module):
         if self.action_expert.reads_first_frame and "first_pixels" not in batch:
             raise InputError("batch: action_expert.first_frame needs 'first_pixels' (build batches with "
                              "model.processor.collate)")
-        observation = self.observation_input(batch["pixel_values"][now_index.cpu()], now, batch.get("first_pixels"))
+        observation = self.observation_input(batch["pixel_values"][now_index.cpu()], now, batch.get("first_pixels"),
+                                             batch.get("wrist_pixels"))
         return hidden, ids, batch["labels"].to(dev), observation, now
 
     def _now_image_index(self, ids: torch.Tensor) -> torch.Tensor:
@@ -547,24 +551,34 @@ class CollabVLA(nn.Module):
         return per_row.cumsum(0) - per_row + 1
 
     def observation_input(
-        self, pixel_values: torch.Tensor, patches: torch.Tensor | None, first: torch.Tensor | None = None
+        self, pixel_values: torch.Tensor, patches: torch.Tensor | None, first: torch.Tensor | None = None,
+        wrist: torch.Tensor | None = None,
     ) -> torch.Tensor | None:
         """What the DiT's observation memory reads of these frames: their pixels (``observation_encoder="conv"``)
         or their vision-tower patch features (``"patches"``); None when the memory is off. With the first frame
         (``action_expert.first_frame``) the pixels of each row's episode's first frame, ``first`` (B, 3, S, S),
-        are stacked after the frame's on channels; ``first`` None: the frame is its episode's first."""
+        are stacked after the frame's on channels (``first`` None: the frame is its episode's first); with the
+        wrist camera (``action_expert.wrist_camera``) the pixels of the same step's wrist frame, ``wrist``
+        (B, 3, S, S), last (required)."""
         if not self.action_expert.num_observation_tokens:
             return None
         if not self.action_expert.reads_pixels:
             return patches
         pixels = pixel_values.to(self.device)
-        if not self.action_expert.reads_first_frame:
-            return pixels
-        first = pixels if first is None else first.to(self.device)
-        if first.shape != pixels.shape:
-            raise InputError(f"first frame: expected pixels {tuple(pixels.shape)} like the frame's, got "
-                             f"{tuple(first.shape)}")
-        return torch.cat([pixels, first], dim=1)
+        views = []  # (name, pixels) stacked after the frame's
+        if self.action_expert.reads_first_frame:
+            views.append(("first frame", pixels if first is None else first.to(self.device)))
+        if self.action_expert.reads_wrist:
+            if wrist is None:
+                raise InputError("wrist_image: this model reads a wrist camera (action_expert.wrist_camera); give "
+                                 "each observation its wrist frame (sim.make(..., wrist_camera=True), "
+                                 "collabvla collect --wrist-camera)")
+            views.append(("wrist_image", wrist.to(self.device)))
+        for name, view in views:
+            if view.shape != pixels.shape:
+                raise InputError(f"{name}: expected pixels {tuple(pixels.shape)} like the frame's, got "
+                                 f"{tuple(view.shape)}")
+        return torch.cat([pixels, *(v for _, v in views)], dim=1) if views else pixels
 
     @torch.no_grad()
     def teacher_forced_actions(
@@ -846,7 +860,8 @@ class CollabVLA(nn.Module):
             return Prediction(refl.text, prob, self.decode_action_tokens(state), torch.zeros(0), refl.pooled)
         latent = self.act_latents(state)
         first = None if sample.first_image is None else p.pixels([sample.first_image])
-        observation = self.observation_input(pixels[1:2], patches[1:2], first)
+        wrist = None if sample.wrist_image is None else p.pixels([sample.wrist_image])
+        observation = self.observation_input(pixels[1:2], patches[1:2], first, wrist)
         now = None if observation is None else observation[0]
         actions = self.sample_actions(latent, refl.pooled, generator, observation=now, proprio=sample.proprio,
                                       goal_text=p.reader_text(sample.goal_text, sample.human_tip, refl.text))

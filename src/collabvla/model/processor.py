@@ -39,6 +39,8 @@ class Sample:
     past_image: np.ndarray | None = None  # o^{t-1}; None on an episode's first step (o^t is used)
     # o^0, the episode's first frame, which a reader of it reads (action_expert.first_frame); None: o^t is it
     first_image: np.ndarray | None = None
+    # the same step's wrist camera frame, which a reader of it reads (action_expert.wrist_camera)
+    wrist_image: np.ndarray | None = None
     goal_images: tuple[np.ndarray, ...] = ()
     human_tip: str | None = None
     reflection: str = ""  # target plan / reflection text (training)
@@ -50,9 +52,10 @@ class Sample:
     objects: np.ndarray | None = None
     # stage 1 with DataConfig.action_frames: extra demo frames for the DiT alone, (images (M, S, S, 3) uint8,
     # proprio (M, P), action chunks (M, k, A)[, keypoint targets (M, 2, 3)[, goal-reader texts (M,) str
-    # [, their episodes' first frames (M, S, S, 3)]]]); collated into frame_pixels / frame_proprio /
-    # frame_actions [/ frame_keypoints [/ frame_goal_ids, _mask [/ frame_first_pixels]]]
-    action_frames: tuple[np.ndarray, ...] | None = None
+    # [, their episodes' first frames (M, S, S, 3) [, their wrist frames (M, S, S, 3)]]]]); collated into
+    # frame_pixels / frame_proprio / frame_actions [/ frame_keypoints [/ frame_goal_ids, _mask
+    # [/ frame_first_pixels [/ frame_wrist_pixels]]]] (a part a config does not read is None)
+    action_frames: tuple[np.ndarray | None, ...] | None = None
     # stage 1 with DataConfig.keypoint_scene_frames: frames of new scenes for L_kp alone, (images (M, S, S, 3)
     # uint8, keypoint targets (M, 2, 3), goal-reader texts (M,) str); collated into scene_pixels / scene_keypoints
     # [/ scene_goal_ids, _mask]
@@ -197,6 +200,8 @@ class CollabProcessor:
             check_image(sample.past_image, f"{where}.past_image")
         if sample.first_image is not None:
             check_image(sample.first_image, f"{where}.first_image")
+        if sample.wrist_image is not None:
+            check_image(sample.wrist_image, f"{where}.wrist_image")
         for i, g in enumerate(sample.goal_images):
             check_image(g, f"{where}.goal_images[{i}]")
         check_vector(sample.proprio, f"{where}.proprio", self.config.proprio_dim)
@@ -217,7 +222,8 @@ class CollabProcessor:
         teaches the model where to stop), ``context_mask`` (the prompt tokens the expert gate pools over),
         ``pixel_values`` (all images in order of appearance), ``proprio``, with a goal reader
         (``action_expert.goal_reader``) ``goal_ids`` / ``goal_mask`` (what it reads, ``reader_goal_ids``), with a
-        reader of the first frame (``action_expert.first_frame``) ``first_pixels`` (B, 3, S, S), and when
+        reader of the first frame (``action_expert.first_frame``) ``first_pixels`` (B, 3, S, S), with a wrist
+        camera (``action_expert.wrist_camera``) ``wrist_pixels`` (B, 3, S, S), and when
         every sample has them, ``actions`` and ``ask_label``,
         ``objects`` (B, M, 5) with ``objects_mask`` (B, M) (stage 0), and the extra action frames' ``frame_*``.
         """
@@ -259,6 +265,10 @@ class CollabProcessor:
         if self.config.action_expert.first_frame:
             out["first_pixels"] = self.pixels([s.first_image if s.first_image is not None else s.image
                                                for s in samples])
+        if self.config.action_expert.wrist_camera:  # a sample without one (no demo: dialogue, LLaVA; never
+            # imitated) reads a black frame
+            out["wrist_pixels"] = self.pixels([s.wrist_image if s.wrist_image is not None else np.zeros_like(s.image)
+                                               for s in samples])
         reads_goal = self.config.action_expert.goal_reader
         if reads_goal:
             out["goal_ids"], out["goal_mask"] = self.reader_goal_ids(
@@ -269,7 +279,8 @@ class CollabProcessor:
         if all(s.ask is not None for s in samples):
             out["ask_label"] = torch.tensor([float(s.ask) for s in samples])
         if all(s.action_frames is not None for s in samples):
-            parts = [np.concatenate(p) for p in zip(*(s.action_frames for s in samples), strict=True)]
+            parts = [None if p[0] is None else np.concatenate(p)
+                     for p in zip(*(s.action_frames for s in samples), strict=True)]
             out["frame_pixels"] = self.pixels(list(parts[0]))
             out["frame_proprio"] = torch.as_tensor(parts[1])
             out["frame_actions"] = torch.as_tensor(parts[2])
@@ -277,8 +288,10 @@ class CollabProcessor:
                 out["frame_keypoints"] = torch.as_tensor(parts[3])
             if len(parts) > 4 and reads_goal:
                 out["frame_goal_ids"], out["frame_goal_mask"] = self.reader_goal_ids([str(t) for t in parts[4]])
-            if len(parts) > 5 and self.config.action_expert.first_frame:
+            if len(parts) > 5 and parts[5] is not None and self.config.action_expert.first_frame:
                 out["frame_first_pixels"] = self.pixels(list(parts[5]))
+            if len(parts) > 6 and self.config.action_expert.wrist_camera:
+                out["frame_wrist_pixels"] = self.pixels(list(parts[6]))
         if all(s.keypoint_frames is not None for s in samples):
             parts = [np.concatenate(p) for p in zip(*(s.keypoint_frames for s in samples), strict=True)]
             out["scene_pixels"] = self.pixels(list(parts[0]))

@@ -178,7 +178,8 @@ class CollabPolicy:
         now, now_patches = self.model.encode_images(pixels, with_patches=True)
         if st.first_pixels is None:
             st.first_pixels = pixels
-        observation = self.model.observation_input(pixels, now_patches, st.first_pixels)
+        wrist = None if obs.wrist_image is None else self.model.processor.pixels([obs.wrist_image])
+        observation = self.model.observation_input(pixels, now_patches, st.first_pixels, wrist)
         if st.past_features is None:
             past = now
         elif cfg.cache_past_frame:
@@ -334,6 +335,14 @@ class CollabPolicy:
         if n is not None and (isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0):
             raise ValueError(f"executed_actions: expected an int >= 0 or None, got {n!r}")
         check_image(obs.image, "image")
+        if obs.wrist_image is not None:
+            check_image(obs.wrist_image, "wrist_image")
+            if np.shape(obs.wrist_image) != np.shape(obs.image):
+                raise ValueError(f"wrist_image: expected the shape of image {np.shape(obs.image)}, got "
+                                 f"{np.shape(obs.wrist_image)}")
+        elif self.model.config.action_expert.wrist_camera:
+            raise ValueError("wrist_image: this model reads a wrist camera (action_expert.wrist_camera); give "
+                             "Observation(wrist_image=...) the gripper camera's frame")
         check_vector(obs.proprio, "proprio", self.model.config.proprio_dim)
         for i, g in enumerate(obs.goal_images):
             check_image(g, f"goal_images[{i}]")

@@ -17,7 +17,9 @@ class Observation:
     uint8); ``human_tip`` an optional hint the human volunteers this step. The policy keeps the past frame
     itself, so an observation never carries it. ``executed_actions``: how many actions of the chunk the previous
     ``step`` returned ran before this frame (the policy's clock: the ensemble's timesteps and the ``[PAST]`` gap);
-    None: the policy's ``execute_steps``. ``select_action`` fills it in itself.
+    None: the policy's ``execute_steps``. ``select_action`` fills it in itself. ``wrist_image``: the frame of a
+    camera on the gripper (H x W x 3 uint8, the size of ``image``), required by a model that reads one
+    (``action_expert.wrist_camera``) and ignored by the others.
     """
 
     image: np.ndarray
@@ -25,6 +27,7 @@ class Observation:
     goal_images: tuple[np.ndarray, ...] = ()
     human_tip: str | None = None
     executed_actions: int | None = None
+    wrist_image: np.ndarray | None = None
 
 
 @dataclass

@@ -26,11 +26,12 @@ class MissingAssetError(RuntimeError):
 
 
 def make(task: str, variant: str = "basic", seed: int | None = None, image_size: int = 64,
-         render_mode: str | None = None) -> gym.Env:
+         render_mode: str | None = None, wrist_camera: bool = False) -> gym.Env:
     """A Collab-Sim environment for ``task`` (see ``TASKS``) and ``variant`` (``VARIANTS`` or ``"mix"``).
 
     ``seed`` is the first episode's seed (then seed + 1, ...); ``image_size`` the policy camera's side in
-    pixels; ``render_mode="rgb_array"`` enables ``env.render()`` from a third-person camera (for videos).
+    pixels; ``render_mode="rgb_array"`` enables ``env.render()`` from a third-person camera (for videos);
+    ``wrist_camera=True`` adds a camera on the gripper, whose frames (the same size) come as ``"wrist_image"``.
     The env's observation is ``{"image", "proprio", "instruction"}``; its hidden script is
     ``env.unwrapped.hidden_script``.
     """
@@ -51,7 +52,7 @@ def make(task: str, variant: str = "basic", seed: int | None = None, image_size:
 
     env_cls = family_module(task).ENV
     return CollabSimWrapper(env_cls(variant=variant, image_size=image_size, first_seed=seed,
-                                    render_mode=render_mode))
+                                    render_mode=render_mode, wrist_camera=bool(wrist_camera)))
 
 
 def guard_asset_downloads() -> None:

@@ -8,7 +8,8 @@ one torch thread each, each keeping its envs for reuse) and are written by this 
 
 Tasks of one embodiment share a dataset: when the tasks span both robots (Fetch families and the Panda
 families), ``out/fetch`` and ``out/panda`` are written, because a LeRobot dataset has one action and
-proprioception shape. Otherwise ``out`` itself is the dataset.
+proprioception shape. Otherwise ``out`` itself is the dataset. ``wrist_camera=True`` also records the camera on
+the gripper, as the feature ``observation.images.wrist``; a resumed dataset must record the same cameras.
 
 Nothing finished is lost: every written episode is committed on disk before the next (see
 ``collabvla.data.lerobot_writer``); Ctrl-C stops the workers, lets a write in progress complete, and returns
@@ -33,12 +34,15 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from collabvla.data.lerobot_layout import WRIST_KEY
 from collabvla.data.lerobot_writer import LeRobotWriter, WriterConfig
 from collabvla.sim.episode import EpisodeRecord
 from collabvla.sim.names import EXPERT_FAULTS, FETCH_TASKS, MISS_TASKS, REPLANNING_TASKS, TASKS
 from collabvla.sim.variants import check_variant
 
-ExpertFn = Callable[..., EpisodeRecord]  # run_expert(task, variant, seed, image_size=...) -> EpisodeRecord
+# run_expert(task, variant, seed, image_size=..., [fault=...], [wrist_camera=True]) -> EpisodeRecord; the optional
+# keywords are passed only when set, so an expert function without them serves collections that do not use them
+ExpertFn = Callable[..., EpisodeRecord]
 
 
 @dataclass(frozen=True)
@@ -59,6 +63,8 @@ class CollectConfig:
     # the fault those episodes get: "drop" (a failure), "drop2" (a repeated failure) or "miss" (a missed grasp and
     # its recovery, a demo to imitate; sim.names.EXPERT_FAULTS)
     fault: str = "drop"
+    # also record the camera on the gripper (``StepRecord.wrist_image``) as ``observation.images.wrist``
+    wrist_camera: bool = False
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -254,6 +260,8 @@ def collect(config: CollectConfig, expert_fn: ExpertFn | None = None, progress: 
     dirs = dataset_dirs(config.tasks, config.out)
     writer_config = WriterConfig(image_format=config.image_format)
     writers = {robot: LeRobotWriter(path, writer_config, resume=config.resume) for robot, path in dirs.items()}
+    for path, writer in zip(dirs.values(), writers.values(), strict=True):
+        _check_cameras(config, path, writer)
     done_seeds: dict[str, set[int]] = {}
     for writer in writers.values():
         for row in writer.episode_rows():
@@ -303,10 +311,24 @@ def _describe(config: CollectConfig, job: _Job, exc: BaseException) -> str:
     return f"{job.task}/{config.variant}/seed {job.seed}: {type(exc).__name__}: {exc}"
 
 
+def _check_cameras(config: CollectConfig, path: Path, writer: LeRobotWriter) -> None:
+    """A resumed dataset must record the cameras this collection records (before any episode is played)."""
+    keys = writer.camera_keys
+    if keys and (WRIST_KEY in keys) != config.wrist_camera:
+        has = "records" if WRIST_KEY in keys else "has no"
+        flag = "with" if WRIST_KEY in keys else "without"
+        raise ValueError(
+            f"{path}: the dataset {has} a wrist camera ({WRIST_KEY!r}; cameras: {', '.join(keys)}); "
+            f"resume it {flag} --wrist-camera, or collect into another folder"
+        )
+
+
 def _expert_kwargs(config: CollectConfig, job: _Job) -> dict:
     kwargs: dict = {"image_size": config.image_size}
     if job.fault is not None:
         kwargs["fault"] = job.fault
+    if config.wrist_camera:
+        kwargs["wrist_camera"] = True
     return kwargs
 
 

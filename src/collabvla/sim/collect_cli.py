@@ -58,6 +58,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="frames as lossless MP4 (default) or PNG inside the data parquet",
     )
     parser.add_argument(
+        "--wrist-camera",
+        action="store_true",
+        help="also record a camera on the gripper as observation.images.wrist",
+    )
+    parser.add_argument(
         "--fault-fraction",
         type=probability,
         default=0.0,
@@ -149,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
             resume=args.resume,
             fault_fraction=args.fault_fraction,
             fault=args.fault or "drop",
+            wrist_camera=args.wrist_camera,
         )
         report = collect(config, expert_fn=expert_fn, progress=not args.quiet)
     except (ValueError, FileExistsError, FileNotFoundError) as exc:

@@ -42,6 +42,7 @@ from collabvla.sim.variants import resolve_variant
 from collabvla.sim.vulkan import default_render_backend
 
 POLICY_CAMERA = "policy_camera"
+WRIST_CAMERA = "wrist_camera"
 HAND_RADIUS = 0.04  # metres from the tool centre point within which a carried item counts as in the hand
 LIFT_CLEARANCE = 0.01  # metres above the table an item's bottom must be to count as carried
 _TEXT_CHARSET = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.;:'?!-()")
@@ -78,15 +79,23 @@ class CollabSimEnv(BaseEnv):
     camera_eye: ClassVar[tuple[float, float, float]] = (0.25, 0.0, 0.40)
     camera_target: ClassVar[tuple[float, float, float]] = (-0.03, 0.0, 0.0)
     camera_fov: ClassVar[float] = np.deg2rad(36)
+    # wrist camera (``wrist_camera=True``): mounted on the tool centre point, placed and aimed in world axes while
+    # the gripper points down (as both robots' controllers keep it): behind and above the fingers, looking down
+    # past them at the table under the gripper
+    wrist_camera_eye: ClassVar[tuple[float, float, float]] = (-0.06, 0.0, 0.10)
+    wrist_camera_target: ClassVar[tuple[float, float, float]] = (0.0, 0.0, -0.06)
+    wrist_camera_fov: ClassVar[float] = np.deg2rad(70)
+    tcp_rest_q: ClassVar[tuple[float, float, float, float]] = (0.0, 1.0, 0.0, 0.0)  # tcp orientation, gripper down
     # generic relation thresholds (metres)
     near_distance: ClassVar[float] = 0.10
     lift_height: ClassVar[float] = 0.05
     settle_speed: ClassVar[float] = 0.05  # an object counts as placed once slower than this (m/s)
 
     def __init__(self, *args, variant: str = "basic", image_size: int = 64, first_seed: int | None = None,
-                 **kwargs):
+                 wrist_camera: bool = False, **kwargs):
         self.variant = variant
         self.image_size = int(image_size)
+        self.wrist_camera = bool(wrist_camera)
         self._script: HiddenScript | None = None
         self.actors: dict[str, Any] = {}
         self._done_count = 0
@@ -142,7 +151,19 @@ class CollabSimEnv(BaseEnv):
     def _default_sensor_configs(self):
         pose = sapien_utils.look_at(eye=list(self.camera_eye), target=list(self.camera_target))
         s = self.image_size
-        return [CameraConfig(POLICY_CAMERA, pose, s, s, self.camera_fov, 0.01, 5.0)]
+        cameras = [CameraConfig(POLICY_CAMERA, pose, s, s, self.camera_fov, 0.01, 5.0)]
+        if self.wrist_camera:
+            cameras.append(CameraConfig(WRIST_CAMERA, self.wrist_camera_mount(), s, s, self.wrist_camera_fov,
+                                        0.01, 5.0, mount=self.agent.tcp))
+        return cameras
+
+    def wrist_camera_mount(self) -> sapien.Pose:
+        """The wrist camera's pose in the tool-centre-point frame: ``wrist_camera_eye`` looking at
+        ``wrist_camera_target`` (offsets from the tcp in world axes, image top towards +x), turned into the tcp's
+        frame at its rest orientation ``tcp_rest_q``."""
+        world = sapien_utils.look_at(eye=list(self.wrist_camera_eye), target=list(self.wrist_camera_target),
+                                     up=[1.0, 0.0, 0.0])
+        return sapien.Pose(q=list(self.tcp_rest_q)).inv() * world.sp
 
     @property
     def _default_human_render_camera_configs(self):
@@ -318,6 +339,7 @@ class CollabSimWrapper(gym.Wrapper):
         proprio_dim = int(base.proprio().shape[0])
         self.observation_space = gym.spaces.Dict({
             "image": gym.spaces.Box(0, 255, (s, s, 3), np.uint8),
+            **({"wrist_image": gym.spaces.Box(0, 255, (s, s, 3), np.uint8)} if base.wrist_camera else {}),
             "proprio": gym.spaces.Box(-np.inf, np.inf, (proprio_dim,), np.float32),
             "instruction": gym.spaces.Text(max_length=1000, min_length=0, charset=_TEXT_CHARSET),
         })
@@ -330,7 +352,10 @@ class CollabSimWrapper(gym.Wrapper):
     def _obs(self, raw: dict) -> dict[str, Any]:
         base = self.env.unwrapped
         image = _np(raw["sensor_data"][POLICY_CAMERA]["rgb"]).astype(np.uint8)
-        return {"image": image, "proprio": base.proprio(), "instruction": base.instruction}
+        obs = {"image": image, "proprio": base.proprio(), "instruction": base.instruction}
+        if base.wrist_camera:
+            obs["wrist_image"] = _np(raw["sensor_data"][WRIST_CAMERA]["rgb"]).astype(np.uint8)
+        return obs
 
     def _info(self, raw: dict) -> dict[str, Any]:
         return {

@@ -29,6 +29,9 @@ class StepRecord:
     # failures of this step's subgoal noticed before this step (an injected "drop2" fault): 0 on its first
     # attempt, 1 after one drop (the re-grasp), 2 after the second (the recovery)
     failures: int = 0
+    # (H, W, 3) uint8: the wrist camera's frame (``run_expert(wrist_camera=True)``), or None when not recorded;
+    # written as ``observation.images.wrist``
+    wrist_image: np.ndarray | None = None
 
 
 @dataclass

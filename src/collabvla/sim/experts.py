@@ -282,19 +282,20 @@ def startable(base: Any) -> bool:
 
 @dataclass
 class _Cache:
-    envs: dict[tuple[str, str, int], Any] = field(default_factory=dict)
+    envs: dict[tuple[str, str, int, bool], Any] = field(default_factory=dict)
 
 
 _CACHE = _Cache()
 
 
-def _env_for(task: str, variant: str, image_size: int):
-    """One env per (task, variant, image size) per process, reused across episodes (creation takes seconds)."""
-    key = (task, variant, image_size)
+def _env_for(task: str, variant: str, image_size: int, wrist_camera: bool = False):
+    """One env per (task, variant, image size, wrist camera or not) per process, reused across episodes
+    (creation takes seconds)."""
+    key = (task, variant, image_size, bool(wrist_camera))
     if key not in _CACHE.envs:
         from collabvla.sim import make
 
-        _CACHE.envs[key] = make(task, variant=variant, image_size=image_size)
+        _CACHE.envs[key] = make(task, variant=variant, image_size=image_size, wrist_camera=bool(wrist_camera))
     return _CACHE.envs[key]
 
 
@@ -314,6 +315,7 @@ def run_expert(
     reuse_env: bool = True,
     fault: str | None = None,
     prefix: Prefix | None = None,
+    wrist_camera: bool = False,
 ) -> EpisodeRecord:
     """Play one expert episode of ``task``/``variant`` with episode seed ``seed``; return its record.
 
@@ -336,6 +338,8 @@ def run_expert(
     expert takes over from the state it left and only the expert's steps are recorded (``takeover_step``: how
     many steps the prefix took). A prefix that leaves an item in the hand or a subgoal done (``startable``) gets
     a failed record without steps: the expert does not play. Not with ``fault``.
+    ``wrist_camera``: also render the camera on the gripper (``collabvla.sim.make(wrist_camera=True)``) and record
+    its frame in each step's ``wrist_image`` (else None); a step then takes about twice as long to render.
     """
     from collabvla.sim.tasks import family_module
 
@@ -358,11 +362,11 @@ def run_expert(
             f"fault: 'miss' needs an expert that grasps again after a missed grasp: {task!r} has none; "
             f"families that can: {', '.join(MISS_TASKS)}"
         )
-    env = _env_for(task, variant, image_size) if reuse_env else None
+    env = _env_for(task, variant, image_size, wrist_camera) if reuse_env else None
     if env is None:
         from collabvla.sim import make
 
-        env = make(task, variant=variant, image_size=image_size)
+        env = make(task, variant=variant, image_size=image_size, wrist_camera=bool(wrist_camera))
     try:
         budget = extra_steps(fault) + (prefix.max_steps if prefix is not None else 0)
         obs, info = env.reset(seed=int(seed), options={"extra_steps": budget})
@@ -413,6 +417,7 @@ def run_expert(
                     answer=out.answer,
                     object_boxes=base.object_boxes(names),
                     failures=out.failures,
+                    wrist_image=obs.get("wrist_image"),
                 )
             )
             obs, _, terminated, truncated, info = env.step(executed)

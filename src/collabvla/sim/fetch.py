@@ -122,6 +122,13 @@ class FetchCollab(Fetch):
                                           stiffness=1e5, damping=1e4, force_limit=1e5, normalize_action=False)
         return {"pd_ee_delta_pos": dict(arm=fixed_arm, gripper=deepcopy(stock["gripper"]), hold=hold)}
 
+    @property
+    def _sensor_configs(self):
+        """None: the stock Fetch renders a head and a hand camera (128x128 each) at every step, which no Collab-Sim
+        observation reads; dropping them makes a Fetch step about 3x faster on the CPU renderer (68 -> ~22 ms).
+        The env's own cameras (``CollabSimEnv._default_sensor_configs``) are all the policy sees."""
+        return []
+
     def _after_init(self):
         super()._after_init()
         # Reaching far and low raises the shoulder into the (still) head; let the two pass through each other
@@ -142,6 +149,7 @@ class FetchTableEnv(CollabSimEnv):
     camera_eye: ClassVar[tuple[float, float, float]] = (-0.54, -0.40, 0.55)
     camera_target: ClassVar[tuple[float, float, float]] = (-0.40, 0.0, 0.03)
     camera_fov: ClassVar[float] = np.deg2rad(36)
+    tcp_rest_q: ClassVar[tuple[float, float, float, float]] = (0.70711, 0.0, 0.70711, 0.0)  # gripper_link, down
 
     def _load_scene(self, options: dict):
         super()._load_scene(options)
