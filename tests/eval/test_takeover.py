@@ -133,6 +133,18 @@ def test_takeover_refuses_a_collection_at_another_image_size(checkpoint):
         Takeover(str(checkpoint))("put_carrot_on_plate", "basic", 0, image_size=32)
 
 
+def test_takeover_with_a_wrist_camera_model_needs_a_wrist_camera_collection(tmp_path):
+    import dataclasses
+
+    from tests.conftest import conv_config
+
+    cfg = conv_config(CollabVLAConfig.preset("tiny", proprio_dim=12))
+    cfg = dataclasses.replace(cfg, action_expert=dataclasses.replace(cfg.action_expert, wrist_camera=True))
+    folder = CollabVLA(cfg).save_pretrained(tmp_path / "wrist")
+    with pytest.raises(ValueError, match="--wrist-camera"):
+        Takeover(str(folder))("put_carrot_on_plate", "basic", 0, image_size=64)
+
+
 def test_collect_with_takeover_writes_the_experts_part(checkpoint, tmp_path):
     out = tmp_path / "dagger"
     code = cli_main(["collect", "--task", "put_carrot_on_plate", "--variant", "basic", "--episodes", "1",

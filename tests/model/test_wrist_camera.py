@@ -111,7 +111,7 @@ def test_the_policy_needs_and_reads_the_wrist_frame(model):
     with pytest.raises(ValueError, match="wrist_image"):
         policy.step(Observation(image=image, proprio=proprio))
     with pytest.raises(ValueError, match="wrist_image"):
-        policy.step(Observation(image=image, proprio=proprio, wrist_image=image[:32]))
+        policy.step(Observation(image=image, proprio=proprio, wrist_image=image[..., 0]))
     torch.manual_seed(0)
     a = policy.step(Observation(image=image, proprio=proprio, wrist_image=image)).actions
     policy.reset("pick up the red cube")

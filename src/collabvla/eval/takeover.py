@@ -67,6 +67,9 @@ class Takeover:
         if int(model.config.image_size) != int(image_size):
             raise ValueError(f"takeover: the checkpoint reads {model.config.image_size}-px images, the collection "
                              f"renders {image_size} (pass --image-size {model.config.image_size})")
+        if model.config.action_expert.wrist_camera and not kwargs.get("wrist_camera"):
+            raise ValueError("takeover: the checkpoint reads a wrist camera (action_expert.wrist_camera); the "
+                             "collection must render it (pass --wrist-camera)")
         rng = np.random.default_rng([int(seed), 0x7A4E])
         steps = int(rng.integers(self.min_steps, self.max_steps + 1))
         return run_expert(task, variant, seed, image_size=image_size, prefix=PolicyPrefix(model, steps), **kwargs)

@@ -337,9 +337,6 @@ class CollabPolicy:
         check_image(obs.image, "image")
         if obs.wrist_image is not None:
             check_image(obs.wrist_image, "wrist_image")
-            if np.shape(obs.wrist_image) != np.shape(obs.image):
-                raise ValueError(f"wrist_image: expected the shape of image {np.shape(obs.image)}, got "
-                                 f"{np.shape(obs.wrist_image)}")
         elif self.model.config.action_expert.wrist_camera:
             raise ValueError("wrist_image: this model reads a wrist camera (action_expert.wrist_camera); give "
                              "Observation(wrist_image=...) the gripper camera's frame")

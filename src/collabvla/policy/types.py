@@ -18,8 +18,8 @@ class Observation:
     itself, so an observation never carries it. ``executed_actions``: how many actions of the chunk the previous
     ``step`` returned ran before this frame (the policy's clock: the ensemble's timesteps and the ``[PAST]`` gap);
     None: the policy's ``execute_steps``. ``select_action`` fills it in itself. ``wrist_image``: the frame of a
-    camera on the gripper (H x W x 3 uint8, the size of ``image``), required by a model that reads one
-    (``action_expert.wrist_camera``) and ignored by the others.
+    camera on the gripper (H x W x 3 uint8, resized to the model's input like ``image``), required by a model
+    that reads one (``action_expert.wrist_camera``) and ignored by the others.
     """
 
     image: np.ndarray

@@ -263,8 +263,9 @@ def metadata(spec: ObservationSpec, model_config: Any, max_message_bytes: int) -
         "proprio_dim": spec.proprio_dim,
         "image_shape": list(spec.image_shape),  # the model's input; other sizes are resized
         "image_side_range": [spec.min_image_side, spec.max_image_side],
-        "camera_keys": [IMAGE_KEY],
-        "unused_camera_keys": [WRIST_IMAGE_KEY],
+        # a model with a wrist camera's reader (action_expert.wrist_camera) reads, and needs, the wrist frame
+        **({"camera_keys": [IMAGE_KEY, WRIST_IMAGE_KEY], "unused_camera_keys": []} if reads_wrist(model_config)
+           else {"camera_keys": [IMAGE_KEY], "unused_camera_keys": [WRIST_IMAGE_KEY]}),
         "state_key": STATE_KEY,
         "prompt_key": PROMPT_KEY,
         "request_keys": sorted(KNOWN_KEYS),
@@ -285,6 +286,11 @@ def metadata(spec: ObservationSpec, model_config: Any, max_message_bytes: int) -
         "max_message_bytes": max_message_bytes,
         "model_config": _plain(config),
     }
+
+
+def reads_wrist(model_config: Any) -> bool:
+    """Whether the served model reads a wrist camera's frame (``action_expert.wrist_camera``)."""
+    return bool(getattr(getattr(model_config, "action_expert", None), "wrist_camera", False))
 
 
 def _plain(value: Any) -> Any:

@@ -36,6 +36,7 @@ class PolicyLike(Protocol):
 class _Frame:
     image: np.ndarray
     proprio: np.ndarray
+    wrist_image: np.ndarray | None = None
 
 
 class Session:
@@ -64,12 +65,14 @@ class Session:
                 )
             frame = self.last_frame
         else:
-            frame = _Frame(np.array(req.image), req.proprio)  # copy: received arrays are read-only views
+            # copies: received arrays are read-only views
+            frame = _Frame(np.array(req.image), req.proprio,
+                           None if req.wrist_image is None else np.array(req.wrist_image))
         marked = () if req.cue is None else (_draw_cue(frame.image, req.cue),)
         tip = req.human_tip if req.human_tip or req.cue is None else CUE_ONLY_TIP
         # the policy appends given goal images to the episode's goals: only the new marked frame is passed
         obs = Observation(image=frame.image, proprio=frame.proprio, goal_images=marked, human_tip=tip,
-                          executed_actions=req.executed_actions)
+                          executed_actions=req.executed_actions, wrist_image=frame.wrist_image)
         start = time.perf_counter()
         if req.committed_actions is None:
             result = self.policy.step(obs)
