@@ -6,9 +6,9 @@ with ``collabvla benchmark``'s stage-1 settings (``collabvla.benchmark.STAGE1_SE
 ``collabvla collect`` writes, and times forward + backward + AdamW step of a DiT-only warm-up step
 (``train.action_warmup_steps``) and of a joint step, median over ``--steps`` after 2 untimed ones. Rows: the recipe,
 then the recipe with each reader option on (``action_expert.detach_labelled_keypoints``, ``first_frame``,
-``goal_reader_reflection``, ``conv_blocks=3``), as ratios to the recipe's step in the same run. Then a profile of
-the recipe's joint step by operator kind (``torch.profiler``, self CPU time): the reader's convolutions and
-group norms against the transformers' matrix products and attention, the optimiser and the rest.
+``goal_reader_reflection``, ``conv_blocks=3``, ``wrist_camera``), as ratios to the recipe's step in the same run.
+Then a profile of the recipe's joint step by operator kind (``torch.profiler``, self CPU time): the reader's
+convolutions and group norms against the transformers' matrix products and attention, the optimiser and the rest.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ OPTIONS = {
     "+ first_frame": ["model.action_expert.first_frame=true"],
     "+ goal_reader_reflection": ["model.action_expert.goal_reader_reflection=true"],
     "+ conv_blocks=3": ["model.action_expert.conv_blocks=3"],
+    "+ wrist_camera": ["model.action_expert.wrist_camera=true"],
 }
 # operator kinds of the profile, by substrings of the aten op names (the first that matches)
 KINDS = (
@@ -57,9 +58,9 @@ def frames_per_sample() -> int:
 
 def samples(config: CollabVLAConfig, n: int, m: int, seed: int = 0) -> list[Sample]:
     """``n`` random stage-1 samples, each with ``m`` extra action frames (keypoint targets, goal texts and, where
-    the config reads them, first frames)."""
+    the config reads them, first frames and wrist frames)."""
     rng = np.random.default_rng(seed)
-    size, first = config.image_size, config.action_expert.first_frame
+    size, first, wrist = config.image_size, config.action_expert.first_frame, config.action_expert.wrist_camera
 
     def image(*lead: int) -> np.ndarray:
         return rng.integers(0, 256, (*lead, size, size, 3), dtype=np.uint8)
@@ -70,12 +71,15 @@ def samples(config: CollabVLAConfig, n: int, m: int, seed: int = 0) -> list[Samp
         frames = (image(m), rng.normal(size=(m, config.proprio_dim)).astype(np.float32),
                   rng.uniform(-1, 1, (m, config.chunk_size, config.action_dim)).astype(np.float32), targets,
                   np.array(["Now pick up the red carrot. put the red carrot on the blue plate"] * m, object))
+        if first or wrist:  # parts 5 and 6 of the extra frames (a part the config does not read is None)
+            frames = (*frames, image(m) if first else None, *((image(m),) if wrist else ()))
         out.append(Sample(
             image=image(), past_image=image(), first_image=image() if first else None,
+            wrist_image=image() if wrist else None,
             proprio=rng.normal(size=config.proprio_dim).astype(np.float32),
             goal_text="put the red carrot on the blue plate", reflection="Now pick up the red carrot.",
             actions=rng.uniform(-1, 1, (config.chunk_size, config.action_dim)).astype(np.float32), ask=0.0,
-            imitate=True, action_frames=(*frames, image(m)) if first else frames,
+            imitate=True, action_frames=frames,
         ))
     return out
 
