@@ -145,28 +145,16 @@ def test_cli_refuses_non_empty_out(tmp_path, capsys):
     assert code == 2 and "--resume" in capsys.readouterr().err
 
 
+def collect_one_real_episode(task: str, out, *flags: str) -> int:
+    """``collabvla collect`` of one real ``basic`` episode of ``task`` at 32 px into ``out``; its exit code."""
+    return cli_main(["collect", "--task", task, "--variant", "basic", "--episodes", "1", "--out", str(out),
+                     "--image-size", "32", "--quiet", "--max-failures", "2", *flags])
+
+
 @pytest.mark.slow
 def test_collect_real_expert_episode_reads_back(tmp_path):
     """One real Collab-Sim episode through the CLI (about a minute here: env creation and rendering)."""
-    code = cli_main(
-        [
-            "collect",
-            "--task",
-            "pick_item",
-            "--variant",
-            "basic",
-            "--episodes",
-            "1",
-            "--out",
-            str(tmp_path / "real"),
-            "--image-size",
-            "32",
-            "--quiet",
-            "--max-failures",
-            "2",
-        ]
-    )
-    assert code == 0
+    assert collect_one_real_episode("pick_item", tmp_path / "real") == 0
     ds = LeRobotEpisodes(tmp_path / "real")
     ep = ds[0]
     assert len(ds) == 1 and ep.frames["observation.images.front"].shape[1:] == (32, 32, 3)
@@ -245,26 +233,7 @@ def test_resume_with_another_camera_set_fails_before_playing(tmp_path, capsys, w
 @pytest.mark.slow
 def test_collect_real_expert_episode_with_wrist_camera(tmp_path):
     """One real Panda episode with the wrist camera through the CLI: both cameras read back, and differ."""
-    code = cli_main(
-        [
-            "collect",
-            "--task",
-            "put_carrot_on_plate",
-            "--variant",
-            "basic",
-            "--episodes",
-            "1",
-            "--out",
-            str(tmp_path / "real"),
-            "--image-size",
-            "32",
-            "--quiet",
-            "--max-failures",
-            "2",
-            "--wrist-camera",
-        ]
-    )
-    assert code == 0
+    assert collect_one_real_episode("put_carrot_on_plate", tmp_path / "real", "--wrist-camera") == 0
     ep = LeRobotEpisodes(tmp_path / "real")[0]
     front, wrist = ep.frames["observation.images.front"], ep.frames["observation.images.wrist"]
     assert front.shape == wrist.shape == (ep.length, 32, 32, 3)
