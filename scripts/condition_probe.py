@@ -62,12 +62,11 @@ def reader_errors(model: CollabVLA, items: list) -> dict[str, float]:
         label = subgoal_keypoints(demo, t)
         if not (label[0, 2] and label[1, 2]):
             continue
-        pixels = model.processor.pixels([demo.frames[t]]).to(model.device)
-        if model.action_expert.reads_first_frame:  # beside the frame, its episode's first frame
-            pixels = torch.cat([pixels, model.processor.pixels([demo.frames[0]]).to(model.device)], dim=1)
+        # the policy camera's reader alone: the one L_kp labels (a first frame's or wrist reader places none)
+        pixels = model.processor.pixels([demo.frames[t]]).to(model.device, model.action_expert.dtype)
         for name, goal in (("real", s.goal_text), ("swapped", swap(s.goal_text, obj, tgt))):
             code = model.reader_goal_code(model.processor.reader_text(goal, s.human_tip, s.reflection))[None]
-            kp = model.action_expert.locate(pixels, code)[0, :2].float().cpu().numpy()
+            kp = model.action_expert.keypoints.locate(pixels, code)[0, :2].float().cpu().numpy()
             rows[f"{name} kp0-object"].append(float(np.linalg.norm(kp[0] - label[0, :2])) * half)
             rows[f"{name} kp0-target"].append(float(np.linalg.norm(kp[0] - label[1, :2])) * half)
     return {k: float(np.mean(v)) for k, v in rows.items()}

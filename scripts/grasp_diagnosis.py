@@ -110,7 +110,6 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
 
     wrapper_key = f"{task}/{resolve_variant(args.variant, args.seed + i)}"
     goal_code: list = []  # the reader's goal code of the instruction, computed on the first step
-    first: list = []  # the episode's first frame's pixels (a reader of the first frame reads them beside each frame)
 
     def on_step(_step: int, res) -> None:
         wrapper = worker.envs[wrapper_key]
@@ -123,7 +122,7 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
             if not goal_code or worker.model.config.action_expert.goal_reader_reflection:  # the step's own
                 goal_code[:] = [worker.model.reader_goal_code(
                     worker.model.processor.reader_text(env.instruction, None, res.reflection))[None]]
-            kp_px.append(_keypoint_error(worker.model, wrapper, sg.object, goal_code[0], first))
+            kp_px.append(_keypoint_error(worker.model, wrapper, sg.object, goal_code[0]))
 
     log = run_episode(worker, EpisodeJob(task, i, args.seed + i), on_step=on_step)
     if log.error:
@@ -168,21 +167,18 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
 
 
 @torch.no_grad()
-def _keypoint_error(model, wrapper, item: str, goal_code: torch.Tensor, first: list) -> float | None:
-    """Pixels from the reader's keypoint 0 on ``wrapper``'s current frame (under ``goal_code``) to ``item``'s box
-    centre; None when the item is out of view. ``first``: the episode's first frame's pixels, filled on the first
-    call (the frame the policy's first step saw), which a reader of the first frame reads beside each frame."""
+def _keypoint_error(model, wrapper, item: str, goal_code: torch.Tensor) -> float | None:
+    """Pixels from the [NOW] reader's keypoint 0 on ``wrapper``'s current frame (under ``goal_code``) to ``item``'s
+    box centre; None when the item is out of view. Only the policy camera's reader is read (``keypoints``): a first
+    frame's or a wrist camera's reader, where the model has one, reads other frames and places no labelled
+    keypoint."""
     env = wrapper.unwrapped
     frame = wrapper._obs(env.get_obs())["image"]  # the policy camera's frame, as the policy sees it
-    pixels = model.processor.pixels([frame]).to(model.device)
-    if not first:
-        first.append(pixels)
     box = env.object_boxes([item]).get(item)
     if box is None:
         return None
-    if model.action_expert.reads_first_frame:
-        pixels = torch.cat([pixels, first[0]], dim=1)
-    kp = model.action_expert.locate(pixels, goal_code)[0, 0].float().cpu().numpy()
+    pixels = model.processor.pixels([frame]).to(model.device, model.action_expert.dtype)
+    kp = model.action_expert.keypoints.locate(pixels, goal_code)[0, 0].float().cpu().numpy()
     half = model.config.image_size / 2
     centre = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
     return float(np.linalg.norm((kp + 1) * half - centre))
