@@ -225,6 +225,9 @@ class LossWeights:
     0 and 1 on the extra action frames to the subgoal's object and target (``data.keypoint_targets``,
     ``observation_encoder.keypoint_loss``; needs ``data.action_frames`` and the conv observation encoder; stage 2
     keeps the weight in its config and does nothing with it, as the DiT and its reader are frozen there).
+    ``wrist_keypoints`` (our addition; 0: off): the same for the wrist camera's reader (``action_expert.
+    wrist_camera``): its keypoints 0 and 1 on the extra frames' wrist frames pulled to the same objects as seen
+    from the wrist (the boxes ``collect --wrist-camera`` records; rows out of view or unrecorded are not labels).
     """
 
     lang: float = 1.0
@@ -233,6 +236,7 @@ class LossWeights:
     ask: float = 1.0
     keep_act: float = 0.0
     keypoints: float = 0.0
+    wrist_keypoints: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -328,6 +332,9 @@ class CollabVLAConfig:
         if self.action_expert.detach_labelled_keypoints and not self.loss.keypoints:
             raise ConfigError("action_expert.detach_labelled_keypoints: needs loss.keypoints > 0 (L_kp is then all "
                               "that trains keypoints 0 and 1)")
+        if self.loss.wrist_keypoints and not self.action_expert.wrist_camera:
+            raise ConfigError("loss.wrist_keypoints: labels the wrist camera's reader; set "
+                              "action_expert.wrist_camera=true")
         if self.execute_steps > self.chunk_size:
             raise ConfigError(
                 f"config.execute_steps={self.execute_steps} must be <= chunk_size={self.chunk_size}: a step executes "

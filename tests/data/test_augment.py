@@ -67,7 +67,7 @@ def test_extra_action_frames_come_from_training_demos_of_stage_1_only(root):
     other stages have none."""
     cfg = scene_config()
     ds = stage_dataset(cfg, [root], 1, seed=0, data=DataConfig(action_frames=3))
-    images, proprio, chunks, _, _ = ds[0].action_frames
+    images, proprio, chunks = ds[0].action_frames[:3]
     assert images.shape == (3, cfg.image_size, cfg.image_size, 3) and images.dtype == np.uint8
     assert proprio.shape == (3, cfg.proprio_dim) and chunks.shape == (3, cfg.chunk_size, cfg.action_dim)
     frames = {(d, t): demo for d, demo in enumerate(ds.demos) for t in range(demo.length)}
@@ -128,7 +128,8 @@ def test_extra_action_frames_carry_the_keypoint_targets_of_their_shift(root, mon
     cfg = scene_config()
     ds = stage_dataset(cfg, [root], 1, seed=0, data=DataConfig(action_frames=6, image_shift=2))
     monkeypatch.setattr(augment, "draw_shift", lambda max_shift: (0, 1))  # every pixel moves 2 down, 1 right
-    images, proprio, _, targets, _ = ds[0].action_frames
+    frames = ds[0].action_frames
+    images, proprio, targets = frames.images, frames.proprio, frames.keypoints
     assert targets.shape == (6, 2, 3) and targets[..., 2].any()
     for image, state, rows in zip(images, proprio, targets, strict=True):
         hits = [(d, t) for d, t in ds.frame_pool if np.array_equal(ds.demos[d].proprio[t], state)
@@ -155,7 +156,8 @@ def test_extra_action_frames_carry_what_the_goal_reader_reads(root):
 
     ds = stage_dataset(scene_config(), [root], 1, seed=0, data=DataConfig(action_frames=64))
     torch.manual_seed(0)
-    _, proprio, _, _, goals = ds[0].action_frames
+    frames = ds[0].action_frames
+    proprio, goals = frames.proprio, frames.goals
     for state, goal in zip(proprio, goals, strict=True):
         hits = [(d, t) for d, t in ds.frame_pool if np.array_equal(ds.demos[d].proprio[t], state)]
         assert goal in {reader_goal(ds.demos[d].instruction, tips_before(ds.demos[d], t)) for d, t in hits}
@@ -179,14 +181,14 @@ def test_first_frames_are_the_demos_frame_0_shifted_with_the_frame(root, monkeyp
         (now, first), _ = random_shift_moved([demo.frames[recipe.t], demo.frames[0]], 2)
         np.testing.assert_array_equal(sample.image, now)
         np.testing.assert_array_equal(sample.first_image, first)
-        images, *_, firsts = sample.action_frames
+        images, firsts = sample.action_frames.images, sample.action_frames.firsts
         assert firsts.shape == images.shape
         for image, first_image in zip(images, firsts, strict=True):
             d = next(d for d, t in ds.frame_pool
                      if np.array_equal(random_shift_moved([ds.demos[d].frames[t]], 2)[0][0], image))
             np.testing.assert_array_equal(first_image, random_shift_moved([ds.demos[d].frames[0]], 2)[0][0])
     plain = stage_dataset(scene_config(), [root], 1, seed=0, data=DataConfig(action_frames=2))
-    assert plain[0].first_image is None and len(plain[0].action_frames) == 5
+    assert plain[0].first_image is None and plain[0].action_frames.firsts is None
 
 
 def test_extra_action_frames_goals_lead_with_the_frames_rationale(root):
@@ -204,7 +206,8 @@ def test_extra_action_frames_goals_lead_with_the_frames_rationale(root):
         goal_reader_reflection=True))
     ds = stage_dataset(cfg, [root], 1, seed=0, data=DataConfig(action_frames=64))
     torch.manual_seed(0)
-    _, proprio, _, _, goals = ds[0].action_frames
+    frames = ds[0].action_frames
+    proprio, goals = frames.proprio, frames.goals
     for state, goal in zip(proprio, goals, strict=True):
         hits = [(d, t) for d, t in ds.frame_pool if np.array_equal(ds.demos[d].proprio[t], state)]
         ends = {reader_goal(ds.demos[d].instruction, tips_before(ds.demos[d], t)) for d, t in hits}

@@ -70,8 +70,26 @@ def test_two_camera_round_trip_through_reader_and_load_demos(tmp_path, image_for
     small, _ = load_demos([root], 16, 9, 7, wrist_camera=True)
     assert small[0].wrist_frames.shape == small[0].frames.shape == (6, 16, 16, 3)
     without, _ = load_demos([root], 32, 9, 7)
-    assert without[0].wrist_frames is None
+    assert without[0].wrist_frames is None and without[0].wrist_boxes is None
     np.testing.assert_array_equal(without[0].frames, demos[0].frames)
+
+
+def test_the_wrist_boxes_round_trip_and_scale_with_the_frames(tmp_path):
+    """``StepRecord.wrist_object_boxes`` are written to the sidecar as ``wrist_object_boxes``, read back per
+    frame, and loaded into ``Demo.wrist_boxes`` at the loaded size; a dataset without them has none."""
+    records = _records()
+    root = _write(tmp_path / "ds", records, "png")
+    for r, ep in zip(records, LeRobotEpisodes(root), strict=True):
+        assert ep.wrist_object_boxes == [s.wrist_object_boxes for s in r.steps]
+        assert ep.wrist_object_boxes != ep.object_boxes
+    demo = load_demos([root], 32, 9, 7, wrist_camera=True)[0][0]
+    assert demo.wrist_boxes == [s.wrist_object_boxes for s in records[0].steps]
+    half = load_demos([root], 16, 9, 7, wrist_camera=True)[0][0]
+    (x0, y0, x1, y1), = records[0].steps[0].wrist_object_boxes.values()
+    assert half.wrist_boxes[0]["carrot"] == (x0 // 2, y0 // 2, -(-x1 // 2), -(-y1 // 2))
+    plain = _write(tmp_path / "plain", _records(1, wrist=False), "png")
+    assert LeRobotEpisodes(plain)[0].wrist_object_boxes is None
+    assert "wrist_object_boxes" not in json.loads((plain / L.SCRIPT_PATH.format(episode_index=0)).read_text())
 
 
 def test_main_camera_is_never_the_wrist(tmp_path):

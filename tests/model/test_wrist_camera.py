@@ -134,7 +134,8 @@ def test_stage_one_samples_carry_the_wrist_frames_of_their_step(tmp_path):
     ds = build_dataset(config, [tmp_path / "wrist"], 1, data=DataConfig(action_frames=3))
     for sample in (ds[0], ds[len(ds) - 1]):
         assert sample.wrist_image.shape == sample.image.shape
-        images, *_, firsts, wrists = sample.action_frames
+        images, firsts, wrists = (sample.action_frames.images, sample.action_frames.firsts,
+                                  sample.action_frames.wrists)
         assert firsts is None and wrists.shape == images.shape
     demo = ds.demos[ds.recipes[0].demo]
     assert np.array_equal(ds[0].wrist_image, demo.wrist_frames[ds.recipes[0].t])  # no image shift by default
@@ -143,3 +144,81 @@ def test_stage_one_samples_carry_the_wrist_frames_of_their_step(tmp_path):
     writer.add_episode(make_record(seed=5, length=8, image_size=64, proprio_dim=8, action_dim=4))
     with pytest.raises(ValueError, match="observation.images.wrist"):
         build_dataset(config, [tmp_path / "plain"], 1)
+
+
+def wrist_kp_config(weight: float = 2.0) -> CollabVLAConfig:
+    cfg = wrist_config()
+    return dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, wrist_keypoints=weight))
+
+
+def test_the_wrist_keypoint_loss_needs_the_wrist_camera():
+    cfg = conv_config(CollabVLAConfig.preset("tiny"))
+    with pytest.raises(ConfigError, match="wrist_keypoints.*wrist_camera"):
+        dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, wrist_keypoints=1.0))
+
+
+def test_the_wrist_keypoint_loss_labels_the_wrist_reader_alone():
+    """LossWeights.wrist_keypoints: L_kp of the wrist reader's keypoints 0 and 1 on the extra frames' wrist frames
+    against ``frame_wrist_keypoints`` (visible rows only), added to the total with its weight; its gradient
+    reaches the wrist reader and nothing else; 0 with weight 0; a batch without the targets is refused."""
+    from collabvla.model.observation_encoder import keypoint_loss
+    from collabvla.model.processor import ActionFrames
+
+    model = stage1_model(wrist_kp_config())
+    rng = np.random.default_rng(4)
+    targets = np.zeros((2, 2, 3), np.float32)
+    targets[:, 0] = [0.25, 0.5, 1.0]  # the item in view, the target not
+    samples = [wrist_sample(rng, model.config) for _ in range(2)]
+    for s in samples:
+        s.action_frames = ActionFrames(*s.action_frames, wrist_keypoints=targets)
+    batch = model.processor.collate(samples)
+    assert batch["frame_wrist_keypoints"].shape == (4, 2, 3)
+    wrist = model.action_expert.wrist_keypoints.locate(batch["frame_wrist_pixels"],
+                                                       model._batch_goal(batch, "frame_goal"))
+    expected = ((wrist[:, 0] - torch.tensor([0.25, 0.5])) ** 2).sum(-1).mean()
+    torch.testing.assert_close(keypoint_loss(wrist, batch["frame_wrist_keypoints"]), expected)
+    model.eval()  # no dropout: the same noise for the same generator state
+    for frames_only in (False, True):
+        out = model(batch, generator=torch.Generator().manual_seed(1), frames_only=frames_only)
+        torch.testing.assert_close(out["wrist_keypoints"], expected.detach())
+        w = model.config.loss
+        torch.testing.assert_close(out["loss"], w.lang * out["lang"] + w.act * (out["diff"] + out["frames"])
+                                   + w.keypoints * out["keypoints"] + 2.0 * expected.detach())
+    model.zero_grad()
+    out["wrist_keypoints"].backward()
+    touched = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert touched and all(n.startswith("action_expert.wrist_keypoints.") for n in touched)
+    assert any(n.startswith("action_expert.wrist_keypoints.trunk.") for n in touched)
+    del batch["frame_wrist_keypoints"]
+    with pytest.raises(InputError, match="frame_wrist_keypoints"):
+        model(batch)
+    off = stage1_model(wrist_config())
+    assert float(off(model.processor.collate(samples))["wrist_keypoints"]) == 0.0
+
+
+def test_extra_frames_carry_the_wrist_keypoint_targets_of_their_own_shift(tmp_path, monkeypatch):
+    """With the wrist camera each extra frame also carries the subgoal's object and target in its wrist frame
+    (``subgoal_keypoints(wrist=True)``, from ``Demo.wrist_boxes``), moved by the wrist frame's own shift."""
+    from collabvla.data import augment
+    from collabvla.data.data_config import DataConfig
+    from collabvla.data.keypoint_targets import subgoal_keypoints
+    from collabvla.data.lerobot_io import LeRobotWriter
+    from collabvla.data.mixture import build_dataset
+    from collabvla.data.synthetic import make_record
+
+    writer = LeRobotWriter(tmp_path / "wrist")
+    writer.add_episode(make_record(seed=0, length=8, image_size=64, proprio_dim=8, action_dim=4, wrist_camera=True))
+    ds = build_dataset(wrist_kp_config(), [tmp_path / "wrist"], 1, data=DataConfig(action_frames=4, image_shift=2))
+    subgoals = [{"text": "pick up the carrot", "object": "carrot"},
+                {"text": "put it on the blue plate", "object": "carrot", "target": "plate_blue"}]
+    demo = ds.demos[0] = dataclasses.replace(ds.demos[0], script={**ds.demos[0].script, "subgoals": subgoals})
+    shifts = iter([(0, 1), (2, 4)] * 4)  # the front frame's shift, then the wrist frame's
+    monkeypatch.setattr(augment, "draw_shift", lambda max_shift: next(shifts))
+    frames = ds.extra_frames()
+    assert frames.wrist_keypoints.shape == (4, 2, 3) and frames.wrist_keypoints[:, 0, 2].all()
+    assert not frames.wrist_keypoints[:, 1, 2].any()  # the plate is never in the synthetic wrist frames
+    for state, rows, front in zip(frames.proprio, frames.wrist_keypoints, frames.keypoints, strict=True):
+        t = next(t for t in range(demo.length) if np.array_equal(demo.proprio[t], state))
+        np.testing.assert_allclose(rows, subgoal_keypoints(demo, t, (0, -2), wrist=True))
+        np.testing.assert_allclose(front, subgoal_keypoints(demo, t, (2, 1)))
+        assert not np.allclose(rows, front)

@@ -239,6 +239,10 @@ def test_collect_real_expert_episode_with_wrist_camera(tmp_path):
     assert front.shape == wrist.shape == (ep.length, 32, 32, 3)
     assert np.abs(front.astype(int) - wrist.astype(int)).mean() > 5  # another view, not a copy
     assert wrist.std() > 5  # not a blank frame
+    item = ep.script["subgoals"][0]["object"]
+    close = int(np.argmax(ep.columns["action"][:, -1] < 0))  # the first closed-gripper step: the grasp
+    x0, y0, x1, y1 = ep.wrist_object_boxes[close][item]  # from the wrist the item sits between the fingers
+    assert abs((x0 + x1) / 2 - 16) < 8 and (x1 - x0) > 8
     from collabvla.data.demos import load_demos
 
     proprio_dim = int(ep.columns["observation.state"].shape[1])

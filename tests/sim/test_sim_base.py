@@ -168,10 +168,15 @@ def test_a_wrist_camera_looks_down_at_the_table_under_the_gripper(task):
         camera = env.unwrapped._sensors["wrist_camera"].camera.global_pose
         view = sapien.Pose(p=camera.p[0].numpy(), q=camera.q[0].numpy()).to_transformation_matrix()[:3, 0]
         assert view[2] < -0.9  # SAPIEN cameras look along their x axis: here nearly straight down
-        before = obs["wrist_image"]
+        before, boxes = obs["wrist_image"], env.unwrapped.object_boxes(camera="wrist_camera")
+        assert boxes and boxes != env.unwrapped.object_boxes()  # the objects, as the wrist sees them
+        assert all(0 <= x0 < x1 <= 64 and 0 <= y0 < y1 <= 64 for x0, y0, x1, y1 in boxes.values())
         for _ in range(3):
             obs, *_ = env.step(np.array([0.5, 0.5, 0.0, 1.0], np.float32))
         assert np.abs(obs["wrist_image"].astype(int) - before).mean() > 1
+        assert env.unwrapped.object_boxes(camera="wrist_camera") != boxes  # the view moved with the arm
+        with pytest.raises(ValueError, match="wrist_camera=True"):
+            plain.unwrapped.object_boxes(camera="wrist_camera")
     finally:
         env.close()
         plain.close()

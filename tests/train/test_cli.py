@@ -50,6 +50,8 @@ def test_bad_input_is_one_line_and_exit_2(capsys, tmp_path, scene_data):
     assert "set data.action_frames > 0" in _error_line(capsys)
     assert main([*base, "--stage", "1", "--steps", "4", "--set", "model.loss.keypoints=1"]) == 2
     assert "data.action_frames > 0" in _error_line(capsys)
+    assert main([*base, "--stage", "1", "--steps", "4", "--set", "model.loss.wrist_keypoints=1"]) == 2
+    assert "set action_expert.wrist_camera=true" in _error_line(capsys)
 
 
 def test_two_stages_end_to_end(capsys, tmp_path, scene_data, config_file):

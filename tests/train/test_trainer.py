@@ -45,7 +45,7 @@ def test_stage1_loss_decreases_over_30_steps(tmp_path):
         assert last < factor * first, (key, first, last)
     assert all(r["frames"] == 0.0 and r["keypoints"] == 0.0 for r in rows)  # no extra action frames in this dataset
     header = (tmp_path / "metrics.csv").read_text().splitlines()[0]
-    assert header.startswith("step,epoch,samples,loss,lang,diff,frames,keypoints,lr")
+    assert header.startswith("step,epoch,samples,loss,lang,diff,frames,keypoints,wrist_keypoints,lr")
     assert (tmp_path / "loss_curve.png").read_bytes()[:4] == b"\x89PNG"
     loaded = CollabVLA.from_pretrained(result.model_dir, expect_config=config)
     assert loaded.norm_stats == dataset.norm_stats and loaded.stage == 1

@@ -66,6 +66,9 @@ class Demo:
     # (T, S, S, 3) uint8: the wrist camera's frames (``observation.images.wrist``), resized as ``frames``; only
     # with ``load_demos(wrist_camera=True)``, else None
     wrist_frames: np.ndarray | None = None
+    # per frame, the object boxes in the wrist frames, at their resized scale (``collect --wrist-camera``
+    # records them); None when not loaded or not recorded
+    wrist_boxes: list[dict[str, tuple[int, int, int, int]]] | None = None
 
     @property
     def length(self) -> int:
@@ -398,6 +401,10 @@ def load_demos(
             raw = ep.frames[cam]
             frames = resize_frames(raw, image_size)
             wrist = resize_frames(ep.frames[L.WRIST_KEY], image_size) if wrist_camera else None
+            wrist_boxes = None
+            if wrist_camera and ep.wrist_object_boxes is not None:
+                shape = ep.frames[L.WRIST_KEY].shape
+                wrist_boxes = _scale_boxes(ep.wrist_object_boxes, image_size / shape[2], image_size / shape[1])
             actions_raw = np.asarray(ep.columns[ds.action_key], dtype=np.float32).reshape(ep.length, -1)
             proprio_raw = np.asarray(ep.columns[ds.state_key], dtype=np.float32).reshape(ep.length, -1)
             boxes = None
@@ -431,6 +438,7 @@ def load_demos(
                     fault=(ep.sidecar or {}).get("fault"),
                     failures=_failures(ep),
                     wrist_frames=wrist,
+                    wrist_boxes=wrist_boxes,
                 )
             )
     return demos, pooled

@@ -29,14 +29,16 @@ def box_centre(box: tuple[int, int, int, int], size: float, shift: tuple[int, in
     return (x0 + x1 + 2 * shift[1]) / size - 1, (y0 + y1 + 2 * shift[0]) / size - 1
 
 
-def subgoal_keypoints(demo: Demo, t: int, shift: tuple[int, int] = (0, 0)) -> np.ndarray:
+def subgoal_keypoints(demo: Demo, t: int, shift: tuple[int, int] = (0, 0), wrist: bool = False) -> np.ndarray:
     """(2, 3) rows ``[x, y, visible]``: the centres of frame ``t``'s subgoal object and target in [-1, 1] image
     coordinates (the soft-argmax's), moved by ``shift`` = (down, right) pixels; rows of an object that is not in
     view, that the subgoal does not name, of one of an ambiguity's candidates before the human's answer, or of a
-    demo without recorded boxes are zeros (``visible`` 0)."""
+    demo without recorded boxes are zeros (``visible`` 0). ``wrist``: in the wrist camera's frame
+    (``Demo.wrist_boxes``), the labels of the wrist reader's first keypoints (``LossWeights.wrist_keypoints``)."""
     out = np.zeros((len(KEYPOINT_TARGETS), 3), np.float32)
     subgoal, size = demo.subgoal(t) or {}, float(demo.frames.shape[1])
-    boxes = demo.boxes[t] if demo.boxes else {}
+    per_frame = demo.wrist_boxes if wrist else demo.boxes
+    boxes = per_frame[t] if per_frame else {}
     unknown = set((demo.ambiguity or {}).get("candidates") or ()) if hides_answer(demo, t) else set()
     for row, field in enumerate(KEYPOINT_TARGETS):
         name = subgoal.get(field)

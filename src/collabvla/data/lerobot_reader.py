@@ -54,6 +54,8 @@ class Episode:
     meta: dict[str, Any] = field(default_factory=dict)  # the meta/episodes row (without stats/ columns)
     script: dict[str, Any] | None = None  # ours: the hidden script (None for a user's dataset)
     object_boxes: list[dict[str, tuple[int, int, int, int]]] | None = None  # ours: per-frame pixel boxes
+    # ours: per-frame pixel boxes in the wrist camera's frame (``collect --wrist-camera``), when recorded
+    wrist_object_boxes: list[dict[str, tuple[int, int, int, int]]] | None = None
     sidecar: dict[str, Any] | None = None  # ours: the whole meta/scripts JSON
 
     def frame(self, t: int) -> dict[str, Any]:
@@ -349,15 +351,8 @@ class LeRobotEpisodes:
             raise DatasetError(path, "task_index", f"{task_index} out of range for {len(self.tasks)} tasks")
         meta = {k: v for k, v in row.items() if k != "_file"}
         sidecar = self._read_sidecar(index)
-        boxes = None
-        if sidecar is not None and "object_boxes" in sidecar:
-            boxes = [{k: tuple(v) for k, v in d.items()} for d in sidecar["object_boxes"]]
-            if len(boxes) != length:
-                raise DatasetError(
-                    self.root / L.SCRIPT_PATH.format(episode_index=index),
-                    "object_boxes",
-                    f"{len(boxes)} entries for an episode of {length} frames",
-                )
+        boxes, wrist_boxes = (self._sidecar_boxes(sidecar, field, index, length)
+                              for field in ("object_boxes", "wrist_object_boxes"))
         return Episode(
             index=index,
             task=self.tasks[task_index],
@@ -367,8 +362,20 @@ class LeRobotEpisodes:
             meta=meta,
             script=None if sidecar is None else sidecar.get("script"),
             object_boxes=boxes,
+            wrist_object_boxes=wrist_boxes,
             sidecar=sidecar,
         )
+
+    def _sidecar_boxes(self, sidecar: dict[str, Any] | None, field: str, index: int,
+                       length: int) -> list[dict[str, tuple[int, int, int, int]]] | None:
+        """The sidecar's per-frame boxes under ``field`` (None when it has none), one dict per frame."""
+        if sidecar is None or field not in sidecar:
+            return None
+        boxes = [{k: tuple(v) for k, v in d.items()} for d in sidecar[field]]
+        if len(boxes) != length:
+            raise DatasetError(self.root / L.SCRIPT_PATH.format(episode_index=index), field,
+                               f"{len(boxes)} entries for an episode of {length} frames")
+        return boxes
 
     def _read_sidecar(self, index: int) -> dict[str, Any] | None:
         path = self.root / L.SCRIPT_PATH.format(episode_index=index)

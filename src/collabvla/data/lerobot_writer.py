@@ -198,7 +198,10 @@ class LeRobotWriter:
         sidecar = {
             "episode_index": index,
             **record.meta(),
-            "object_boxes": [{k: list(map(int, v)) for k, v in s.object_boxes.items()} for s in record.steps],
+            "object_boxes": [_boxes(s.object_boxes) for s in record.steps],
+            # per frame, the boxes in the wrist camera's frame (``StepRecord.wrist_object_boxes``), when recorded
+            **({"wrist_object_boxes": [_boxes(s.wrist_object_boxes) for s in record.steps]}
+               if record.steps and record.steps[0].wrist_object_boxes is not None else {}),
             # per frame: failures of its subgoal noticed before it (an injected "drop2"; ``failures`` lists them)
             "subgoal_failures": [int(s.failures) for s in record.steps],
         }
@@ -450,3 +453,8 @@ def _frames(record: EpisodeRecord, name: str) -> np.ndarray:
                 f"EpisodeRecord.steps[{i}].{name}: expected {shape} uint8, got {image.shape} {image.dtype}"
             )
     return np.stack([np.asarray(v) for v in values])
+
+
+def _boxes(boxes: dict[str, tuple[int, int, int, int]] | None) -> dict[str, list[int]]:
+    """One frame's pixel boxes as JSON (``{name: [x0, y0, x1, y1]}``); none recorded is none in view."""
+    return {k: list(map(int, v)) for k, v in (boxes or {}).items()}

@@ -46,7 +46,7 @@ from collabvla.data.scene_frames import SceneFrames, load_scene_frames
 from collabvla.data.scene_labels import frame_objects, stage0_recipes
 from collabvla.data.scene_qa import caption_recipes, scene_qa_recipes
 from collabvla.data.splits import split_indices
-from collabvla.model.processor import Sample
+from collabvla.model.processor import ActionFrames, Sample
 from collabvla.prompts import reader_goal
 
 
@@ -192,19 +192,20 @@ class StageDataset(torch.utils.data.Dataset):
                              "--wrist-camera)")
         return demo.wrist_frames[t]
 
-    def extra_frames(self) -> tuple[np.ndarray | None, ...]:
+    def extra_frames(self) -> ActionFrames:
         """``action_frames`` random demo frames (drawn from torch's global generator, like ``random_shift``):
         images (M, S, S, 3) uint8, proprio (M, P), action chunks (M, k, A), the keypoint targets (M, 2, 3) of
         ``subgoal_keypoints``, each image randomly shifted (and its targets with it), and what the goal reader
         reads at each frame (M,) (``prompts.reader_goal``: the instruction and the answers given before it); with
-        ``action_expert.first_frame`` also each frame's episode's first frame (M, S, S, 3), shifted as the frame
-        (None without it), and with ``action_expert.wrist_camera`` each frame's wrist frame after it (shifted
-        on its own)."""
+        ``action_expert.first_frame`` also each frame's episode's first frame (M, S, S, 3), shifted as the frame,
+        and with ``action_expert.wrist_camera`` each frame's wrist frame, shifted on its own, with its keypoint
+        targets in the wrist frame (``subgoal_keypoints(wrist=True)``; not visible where no wrist boxes were
+        recorded)."""
         if self.frame_weights is None:
             picks = torch.randint(0, len(self.frame_pool), (self.action_frames,)).tolist()
         else:
             picks = torch.multinomial(self.frame_weights, self.action_frames, replacement=True).tolist()
-        images, proprio, chunks, keypoints, goals, firsts, wrists = [], [], [], [], [], [], []
+        images, proprio, chunks, keypoints, goals, firsts, wrists, wrist_keypoints = ([] for _ in range(8))
         for i in picks:
             d, t = self.frame_pool[i]
             demo = self.demos[d]
@@ -213,16 +214,20 @@ class StageDataset(torch.utils.data.Dataset):
             images.append(image)
             firsts.append(first)
             if self.wrist:
-                wrists.append(random_shift([self.wrist_frame(demo, t)], self.image_shift)[0])
+                (wrist,), wrist_moved = random_shift_moved([self.wrist_frame(demo, t)], self.image_shift)
+                wrists.append(wrist)
+                wrist_keypoints.append(subgoal_keypoints(demo, t, wrist_moved, wrist=True))
             proprio.append(demo.proprio[t])
             chunks.append(demo.action_chunk(t, self.chunk_size))
             keypoints.append(subgoal_keypoints(demo, t, moved))
             goals.append(reader_goal(demo.instruction, R.tips_before(demo, t), self._frame_reflection(demo, t)))
-        out = (np.stack(images), np.stack(proprio).astype(np.float32), np.stack(chunks).astype(np.float32),
-               np.stack(keypoints), np.array(goals, dtype=object))
-        if self.wrist:
-            return (*out, np.stack(firsts) if self.first_frame else None, np.stack(wrists))
-        return (*out, np.stack(firsts)) if self.first_frame else out
+        return ActionFrames(
+            np.stack(images), np.stack(proprio).astype(np.float32), np.stack(chunks).astype(np.float32),
+            np.stack(keypoints), np.array(goals, dtype=object),
+            firsts=np.stack(firsts) if self.first_frame else None,
+            wrists=np.stack(wrists) if self.wrist else None,
+            wrist_keypoints=np.stack(wrist_keypoints) if self.wrist else None,
+        )
 
     def _frame_reflection(self, demo: Demo, t: int) -> str | None:
         """The reflection an extra frame's goal reader reads (``action_expert.goal_reader_reflection``; else None):

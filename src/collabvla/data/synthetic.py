@@ -51,6 +51,8 @@ def make_record(
                 answer="the blue one" if t == ask_at else None,
                 object_boxes={"carrot": (x0, 8, x0 + 6, 14), "plate_blue": (2, 20, 10, 28)},
                 wrist_image=wrist,
+                wrist_object_boxes=None if wrist is None else {
+                    "carrot": (w0, image_size // 2 - 6, w0 + 12, image_size // 2 + 6)},
             )
         )
     script = {

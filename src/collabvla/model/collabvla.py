@@ -330,8 +330,8 @@ class CollabVLA(nn.Module):
     def forward(
         self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None, frames_only: bool = False
     ) -> dict[str, torch.Tensor]:
-        """Losses of the current stage: {"loss", "lang", "diff", "frames", "keypoints"} (stage 1; "frames" and
-        "keypoints" are 0 unless the batch has extra action frames, ``_frames_loss``) or {"loss", "ref", "ask",
+        """Losses of the current stage: {"loss", "lang", "diff", "frames", "keypoints", "wrist_keypoints"} (stage 1;
+        the last three are 0 unless the batch has extra action frames, ``_frames_loss``) or {"loss", "ref", "ask",
         "keep"} (stage 2; "keep" is 0 unless ``config.loss.keep_act``) or {"loss", "lang", "loc"} (stage 0).
 
         ``frames_only`` (stage 1, ``TrainConfig.action_warmup_steps``): the loss is ``λ_act·L_frames`` alone and the
@@ -341,11 +341,11 @@ class CollabVLA(nn.Module):
                 raise InputError("frames_only: the token head has no DiT to warm up (train.action_warmup_steps=0)")
             if self.stage != 1 or "frame_actions" not in batch:
                 raise InputError("frames_only: a stage-1 batch with extra action frames (data.action_frames > 0)")
-            frames, keypoints = self._frames_loss(batch, generator)
+            frames, keypoints, wrist = self._frames_loss(batch, generator)
             zero = frames.new_zeros(())
             w = self.config.loss
-            return {"loss": w.act * frames + w.keypoints * keypoints, "lang": zero, "diff": zero, "frames": frames,
-                    "keypoints": keypoints}
+            return {"loss": w.act * frames + w.keypoints * keypoints + w.wrist_keypoints * wrist, "lang": zero,
+                    "diff": zero, "frames": frames, "keypoints": keypoints, "wrist_keypoints": wrist}
         dev = self.device
         hidden, ids, labels, observation, now = self._teacher_forced_hidden(batch)
         targets = labels[:, 1:]
@@ -376,9 +376,12 @@ class CollabVLA(nn.Module):
                 goal=self._batch_goal(batch, "goal"),
             )
             zero = diff.new_zeros(())
-            frames, keypoints = self._frames_loss(batch, generator) if "frame_actions" in batch else (zero, zero)
-            total = w.lang * token_loss + w.act * (diff + frames) + w.keypoints * keypoints
-            return {"loss": total, "lang": token_loss, "diff": diff, "frames": frames, "keypoints": keypoints}
+            frames, keypoints, wrist = (self._frames_loss(batch, generator) if "frame_actions" in batch
+                                        else (zero, zero, zero))
+            total = (w.lang * token_loss + w.act * (diff + frames) + w.keypoints * keypoints
+                     + w.wrist_keypoints * wrist)
+            return {"loss": total, "lang": token_loss, "diff": diff, "frames": frames, "keypoints": keypoints,
+                    "wrist_keypoints": wrist}
         if "ask_label" not in batch:
             raise InputError("batch: stage 2 needs 'ask_label' (y in {0, 1} for L_ask)")
         ask = F.binary_cross_entropy_with_logits(self.ask_head(pooled).float(), batch["ask_label"].to(dev).float())
@@ -412,7 +415,8 @@ class CollabVLA(nn.Module):
         if self.stage == 1:
             actions = zero if actions is None else actions
             total = w.lang * token_loss + w.act * actions
-            return {"loss": total, "lang": token_loss, "diff": actions, "frames": zero, "keypoints": zero}
+            return {"loss": total, "lang": token_loss, "diff": actions, "frames": zero, "keypoints": zero,
+                    "wrist_keypoints": zero}
         if "ask_label" not in batch:
             raise InputError("batch: stage 2 needs 'ask_label' (y in {0, 1} for L_ask)")
         ask = F.binary_cross_entropy_with_logits(self.ask_head(pooled).float(), batch["ask_label"].to(dev).float())
@@ -452,7 +456,7 @@ class CollabVLA(nn.Module):
 
     def _frames_loss(
         self, batch: dict[str, torch.Tensor], generator: torch.Generator | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """L_diff on the batch's extra action frames (``DataConfig.action_frames``, our addition): each frame's
         chunk from its pixels and proprioception alone, through the conv observation memory, with z and the
         reflection dropped (zeros, as classifier-free guidance drops its condition). These frames skip the VLM,
@@ -461,7 +465,10 @@ class CollabVLA(nn.Module):
         Also L_kp (``LossWeights.keypoints``; 0 when that weight is 0): the reader's keypoints 0 and 1 against
         the frames' subgoal object and target (``frame_keypoints``), on the same located keypoints, and on the
         batch's scene frames when it has them (``scene_pixels`` / ``scene_keypoints``,
-        ``DataConfig.keypoint_scene_frames``: L_kp only, no actions), one mean over every visible row."""
+        ``DataConfig.keypoint_scene_frames``: L_kp only, no actions), one mean over every visible row; and the
+        wrist reader's L_kp (``LossWeights.wrist_keypoints``; 0 when that weight is 0): its keypoints 0 and 1
+        against the same objects in the wrist frames (``frame_wrist_keypoints``). Returns (L_frames, L_kp,
+        L_kp of the wrist)."""
         if not self.action_expert.reads_pixels:
             raise InputError("batch: 'frame_actions' needs action_expert.observation_encoder='conv'")
         dev = self.device
@@ -478,10 +485,16 @@ class CollabVLA(nn.Module):
         diff = self.action_expert.loss(
             actions, null_latent, null_reflection, generator, proprio=batch["frame_proprio"].to(dev), points=points,
         )
+        wrist = self._wrist_keypoint_loss(batch, points)
+        return diff, self._now_keypoint_loss(batch, points), diff.new_zeros(()) if wrist is None else wrist
+
+    def _now_keypoint_loss(self, batch: dict[str, torch.Tensor], points: torch.Tensor) -> torch.Tensor:
+        """L_kp of the [NOW] reader (``_frames_loss``) on the extra frames' located ``points``; 0 when off."""
         if not self.config.loss.keypoints:
-            return diff, diff.new_zeros(())
+            return torch.zeros((), device=points.device)
         if "frame_keypoints" not in batch:
             raise InputError("batch: loss.keypoints > 0 needs 'frame_keypoints' (the extra frames' keypoint targets)")
+        dev = self.device
         targets = batch["frame_keypoints"].to(dev).float()
         if "scene_pixels" in batch:  # DataConfig.keypoint_scene_frames: new scenes' frames, for L_kp alone
             # (L_kp labels the [NOW] reader's first keypoints only, so the scene frames go through that reader
@@ -491,7 +504,18 @@ class CollabVLA(nn.Module):
             n = targets.shape[1]
             points = torch.cat([points[:, :n], scene[:, :n]])
             targets = torch.cat([targets, batch["scene_keypoints"].to(dev).float()])
-        return diff, keypoint_loss(points.float(), targets)
+        return keypoint_loss(points.float(), targets)
+
+    def _wrist_keypoint_loss(self, batch: dict[str, torch.Tensor], points: torch.Tensor) -> torch.Tensor | None:
+        """L_kp of the wrist reader (``_frames_loss``): its keypoints, the last ``conv_keypoints`` of ``points``,
+        against ``frame_wrist_keypoints``; None when ``loss.wrist_keypoints`` is 0."""
+        if not self.config.loss.wrist_keypoints:
+            return None
+        if "frame_wrist_keypoints" not in batch:
+            raise InputError("batch: loss.wrist_keypoints > 0 needs 'frame_wrist_keypoints' (the extra frames' "
+                             "keypoint targets in their wrist frames)")
+        wrist = points[:, -self.config.action_expert.conv_keypoints:]
+        return keypoint_loss(wrist.float(), batch["frame_wrist_keypoints"].to(self.device).float())
 
     def goal_code(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor | None:
         """The goal reader's code (B, goal_reader_dim) of goal-reader token ids and mask (B, L)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -27,6 +28,20 @@ from collabvla.errors import InputError
 
 IGNORE_INDEX = -100
 MAX_TIP_TOKENS = 64
+
+
+class ActionFrames(NamedTuple):
+    """A stage-1 sample's extra demo frames for the DiT alone (``DataConfig.action_frames``, M of them), collated
+    into the batch keys in brackets; a part the config does not read is None."""
+
+    images: np.ndarray  # (M, S, S, 3) uint8 [frame_pixels]
+    proprio: np.ndarray  # (M, P) normalised [frame_proprio]
+    chunks: np.ndarray  # (M, k, A) action chunks [frame_actions]
+    keypoints: np.ndarray | None = None  # (M, 2, 3) L_kp targets of the [NOW] reader [frame_keypoints]
+    goals: np.ndarray | None = None  # (M,) str: what the goal reader reads [frame_goal_ids, frame_goal_mask]
+    firsts: np.ndarray | None = None  # (M, S, S, 3): their episodes' first frames [frame_first_pixels]
+    wrists: np.ndarray | None = None  # (M, S, S, 3): their wrist camera frames [frame_wrist_pixels]
+    wrist_keypoints: np.ndarray | None = None  # (M, 2, 3): L_kp targets in the wrist frames [frame_wrist_keypoints]
 
 
 @dataclass
@@ -50,12 +65,9 @@ class Sample:
     # stage 0: the [NOW] frame's objects, (M, 5) rows [cx, cy, w, h, class] (centre and size as fractions of the
     # image, class a LocalisationHead slot), read from simulator state
     objects: np.ndarray | None = None
-    # stage 1 with DataConfig.action_frames: extra demo frames for the DiT alone, (images (M, S, S, 3) uint8,
-    # proprio (M, P), action chunks (M, k, A)[, keypoint targets (M, 2, 3)[, goal-reader texts (M,) str
-    # [, their episodes' first frames (M, S, S, 3) [, their wrist frames (M, S, S, 3)]]]]); collated into
-    # frame_pixels / frame_proprio / frame_actions [/ frame_keypoints [/ frame_goal_ids, _mask
-    # [/ frame_first_pixels [/ frame_wrist_pixels]]]] (a part a config does not read is None)
-    action_frames: tuple[np.ndarray | None, ...] | None = None
+    # stage 1 with DataConfig.action_frames: extra demo frames for the DiT alone (``ActionFrames``; a plain tuple
+    # of its first parts is read as one)
+    action_frames: ActionFrames | tuple[np.ndarray | None, ...] | None = None
     # stage 1 with DataConfig.keypoint_scene_frames: frames of new scenes for L_kp alone, (images (M, S, S, 3)
     # uint8, keypoint targets (M, 2, 3), goal-reader texts (M,) str); collated into scene_pixels / scene_keypoints
     # [/ scene_goal_ids, _mask]
@@ -279,19 +291,22 @@ class CollabProcessor:
         if all(s.ask is not None for s in samples):
             out["ask_label"] = torch.tensor([float(s.ask) for s in samples])
         if all(s.action_frames is not None for s in samples):
-            parts = [None if p[0] is None else np.concatenate(p)
-                     for p in zip(*(s.action_frames for s in samples), strict=True)]
-            out["frame_pixels"] = self.pixels(list(parts[0]))
-            out["frame_proprio"] = torch.as_tensor(parts[1])
-            out["frame_actions"] = torch.as_tensor(parts[2])
-            if len(parts) > 3:
-                out["frame_keypoints"] = torch.as_tensor(parts[3])
-            if len(parts) > 4 and reads_goal:
-                out["frame_goal_ids"], out["frame_goal_mask"] = self.reader_goal_ids([str(t) for t in parts[4]])
-            if len(parts) > 5 and parts[5] is not None and self.config.action_expert.first_frame:
-                out["frame_first_pixels"] = self.pixels(list(parts[5]))
-            if len(parts) > 6 and self.config.action_expert.wrist_camera:
-                out["frame_wrist_pixels"] = self.pixels(list(parts[6]))
+            frames = [ActionFrames(*s.action_frames) for s in samples]
+            parts = ActionFrames(*(None if any(p is None for p in part) else np.concatenate(part)
+                                   for part in zip(*frames, strict=True)))
+            out["frame_pixels"] = self.pixels(list(parts.images))
+            out["frame_proprio"] = torch.as_tensor(parts.proprio)
+            out["frame_actions"] = torch.as_tensor(parts.chunks)
+            if parts.keypoints is not None:
+                out["frame_keypoints"] = torch.as_tensor(parts.keypoints)
+            if parts.goals is not None and reads_goal:
+                out["frame_goal_ids"], out["frame_goal_mask"] = self.reader_goal_ids([str(t) for t in parts.goals])
+            if parts.firsts is not None and self.config.action_expert.first_frame:
+                out["frame_first_pixels"] = self.pixels(list(parts.firsts))
+            if parts.wrists is not None and self.config.action_expert.wrist_camera:
+                out["frame_wrist_pixels"] = self.pixels(list(parts.wrists))
+            if parts.wrist_keypoints is not None and self.config.action_expert.wrist_camera:
+                out["frame_wrist_keypoints"] = torch.as_tensor(parts.wrist_keypoints)
         if all(s.keypoint_frames is not None for s in samples):
             parts = [np.concatenate(p) for p in zip(*(s.keypoint_frames for s in samples), strict=True)]
             out["scene_pixels"] = self.pixels(list(parts[0]))

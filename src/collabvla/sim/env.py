@@ -288,18 +288,24 @@ class CollabSimEnv(BaseEnv):
         raise NotImplementedError(f"{type(self).__name__} does not implement relation {sg.relation!r}")
 
     # ----------------------------------------------------------------- camera geometry
-    def camera_matrices(self) -> tuple[np.ndarray, np.ndarray]:
-        """(intrinsic 3x3, extrinsic 3x4 world->camera, OpenCV convention) of the policy camera."""
-        params = self._sensors[POLICY_CAMERA].get_params()
+    def camera_matrices(self, camera: str = POLICY_CAMERA) -> tuple[np.ndarray, np.ndarray]:
+        """(intrinsic 3x3, extrinsic 3x4 world->camera, OpenCV convention) of ``camera``: the policy camera, or
+        ``WRIST_CAMERA`` (made with ``wrist_camera=True``; it moves with the tool, so its extrinsic is this step's)."""
+        if camera not in self._sensors:
+            raise ValueError(f"camera {camera!r}: this env has {sorted(self._sensors)} (a wrist camera needs "
+                             "sim.make(..., wrist_camera=True))")
+        params = self._sensors[camera].get_params()
         return _np(params["intrinsic_cv"]).astype(np.float64), _np(params["extrinsic_cv"]).astype(np.float64)
 
-    def object_boxes(self, names: list[str] | None = None) -> dict[str, tuple[int, int, int, int]]:
-        """Pixel boxes (x0, y0, x1, y1), inclusive-exclusive, of objects in the policy image.
+    def object_boxes(self, names: list[str] | None = None,
+                     camera: str = POLICY_CAMERA) -> dict[str, tuple[int, int, int, int]]:
+        """Pixel boxes (x0, y0, x1, y1), inclusive-exclusive, of objects in ``camera``'s image (the policy
+        camera's by default, or the wrist camera's: ``WRIST_CAMERA``).
 
-        The box of an object's bounding-box corners projected through the policy camera, clipped to the image.
-        Objects entirely out of view are left out.
+        The box of an object's bounding-box corners projected through the camera, clipped to the image. Objects
+        entirely out of view, or with a corner behind the camera, are left out.
         """
-        K, E = self.camera_matrices()
+        K, E = self.camera_matrices(camera)
         s = self.image_size
         boxes: dict[str, tuple[int, int, int, int]] = {}
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)

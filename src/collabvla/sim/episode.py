@@ -32,6 +32,9 @@ class StepRecord:
     # (H, W, 3) uint8: the wrist camera's frame (``run_expert(wrist_camera=True)``), or None when not recorded;
     # written as ``observation.images.wrist``
     wrist_image: np.ndarray | None = None
+    # pixel boxes of named objects visible in ``wrist_image`` (as ``object_boxes``, through the wrist camera at
+    # this step), or None when no wrist frame was recorded
+    wrist_object_boxes: dict[str, tuple[int, int, int, int]] | None = None
 
 
 @dataclass

@@ -362,6 +362,8 @@ def run_expert(
             f"fault: 'miss' needs an expert that grasps again after a missed grasp: {task!r} has none; "
             f"families that can: {', '.join(MISS_TASKS)}"
         )
+    from collabvla.sim.env import WRIST_CAMERA
+
     env = _env_for(task, variant, image_size, wrist_camera) if reuse_env else None
     if env is None:
         from collabvla.sim import make
@@ -418,6 +420,7 @@ def run_expert(
                     object_boxes=base.object_boxes(names),
                     failures=out.failures,
                     wrist_image=obs.get("wrist_image"),
+                    wrist_object_boxes=base.object_boxes(names, WRIST_CAMERA) if base.wrist_camera else None,
                 )
             )
             obs, _, terminated, truncated, info = env.step(executed)

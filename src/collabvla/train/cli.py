@@ -183,12 +183,13 @@ def _run(args: argparse.Namespace) -> int:
     stage = run_config.train.stage
     ckpt = resume_point(Path(args.out), args.resume)
     run_config = dataclasses.replace(run_config, model=_model_config(args, base, run_config, ckpt))
-    if stage == 1 and run_config.model.loss.keypoints and not run_config.data.action_frames:
-        # (stages 0 and 2 have no extra frames: there the weight, carried in the stage-1 config, does nothing)
-        raise ConfigError(
-            "model.loss.keypoints: pulls the conv reader's keypoints on stage 1's extra action frames; set "
-            "data.action_frames > 0 (and model.action_expert.observation_encoder=conv)"
-        )
+    for weight in ("keypoints", "wrist_keypoints"):
+        if stage == 1 and getattr(run_config.model.loss, weight) and not run_config.data.action_frames:
+            # (stages 0 and 2 have no extra frames: there the weight, carried in the stage-1 config, does nothing)
+            raise ConfigError(
+                f"model.loss.{weight}: pulls the conv reader's keypoints on stage 1's extra action frames; set "
+                "data.action_frames > 0 (and model.action_expert.observation_encoder=conv)"
+            )
     if stage == 1 and run_config.data.keypoint_scene_frames and not (
             run_config.model.loss.keypoints and run_config.data.action_frames):
         raise ConfigError(

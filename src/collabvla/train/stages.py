@@ -33,10 +33,11 @@ STAGES = (0, 1, 2)
 # The loss terms ``CollabVLA.forward`` returns in each stage (besides the weighted total "loss").
 # Stage 2's "keep" is L_diff on its manipulation rows, weighted by ``LossWeights.keep_act`` (0: not computed).
 # Stage 1's "frames" is L_diff on the extra action frames (``DataConfig.action_frames``; 0 when off), and its
-# "keypoints" L_kp on their keypoint targets (``LossWeights.keypoints``; 0 when off).
+# "keypoints" L_kp on their keypoint targets (``LossWeights.keypoints``; 0 when off), "wrist_keypoints" the wrist
+# reader's (``LossWeights.wrist_keypoints``; 0 when off).
 STAGE_LOSSES: dict[int, tuple[str, ...]] = {
     0: ("lang", "loc"),
-    1: ("lang", "diff", "frames", "keypoints"),
+    1: ("lang", "diff", "frames", "keypoints", "wrist_keypoints"),
     2: ("ref", "ask", "keep"),
 }
 STAGE_NAMES = {0: "visual pre-training", 1: "action grounding", 2: "reflection tuning"}
