@@ -6,7 +6,8 @@ with ``collabvla benchmark``'s stage-1 settings (``collabvla.benchmark.STAGE1_SE
 ``collabvla collect`` writes, and times forward + backward + AdamW step of a DiT-only warm-up step
 (``train.action_warmup_steps``) and of a joint step, median over ``--steps`` after 2 untimed ones. Rows: the recipe,
 then the recipe with each reader option on (``action_expert.detach_labelled_keypoints``, ``first_frame``,
-``goal_reader_reflection``, ``conv_blocks=3``, ``wrist_camera``), as ratios to the recipe's step in the same run.
+``goal_reader_reflection``, ``conv_blocks=3``, ``wrist_camera``, the latter with ``loss.wrist_keypoints`` or
+``wrist_pool=2``), as ratios to the recipe's step in the same run.
 Then a profile of the recipe's joint step by operator kind (``torch.profiler``, self CPU time): the reader's
 convolutions and group norms against the transformers' matrix products and attention, the optimiser and the rest.
 """
@@ -24,7 +25,7 @@ import torch
 from collabvla.benchmark import STAGE1_SETTINGS
 from collabvla.config import CollabVLAConfig
 from collabvla.model.collabvla import CollabVLA
-from collabvla.model.processor import Sample
+from collabvla.model.processor import ActionFrames, Sample
 from collabvla.train.run_config import apply_overrides, parse_overrides
 
 OPTIONS = {
@@ -34,6 +35,8 @@ OPTIONS = {
     "+ goal_reader_reflection": ["model.action_expert.goal_reader_reflection=true"],
     "+ conv_blocks=3": ["model.action_expert.conv_blocks=3"],
     "+ wrist_camera": ["model.action_expert.wrist_camera=true"],
+    "+ wrist_camera, wrist_keypoints=5": ["model.action_expert.wrist_camera=true", "model.loss.wrist_keypoints=5"],
+    "+ wrist_camera, wrist_pool=2": ["model.action_expert.wrist_camera=true", "model.action_expert.wrist_pool=2"],
 }
 # operator kinds of the profile, by substrings of the aten op names (the first that matches)
 KINDS = (
@@ -68,11 +71,12 @@ def samples(config: CollabVLAConfig, n: int, m: int, seed: int = 0) -> list[Samp
     out = []
     for _ in range(n):
         targets = np.concatenate([rng.uniform(-1, 1, (m, 2, 2)), np.ones((m, 2, 1))], -1).astype(np.float32)
-        frames = (image(m), rng.normal(size=(m, config.proprio_dim)).astype(np.float32),
-                  rng.uniform(-1, 1, (m, config.chunk_size, config.action_dim)).astype(np.float32), targets,
-                  np.array(["Now pick up the red carrot. put the red carrot on the blue plate"] * m, object))
-        if first or wrist:  # parts 5 and 6 of the extra frames (a part the config does not read is None)
-            frames = (*frames, image(m) if first else None, *((image(m),) if wrist else ()))
+        frames = ActionFrames(
+            image(m), rng.normal(size=(m, config.proprio_dim)).astype(np.float32),
+            rng.uniform(-1, 1, (m, config.chunk_size, config.action_dim)).astype(np.float32), targets,
+            np.array(["Now pick up the red carrot. put the red carrot on the blue plate"] * m, object),
+            firsts=image(m) if first else None, wrists=image(m) if wrist else None,
+            wrist_keypoints=targets if wrist else None)
         out.append(Sample(
             image=image(), past_image=image(), first_image=image() if first else None,
             wrist_image=image() if wrist else None,

@@ -166,6 +166,10 @@ class ActionExpertConfig:
     # near it (docs/benchmark.md, "How the grasps fail"). Samples then carry ``wrist_image``
     # (``collabvla collect --wrist-camera``, ``sim.make(..., wrist_camera=True)``).
     wrist_camera: bool = False
+    # The wrist reader reads its frame average-pooled by this factor (our addition; 1 = the full frame): 2 reads a
+    # 64-px wrist frame at 32 px, a quarter of the convolutions, for a view in which the item near the grasp spans a
+    # third of the frame.
+    wrist_pool: int = 1
     # L_diff leaves the keypoints L_kp labels (0 and 1: the subgoal's object and target) alone (our addition, off by
     # default; action_expert.py): the DiT reads them detached, so only L_kp places them, while L_diff still trains
     # the reader's other keypoints and its trunk (docs/benchmark.md, "A reader trained alone" fits 1.3 px against the
@@ -185,6 +189,11 @@ class ActionExpertConfig:
         if self.wrist_camera and (not self.observation_memory or self.observation_encoder != "conv"):
             raise ConfigError("action_expert.wrist_camera: needs the conv observation memory "
                               "(action_expert.observation_memory=true, action_expert.observation_encoder=conv)")
+        if not isinstance(self.wrist_pool, int) or self.wrist_pool < 1:
+            raise ConfigError(f"action_expert.wrist_pool: must be an int >= 1, got {self.wrist_pool!r}")
+        if self.wrist_pool > 1 and not self.wrist_camera:
+            raise ConfigError("action_expert.wrist_pool: pools the wrist camera's frame; set "
+                              "action_expert.wrist_camera=true")
         if not 0.0 <= self.now_keypoint_dropout < 1.0:
             raise ConfigError(f"action_expert.now_keypoint_dropout: expected a value in [0, 1), got "
                               f"{self.now_keypoint_dropout}")

@@ -222,3 +222,26 @@ def test_extra_frames_carry_the_wrist_keypoint_targets_of_their_own_shift(tmp_pa
         np.testing.assert_allclose(rows, subgoal_keypoints(demo, t, (0, -2), wrist=True))
         np.testing.assert_allclose(front, subgoal_keypoints(demo, t, (2, 1)))
         assert not np.allclose(rows, front)
+
+
+def test_the_wrist_pool_reads_the_wrist_frame_smaller():
+    """action_expert.wrist_pool=2: the wrist reader's keypoints are those of the frame average-pooled 2x (the
+    policy camera's reader reads its frame whole); it needs the wrist camera and a positive int."""
+    cfg = wrist_config()
+    pooled = stage1_model(dataclasses.replace(cfg, action_expert=dataclasses.replace(cfg.action_expert,
+                                                                                     wrist_pool=2)))
+    rng = np.random.default_rng(5)
+    batch = pooled.processor.collate([wrist_sample(rng, pooled.config)])
+    goal = pooled._batch_goal(batch, "goal")
+    pixels = pooled.observation_input(batch["pixel_values"][1:2], None, None, batch["wrist_pixels"])
+    points = pooled.action_expert.locate(pixels, goal)
+    c, wrist = pooled.config.action_expert.conv_keypoints, batch["wrist_pixels"]
+    expected = pooled.action_expert.wrist_keypoints.locate(torch.nn.functional.avg_pool2d(wrist, 2), goal)
+    torch.testing.assert_close(points[:, c:], expected)
+    assert not torch.allclose(points[:, c:], pooled.action_expert.wrist_keypoints.locate(wrist, goal))
+    torch.testing.assert_close(points[:, :c], pooled.action_expert.keypoints.locate(batch["pixel_values"][1:2], goal))
+    pooled(batch)["loss"].backward()
+    for bad, match in (({"wrist_pool": 0}, "wrist_pool: must be an int >= 1"),
+                       ({"wrist_pool": 2, "wrist_camera": False}, "wrist_pool: pools the wrist camera")):
+        with pytest.raises(ConfigError, match=match):
+            dataclasses.replace(cfg.action_expert, **bad)

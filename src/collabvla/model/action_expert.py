@@ -328,7 +328,8 @@ class ActionExpert(nn.Module):
         read by the same reader under the same goal; the first frame's without gradient (the reader learns on the
         [NOW] frames, which include first frames, and a step then costs one more forward of the reader, not one
         more forward and backward: ``benchmarks/stage1_step.py``). With the wrist camera (``reads_wrist``): its
-        frame's 3 channels last, read by the wrist reader (with gradient), its C keypoints last."""
+        frame's 3 channels last, read by the wrist reader (with gradient; average-pooled by ``wrist_pool``), its C
+        keypoints last."""
         if not self.reads_pixels:
             raise ValueError("locate: needs action_expert.observation_encoder='conv' with the observation memory")
         if pixels.ndim != 4 or pixels.shape[1] != self.pixel_channels:
@@ -342,7 +343,8 @@ class ActionExpert(nn.Module):
             with torch.no_grad():
                 points.append(self.keypoints.locate(views[1], None if goal is None else goal.detach()))
         if self.reads_wrist:
-            points.append(self.wrist_keypoints.locate(views[-1], goal))
+            wrist, pool = views[-1], self.config.wrist_pool
+            points.append(self.wrist_keypoints.locate(F.avg_pool2d(wrist, pool) if pool > 1 else wrist, goal))
         return torch.cat(points, dim=1)
 
     def denoise(
