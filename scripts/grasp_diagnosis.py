@@ -21,8 +21,10 @@ the item was first lifted (a policy trained on ``collect --fault miss`` demos sh
 one that never does scores 0). With ``--keypoints`` (a model with the conv reader and goal reader) it also reads,
 on every policy step's frame, where the reader's keypoint 0 (the item's, ``ActionExpert.locate`` under the goal)
 lands against the item's projected box centre, in pixels: a reader that has lost the item there (e.g. hidden by the
-arm) differs from a DiT that knows where it is and goes elsewhere. The "target" modes need a first subgoal with a
-target object (not pick_item's); the drawer families' knob is not an object, so they are not diagnosed here.
+arm) differs from a DiT that knows where it is and goes elsewhere; for a model trained with
+``loss.wrist_keypoints``, also the wrist reader's keypoint 0 against the item's box in the wrist frame. The
+"target" modes need a first subgoal with a target object (not pick_item's); the drawer families' knob is not an
+object, so they are not diagnosed here.
 """
 
 from __future__ import annotations
@@ -73,6 +75,13 @@ def main() -> int:
             at_close = [e for e in at_close if e is not None]
             print(f"{task}/{args.variant}: reader keypoint 0 to the item: {np.mean(seen):.1f} px over all steps, "
                   f"{np.mean(at_close) if at_close else float('nan'):.1f} px at the first close (mean)", flush=True)
+            wrist = [e for r in rows for e in r["wrist_px"] if e is not None]
+            if wrist:
+                near = [r["wrist_px"][r["close"]] for r in rows if r["close"] is not None and r["wrist_px"]]
+                near = [e for e in near if e is not None]
+                print(f"{task}/{args.variant}: wrist reader keypoint 0 to the item (in the wrist frame, where in "
+                      f"view: {len(wrist)} steps): {np.mean(wrist):.1f} px over all steps, "
+                      f"{np.mean(near) if near else float('nan'):.1f} px at the first close (mean)", flush=True)
     return 0
 
 
@@ -107,6 +116,7 @@ def regrasps(closing: list[bool], lifted_at: int | None) -> int:
 def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
     trace: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, bool]] = []
     kp_px: list[float | None] = []
+    wrist_px: list[float | None] = []
 
     wrapper_key = f"{task}/{resolve_variant(args.variant, args.seed + i)}"
     goal_code: list = []  # the reader's goal code of the instruction, computed on the first step
@@ -123,6 +133,8 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
                 goal_code[:] = [worker.model.reader_goal_code(
                     worker.model.processor.reader_text(env.instruction, None, res.reflection))[None]]
             kp_px.append(_keypoint_error(worker.model, wrapper, sg.object, goal_code[0]))
+            if worker.model.config.loss.wrist_keypoints:  # a wrist reader whose keypoint 0 is labelled too
+                wrist_px.append(_keypoint_error(worker.model, wrapper, sg.object, goal_code[0], wrist=True))
 
     log = run_episode(worker, EpisodeJob(task, i, args.seed + i), on_step=on_step)
     if log.error:
@@ -143,6 +155,7 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
         "close": close,
         "regrasps": regrasps([bool(t[2][-1] < 0) for t in trace], lifted_at),
         "kp_px": kp_px if args.keypoints else [None] * len(trace),
+        "wrist_px": wrist_px,
     }
 
     def to_target(j: int) -> float | None:
@@ -167,18 +180,22 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
 
 
 @torch.no_grad()
-def _keypoint_error(model, wrapper, item: str, goal_code: torch.Tensor) -> float | None:
+def _keypoint_error(model, wrapper, item: str, goal_code: torch.Tensor, wrist: bool = False) -> float | None:
     """Pixels from the [NOW] reader's keypoint 0 on ``wrapper``'s current frame (under ``goal_code``) to ``item``'s
-    box centre; None when the item is out of view. Only the policy camera's reader is read (``keypoints``): a first
-    frame's or a wrist camera's reader, where the model has one, reads other frames and places no labelled
-    keypoint."""
+    box centre; None when the item is out of view. ``wrist``: the wrist reader's keypoint 0 on the wrist frame
+    against the item's box in it (a model trained with ``loss.wrist_keypoints``). A first frame's reader, where the
+    model has one, reads another frame and places no labelled keypoint."""
+    from collabvla.sim.env import POLICY_CAMERA, WRIST_CAMERA
+
     env = wrapper.unwrapped
-    frame = wrapper._obs(env.get_obs())["image"]  # the policy camera's frame, as the policy sees it
-    box = env.object_boxes([item]).get(item)
+    obs = wrapper._obs(env.get_obs())  # the frames as the policy sees them
+    box = env.object_boxes([item], WRIST_CAMERA if wrist else POLICY_CAMERA).get(item)
     if box is None:
         return None
-    pixels = model.processor.pixels([frame]).to(model.device, model.action_expert.dtype)
-    kp = model.action_expert.keypoints.locate(pixels, goal_code)[0, 0].float().cpu().numpy()
+    pixels = model.processor.pixels([obs["wrist_image" if wrist else "image"]]).to(model.device,
+                                                                                  model.action_expert.dtype)
+    reader = model.action_expert.locate_wrist if wrist else model.action_expert.keypoints.locate
+    kp = reader(pixels, goal_code)[0, 0].float().cpu().numpy()
     half = model.config.image_size / 2
     centre = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
     return float(np.linalg.norm((kp + 1) * half - centre))

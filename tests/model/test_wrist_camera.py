@@ -238,6 +238,7 @@ def test_the_wrist_pool_reads_the_wrist_frame_smaller():
     c, wrist = pooled.config.action_expert.conv_keypoints, batch["wrist_pixels"]
     expected = pooled.action_expert.wrist_keypoints.locate(torch.nn.functional.avg_pool2d(wrist, 2), goal)
     torch.testing.assert_close(points[:, c:], expected)
+    torch.testing.assert_close(pooled.action_expert.locate_wrist(wrist, goal), expected)
     assert not torch.allclose(points[:, c:], pooled.action_expert.wrist_keypoints.locate(wrist, goal))
     torch.testing.assert_close(points[:, :c], pooled.action_expert.keypoints.locate(batch["pixel_values"][1:2], goal))
     pooled(batch)["loss"].backward()

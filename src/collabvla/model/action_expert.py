@@ -343,9 +343,16 @@ class ActionExpert(nn.Module):
             with torch.no_grad():
                 points.append(self.keypoints.locate(views[1], None if goal is None else goal.detach()))
         if self.reads_wrist:
-            wrist, pool = views[-1], self.config.wrist_pool
-            points.append(self.wrist_keypoints.locate(F.avg_pool2d(wrist, pool) if pool > 1 else wrist, goal))
+            points.append(self.locate_wrist(views[-1], goal))
         return torch.cat(points, dim=1)
+
+    def locate_wrist(self, pixels: torch.Tensor, goal: torch.Tensor | None = None) -> torch.Tensor:
+        """The wrist reader's keypoints (B, C, 2) of wrist-frame pixels (B, 3, S, S), average-pooled by
+        ``wrist_pool`` first, under the goal code ``goal`` with the goal reader."""
+        if not self.reads_wrist:
+            raise ValueError("locate_wrist: needs action_expert.wrist_camera=true")
+        pool = self.config.wrist_pool
+        return self.wrist_keypoints.locate(F.avg_pool2d(pixels, pool) if pool > 1 else pixels, goal)
 
     def denoise(
         self,
