@@ -485,8 +485,7 @@ class CollabVLA(nn.Module):
         diff = self.action_expert.loss(
             actions, null_latent, null_reflection, generator, proprio=batch["frame_proprio"].to(dev), points=points,
         )
-        wrist = self._wrist_keypoint_loss(batch, points)
-        return diff, self._now_keypoint_loss(batch, points), diff.new_zeros(()) if wrist is None else wrist
+        return diff, self._now_keypoint_loss(batch, points), self._wrist_keypoint_loss(batch, points)
 
     def _now_keypoint_loss(self, batch: dict[str, torch.Tensor], points: torch.Tensor) -> torch.Tensor:
         """L_kp of the [NOW] reader (``_frames_loss``) on the extra frames' located ``points``; 0 when off."""
@@ -506,11 +505,11 @@ class CollabVLA(nn.Module):
             targets = torch.cat([targets, batch["scene_keypoints"].to(dev).float()])
         return keypoint_loss(points.float(), targets)
 
-    def _wrist_keypoint_loss(self, batch: dict[str, torch.Tensor], points: torch.Tensor) -> torch.Tensor | None:
+    def _wrist_keypoint_loss(self, batch: dict[str, torch.Tensor], points: torch.Tensor) -> torch.Tensor:
         """L_kp of the wrist reader (``_frames_loss``): its keypoints, the last ``conv_keypoints`` of ``points``,
-        against ``frame_wrist_keypoints``; None when ``loss.wrist_keypoints`` is 0."""
+        against ``frame_wrist_keypoints``; 0 when ``loss.wrist_keypoints`` is 0."""
         if not self.config.loss.wrist_keypoints:
-            return None
+            return torch.zeros((), device=points.device)
         if "frame_wrist_keypoints" not in batch:
             raise InputError("batch: loss.wrist_keypoints > 0 needs 'frame_wrist_keypoints' (the extra frames' "
                              "keypoint targets in their wrist frames)")
