@@ -132,9 +132,10 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
             if not goal_code or worker.model.config.action_expert.goal_reader_reflection:  # the step's own
                 goal_code[:] = [worker.model.reader_goal_code(
                     worker.model.processor.reader_text(env.instruction, None, res.reflection))[None]]
-            kp_px.append(_keypoint_error(worker.model, wrapper, sg.object, goal_code[0]))
+            obs = wrapper._obs(env.get_obs())  # the frames as the policy sees them, rendered once for both readers
+            kp_px.append(_keypoint_error(worker.model, env, obs, sg.object, goal_code[0]))
             if worker.model.config.loss.wrist_keypoints:  # a wrist reader whose keypoint 0 is labelled too
-                wrist_px.append(_keypoint_error(worker.model, wrapper, sg.object, goal_code[0], wrist=True))
+                wrist_px.append(_keypoint_error(worker.model, env, obs, sg.object, goal_code[0], wrist=True))
 
     log = run_episode(worker, EpisodeJob(task, i, args.seed + i), on_step=on_step)
     if log.error:
@@ -180,15 +181,14 @@ def _episode(worker, args: argparse.Namespace, task: str, i: int) -> dict:
 
 
 @torch.no_grad()
-def _keypoint_error(model, wrapper, item: str, goal_code: torch.Tensor, wrist: bool = False) -> float | None:
-    """Pixels from the [NOW] reader's keypoint 0 on ``wrapper``'s current frame (under ``goal_code``) to ``item``'s
-    box centre; None when the item is out of view. ``wrist``: the wrist reader's keypoint 0 on the wrist frame
-    against the item's box in it (a model trained with ``loss.wrist_keypoints``). A first frame's reader, where the
-    model has one, reads another frame and places no labelled keypoint."""
+def _keypoint_error(model, env, obs: dict, item: str, goal_code: torch.Tensor, wrist: bool = False) -> float | None:
+    """Pixels from the [NOW] reader's keypoint 0 on the current frame of ``obs`` (the policy's observation of the
+    base env ``env``; under ``goal_code``) to ``item``'s box centre; None when the item is out of view. ``wrist``:
+    the wrist reader's keypoint 0 on the wrist frame against the item's box in it (a model trained with
+    ``loss.wrist_keypoints``). A first frame's reader, where the model has one, reads another frame and places no
+    labelled keypoint."""
     from collabvla.sim.env import POLICY_CAMERA, WRIST_CAMERA
 
-    env = wrapper.unwrapped
-    obs = wrapper._obs(env.get_obs())  # the frames as the policy sees them
     box = env.object_boxes([item], WRIST_CAMERA if wrist else POLICY_CAMERA).get(item)
     if box is None:
         return None
