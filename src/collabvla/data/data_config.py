@@ -65,6 +65,11 @@ class DataConfig:
         ``"min_max"`` (the default) or ``"quantile"`` (1st / 99th percentiles over every training frame, which
         a few drifting demos cannot stretch). Saved with the model, so inference reads the proprio the same way;
         a fine-tune (``--init``) keeps its checkpoint's. Actions always use min/max.
+    proprio_keep: the proprio dimensions (indices) the policy reads; the others are withheld, normalised to 0
+        (``NormStats.keep``; ``()``: all). E.g. ``(7, 8)``, the two fingers of both robots' 12-value proprio
+        (7 arm joints, 2 fingers, the tool centre point's position): the arm's pose then reaches the policy only
+        through its cameras. Saved with the model's statistics, so inference withholds the same ones; a
+        fine-tune (``--init``) keeps its checkpoint's.
     """
 
     goal_ratios: tuple[tuple[str, float], ...] = (("text_goal", 0.4), ("goal_image", 0.3), ("interleaved", 0.3))
@@ -89,6 +94,7 @@ class DataConfig:
     action_frames: int = 0
     balance_families: bool = False
     proprio_normalization: str = "min_max"
+    proprio_keep: tuple[int, ...] = ()
     keypoint_scenes: tuple[str, ...] = ()
     keypoint_scene_frames: int = 0
 
@@ -123,5 +129,9 @@ class DataConfig:
         if self.proprio_normalization not in NORM_MODES:
             raise ValueError(f"DataConfig.proprio_normalization: expected one of {NORM_MODES}, got "
                              f"{self.proprio_normalization!r}")
+        if any(not isinstance(i, int) or i < 0 for i in self.proprio_keep) or len(set(self.proprio_keep)) < len(
+            self.proprio_keep
+        ):
+            raise ValueError(f"DataConfig.proprio_keep: expected distinct indices >= 0, got {self.proprio_keep!r}")
         if self.heldout_min_episodes < 0:
             raise ValueError(f"DataConfig.heldout_min_episodes: expected >= 0, got {self.heldout_min_episodes}")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -344,6 +345,7 @@ def load_demos(
     stats: dict[str, NormStats] | None = None,
     proprio_normalization: str = "min_max",
     wrist_camera: bool = False,
+    proprio_keep: Sequence[int] = (),
 ) -> tuple[list[Demo], dict[str, NormStats]]:
     """Every episode of ``roots`` as ``Demo``s, normalised with the statistics pooled over the roots, or with
     ``stats`` (``{"action", "proprio"}``) when given: a trained model's own, so that a subset of its training data
@@ -352,6 +354,8 @@ def load_demos(
     ``proprio_normalization`` (``DataConfig.proprio_normalization``): the proprio's bounds when the statistics
     are computed here, ``"min_max"`` (pooled exactly from the datasets' statistics) or ``"quantile"`` (the 1st and
     99th percentiles of every frame of ``roots`` together, ``NormStats.from_samples``). Actions always use min/max.
+    ``proprio_keep`` (``DataConfig.proprio_keep``): when the statistics are computed here, the proprio dimensions
+    passed on (``NormStats.keeping``; the others read 0); ``()``: all. Given ``stats`` keep their own.
 
     ``camera``: the camera feature whose frames are ``Demo.frames``; when None (or not in a dataset), the dataset's
     first camera other than the wrist camera (so a dataset that also records the wrist gives the same frames).
@@ -389,6 +393,8 @@ def load_demos(
             np.asarray(ep.columns[ds.state_key], dtype=np.float64).reshape(ep.length, -1)
             for _, ds, episodes in opened for ep in episodes
         ]), mode="quantile")
+    if proprio_keep and stats is None:
+        pooled["proprio"] = pooled["proprio"].keeping(proprio_keep)
     if stats is not None:
         for key in ("action", "proprio"):
             if key not in stats or stats[key].dim != pooled[key].dim:

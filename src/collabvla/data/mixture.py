@@ -414,7 +414,7 @@ def build_dataset(
     given = None if norm_stats is None else {k: NormStats.from_dict(norm_stats[k]) for k in ("action", "proprio")}
     all_demos, stats = load_demos(
         [Path(r) for r in roots], config.image_size, config.proprio_dim, config.action_dim, data.camera, given,
-        data.proprio_normalization, wrist_camera=config.action_expert.wrist_camera,
+        data.proprio_normalization, wrist_camera=config.action_expert.wrist_camera, proprio_keep=data.proprio_keep,
     )
     keep = split_indices(all_demos, split, data.heldout_fraction, data.heldout_min_episodes)
     demos = [all_demos[i] for i in keep]

@@ -9,11 +9,16 @@ stretch: with min/max, one demo whose joint drifts to 5x the others' range squee
 reading of that joint into a fifth of [-1, 1] (docs/benchmark.md, "Missed-grasp demos"). Mean and std are kept
 too. A dimension that never changes (``hi - lo < eps``) maps to 0 and back to its constant value. Values outside
 the bounds are not clipped (with quantile bounds 2% of them lie beyond [-1, 1]).
+
+``keep`` (``DataConfig.proprio_keep``; None: every dimension) withholds dimensions from the policy: a dimension
+not kept maps to 0 whatever its value, as a constant one does, and back to its mean. Saved with the statistics,
+so inference withholds the same ones (docs/data.md, "Withholding proprio dimensions").
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,6 +41,7 @@ class NormStats:
     q01: np.ndarray | None = None
     q99: np.ndarray | None = None
     mode: str = "min_max"
+    keep: np.ndarray | None = None  # (dim,) bool: the dimensions normalize passes on; None: all
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -59,6 +65,14 @@ class NormStats:
             raise ValueError("NormStats.q99: smaller than q01 in some dimension")
         if int(self.count) <= 0:
             raise ValueError(f"NormStats.count: expected a positive sample count, got {self.count}")
+        if self.keep is not None:
+            keep = np.asarray(self.keep)
+            if keep.shape != shape or keep.dtype != bool:
+                raise ValueError(f"NormStats.keep: expected a bool array of shape {shape}, got {keep.dtype} "
+                                 f"{keep.shape}")
+            if not keep.any():
+                raise ValueError("NormStats.keep: keeps no dimension")
+            object.__setattr__(self, "keep", keep)
 
     @property
     def dim(self) -> int:
@@ -78,6 +92,17 @@ class NormStats:
     def with_mode(self, mode: str) -> NormStats:
         """The same statistics normalising with ``mode``'s bounds."""
         return dataclasses.replace(self, mode=mode)
+
+    def keeping(self, dims: Sequence[int]) -> NormStats:
+        """The same statistics passing on only the dimensions ``dims`` (indices, at least one); the others
+        normalise to 0 (``keep``)."""
+        dims = [int(d) for d in dims]
+        bad = [d for d in dims if not 0 <= d < self.dim]
+        if not dims or bad:
+            raise ValueError(f"keep: expected indices in [0, {self.dim}), got {dims}")
+        keep = np.zeros(self.dim, dtype=bool)
+        keep[dims] = True
+        return dataclasses.replace(self, keep=keep)
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -101,14 +126,19 @@ class NormStats:
         x = self._check(x, "normalize(x)")
         lo, span, constant = self._span()
         out = 2.0 * (x.astype(np.float64) - lo) / span - 1.0
-        return np.where(constant, 0.0, out).astype(np.float32)
+        return np.where(constant | ~self._kept, 0.0, out).astype(np.float32)
 
     def unnormalize(self, x: np.ndarray) -> np.ndarray:
         """Map ``x`` (..., dim) from [-1, 1] back to dataset units (float32)."""
         x = self._check(x, "unnormalize(x)")
         lo, span, constant = self._span()
         out = (x.astype(np.float64) + 1.0) / 2.0 * span + lo
-        return np.where(constant, lo, out).astype(np.float32)
+        out = np.where(constant, lo, out)
+        return np.where(self._kept, out, self.mean).astype(np.float32)
+
+    @property
+    def _kept(self) -> np.ndarray:
+        return np.ones(self.dim, dtype=bool) if self.keep is None else self.keep
 
     def to_dict(self) -> dict[str, Any]:
         """The record as JSON-able lists; the percentiles and ``mode`` only when they are not the defaults, so
@@ -124,6 +154,8 @@ class NormStats:
             d["q01"], d["q99"] = self.q01.tolist(), self.q99.tolist()
         if self.mode != "min_max":
             d["mode"] = self.mode
+        if self.keep is not None:
+            d["keep"] = [int(i) for i in np.flatnonzero(self.keep)]
         return d
 
     @classmethod
@@ -131,7 +163,7 @@ class NormStats:
         missing = [k for k in ("min", "max", "mean", "std", "count") if k not in d]
         if missing:
             raise ValueError(f"NormStats: missing keys {missing}")
-        return cls(
+        stats = cls(
             min=np.asarray(d["min"], dtype=np.float64),
             max=np.asarray(d["max"], dtype=np.float64),
             mean=np.asarray(d["mean"], dtype=np.float64),
@@ -141,3 +173,4 @@ class NormStats:
             q99=None if d.get("q99") is None else np.asarray(d["q99"], dtype=np.float64),
             mode=str(d.get("mode", "min_max")),
         )
+        return stats if d.get("keep") is None else stats.keeping(d["keep"])
