@@ -8,6 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+import collabvla.sim.random_start as rs
 import collabvla.sim.scene_frames as sf
 from collabvla.cli import main
 from collabvla.data.scene_frames import load_scene_frames
@@ -45,7 +46,7 @@ class _Env:
 
     def step(self, action):
         self.actions.append(action.copy())
-        self.unwrapped.tcp += action[:3] * sf.ACTION_SCALE
+        self.unwrapped.tcp += action[:3] * rs.ACTION_SCALE
         return {"image": np.full((64, 64, 3), len(self.actions), np.uint8)}, 0.0, False, False, {}
 
 
@@ -65,7 +66,7 @@ def test_drive_caps_the_speed_and_labels_the_frames_after_its_first_step():
     subgoal = SimpleNamespace(object="carrot", target="plate")
     rows = sf.drive(env, subgoal, np.array([0.3, 0.0, 0.0]), -1.0, 6, record=True)
     steps = np.stack(env.actions)
-    assert len(steps) == 6 and np.allclose(np.linalg.norm(steps[:, :3], axis=1) * sf.ACTION_SCALE, sf.MAX_SPEED)
+    assert len(steps) == 6 and np.allclose(np.linalg.norm(steps[:, :3], axis=1) * rs.ACTION_SCALE, rs.MAX_SPEED)
     assert (steps[:, 3] == -1.0).all()
     assert len(rows) == 5 and rows[0]["image"][0, 0, 0] == 2  # the frame after the second step comes first
     assert rows[0]["item"] == [40 / 64 - 1, 60 / 64 - 1, 1.0]  # the box (10, 20, 30, 40)'s centre

@@ -105,6 +105,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "stops earlier, before it closes the gripper",
     )
     parser.add_argument(
+        "--random-start",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("REACH", "LIFT"),
+        help="the arm first moves, unrecorded, to its rest pose plus a random offset (metres: x and y within "
+        "+-REACH, z within [0, LIFT]), drawn per episode; the expert plays from there (collabvla.sim.random_start; "
+        "e.g. 0.08 0.06)",
+    )
+    parser.add_argument(
         "--resume",
         action="store_true",
         help="add to an existing dataset in DIR, skipping the seeds it already holds",
@@ -119,10 +129,20 @@ def run(args: argparse.Namespace) -> int:
     if args.takeover is not None and args.fault_fraction > 0:
         return usage_error("collabvla collect", "--takeover: not with --fault-fraction (the injected drops assume "
                            "the expert's own carries)")
+    if args.random_start is not None and (args.takeover is not None or args.fault_fraction > 0):
+        return usage_error("collabvla collect", "--random-start: not with --takeover or --fault-fraction (each "
+                           "plays the episode's first steps its own way)")
     problem = args.takeover and model_folder_problem("--takeover", args.takeover)
     if problem:
         return usage_error("collabvla collect", problem)
     expert_fn = None
+    if args.random_start is not None:
+        from collabvla.sim.random_start import RandomStart
+
+        try:
+            expert_fn = RandomStart(*args.random_start)
+        except ValueError as exc:
+            return usage_error("collabvla collect", f"--random-start: {exc}")
     if args.takeover is not None:
         from collabvla.eval.takeover import Takeover
 

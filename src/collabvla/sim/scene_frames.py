@@ -31,12 +31,11 @@ import numpy as np
 from collabvla.data.keypoint_targets import box_centre
 from collabvla.sim.collect import init_worker
 from collabvla.sim.names import TASKS
+from collabvla.sim.random_start import step_towards
 
 REACHES = 3  # reaches per scene
 REACH_STEPS = 6  # control steps per reach; the frames after steps 2..6 are recorded
 APPROACH_STEPS = 15  # at most, unrecorded, from the rest pose to the first reach's point
-MAX_SPEED = 0.03  # metres per control step (the experts' top speed, experts_panda.MAX_SPEED)
-ACTION_SCALE = 0.1  # metres per unit action (pd_ee_delta_pos, as the experts)
 MAX_OTHERS = 12
 SCENES_PER_JOB = 10  # scenes one worker renders in one environment before it hands them back
 ARRAY_KEYS = ("item", "target", "others")
@@ -73,16 +72,9 @@ def drive(env, subgoal, goal: np.ndarray, gripper: float, steps: int, record: bo
     and return the labelled frames after its second step on where ``subgoal``'s item has a box."""
     base, size, rows = env.unwrapped, env.unwrapped.image_size, []
     for step in range(steps):
-        delta = goal - base.tcp_position()
-        norm = float(np.linalg.norm(delta))
-        if not record and norm < 0.02:
+        if not record and float(np.linalg.norm(goal - base.tcp_position())) < 0.02:
             break
-        if norm > MAX_SPEED:
-            delta *= MAX_SPEED / norm
-        action = np.zeros(env.action_space.shape, np.float32)
-        action[:3] = np.clip(delta / ACTION_SCALE, -1.0, 1.0)
-        action[3] = gripper
-        obs, *_ = env.step(action)
+        obs = step_towards(env, goal, gripper)
         boxes = base.object_boxes()
         if not record or step < 1 or subgoal.object not in boxes:
             continue
