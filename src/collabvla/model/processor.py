@@ -303,10 +303,11 @@ class CollabProcessor:
                 out["frame_goal_ids"], out["frame_goal_mask"] = self.reader_goal_ids([str(t) for t in parts.goals])
             if parts.firsts is not None and self.config.action_expert.first_frame:
                 out["frame_first_pixels"] = self.pixels(list(parts.firsts))
-            if parts.wrists is not None and self.config.action_expert.wrist_camera:
-                out["frame_wrist_pixels"] = self.pixels(list(parts.wrists))
-            if parts.wrist_keypoints is not None and self.config.action_expert.wrist_camera:
-                out["frame_wrist_keypoints"] = torch.as_tensor(parts.wrist_keypoints)
+            if self.config.action_expert.wrist_camera:  # a model without a wrist reader ignores the wrist parts
+                if parts.wrists is not None:
+                    out["frame_wrist_pixels"] = self.pixels(list(parts.wrists))
+                if parts.wrist_keypoints is not None:
+                    out["frame_wrist_keypoints"] = torch.as_tensor(parts.wrist_keypoints)
         if all(s.keypoint_frames is not None for s in samples):
             parts = [np.concatenate(p) for p in zip(*(s.keypoint_frames for s in samples), strict=True)]
             out["scene_pixels"] = self.pixels(list(parts[0]))
