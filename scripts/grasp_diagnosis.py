@@ -63,7 +63,8 @@ def main() -> int:
             f"{task}/{args.variant}: SR {sum(r['success'] for r in rows)}/{len(rows)}; closest approach "
             f"{np.mean([r['min_xy_cm'] for r in rows]):.1f} cm (mean); at the first close (in {len(closed)} "
             f"episodes): xy {np.mean([r['close_xy_cm'] for r in closed]) if closed else float('nan'):.1f} cm, "
-            f"z {np.mean([r['close_z_cm'] for r in closed]) if closed else float('nan'):+.1f} cm (mean); "
+            f"z {np.mean([r['close_z_cm'] for r in closed]) if closed else float('nan'):+.1f} cm (mean), "
+            f"at policy step {_counts(r['close'] for r in closed)} (step: episodes); "
             f"modes: {', '.join(f'{m} {n}' for m, n in modes.most_common())}; re-grasped in "
             f"{sum(r['regrasps'] > 0 for r in rows)} episodes ({sum(r['regrasps'] > 0 and r['success'] for r in rows)} "
             f"of them succeeded)",
@@ -83,6 +84,11 @@ def main() -> int:
                       f"view: {len(wrist)} steps): {np.mean(wrist):.1f} px over all steps, "
                       f"{np.mean(near) if near else float('nan'):.1f} px at the first close (mean)", flush=True)
     return 0
+
+
+def _counts(values) -> str:
+    """``"3: 24, 4: 6"``: how often each value occurs, in value order."""
+    return ", ".join(f"{v}: {n}" for v, n in sorted(Counter(values).items())) or "-"
 
 
 NEAR_CM = 3.0  # "hovered over the item": the tool centre point came this close to it, horizontally
