@@ -15,7 +15,7 @@ show the arm in more places.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -73,7 +73,7 @@ class ReachPrefix:
     """The reach (a ``sim.experts.Prefix``): towards the rest pose plus ``offset``, at most ``max_steps`` steps."""
 
     offset: np.ndarray
-    max_steps: int = field(default=MAX_STEPS)
+    max_steps: int = MAX_STEPS
 
     def __call__(self, env: Any, obs: dict, seed: int) -> tuple[dict, int]:
         goal = env.unwrapped.tcp_position() + self.offset
