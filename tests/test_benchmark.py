@@ -79,6 +79,24 @@ def test_a_gripper_camera_is_recorded_by_every_collection_and_read_from_stage_1_
     assert "wrist-camera" not in default and "wrist_camera" not in default
 
 
+def test_random_start_poses_reach_the_mix_and_ambiguous_collections_only(tmp_path, capsys):
+    """``--random-start REACH LIFT``: the mix and ambiguous demos start from a random pose (``collect
+    --random-start``); the missed-grasp demos keep the rest pose (collect refuses both at once); a zero offset is
+    refused before anything runs; without it (the default) nothing names it."""
+    from collabvla.cli import main
+
+    lines = dry_run_steps(tmp_path / "b", capsys, "--task", "put_carrot_on_plate", "--miss-demos", "2",
+                          "--wrist-camera", "--random-start", "0.08", "0.06")
+    for step in ("collect_mix", "collect_ambiguous"):
+        assert "--wrist-camera --random-start 0.08 0.06 --episodes" in lines[step]
+    assert "random-start" not in lines["collect_miss"] + lines["stage0"] + lines["stage1"] + lines["stage2"]
+    default = "".join(dry_run_steps(tmp_path / "b", capsys, "--task", "put_carrot_on_plate").values())
+    assert "random-start" not in default
+    assert main(["benchmark", "--dry-run", "--out", str(tmp_path / "c"), "--random-start", "0", "0"]) == 2
+    assert "not both 0" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
+
+
 def test_missed_grasp_demos_are_collected_for_the_pick_and_place_families_and_train_stages_1_and_2(tmp_path, capsys):
     """``--miss-demos N``: one more collection (the families whose expert can miss, never the drawer), read by
     stages 1 and 2 and not by stage 0; without it (the default) no such step runs."""

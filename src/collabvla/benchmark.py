@@ -33,7 +33,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from collabvla.cli_args import add_task, non_negative_int, positive_float, positive_int, usage_error
+from collabvla.cli_args import (
+    add_task,
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    usage_error,
+)
 from collabvla.errors import ConfigError
 from collabvla.io import atomic_write_json, atomic_write_text
 from collabvla.sim.names import TASKS
@@ -95,6 +102,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--wrist-camera", action="store_true",
         help="also record a camera on the gripper (`collect --wrist-camera`) and give stages 1 and 2 a reader of its "
         "frames (model.action_expert.wrist_camera=true); the evaluations then render it too",
+    )
+    parser.add_argument(
+        "--random-start", type=non_negative_float, nargs=2, default=None, metavar=("REACH", "LIFT"),
+        help="the mix and ambiguous demos start from the rest pose plus a random offset (`collect --random-start "
+        "REACH LIFT`, metres, e.g. 0.08 0.06), so a grasp's time varies between demos (default: the rest pose)",
     )
     parser.add_argument(
         "--scene-frames", type=non_negative_int, default=0, metavar="N",
@@ -162,6 +174,17 @@ def collect_step(name: str, folder: Path, tasks: list[str], variant: str, demos:
     cmd = cli() + ["collect", "--task", *tasks, "--variant", variant, *flags, "--episodes", str(demos),
                    "--workers", str(workers), "--out", str(folder), "--seed", str(seed), "--quiet"]
     return Step(name, tuple(cmd + (["--resume"] if dataset_roots(folder) else [])))
+
+
+def random_start_flags(random_start: tuple[float, float] | None) -> tuple[str, ...]:
+    """``collect --random-start REACH LIFT`` for ``--random-start``; checked here, before anything runs (a missed
+    grasp's demos keep the rest pose: ``collect`` refuses a random start with ``--fault-fraction``)."""
+    if random_start is None:
+        return ()
+    from collabvla.sim.random_start import RandomStart
+
+    RandomStart(*random_start)  # ValueError on a zero offset
+    return ("--random-start", *(f"{v:g}" for v in random_start))
 
 
 def data_roots(out: Path, tasks: list[str]) -> list[str]:
@@ -281,7 +304,8 @@ def run(args: argparse.Namespace) -> int:
     tasks = list(args.task)  # the parser has checked every flag
     try:
         check_stage1_settings(args.stage1_settings)
-    except ConfigError as exc:
+        starts = random_start_flags(args.random_start)  # collect flags of the mix and ambiguous demos
+    except (ConfigError, ValueError) as exc:
         return usage_error("collabvla benchmark", str(exc))
     extra_stage1 = [a for setting in args.stage1_settings for a in ("--set", setting)]
     camera = WRIST_COLLECT_FLAGS if args.wrist_camera else ()  # collect flags of every demo collection
@@ -301,6 +325,7 @@ def run(args: argparse.Namespace) -> int:
         + (f"; {misses} missed-grasp demos per pick-and-place family" if misses else "")
         + (f"; {scenes} scenes of scene frames per pick-and-place family" if scenes else "")
         + ("; with a wrist camera" if args.wrist_camera else "")
+        + ("; demos from random start poses" if starts else "")
     )
     roots = data_roots(out, tasks)  # stage 0 reads these; stages 1 and 2 also the missed-grasp demos
     policy_roots = roots + (miss_roots(out, tasks) if misses else [])
@@ -308,7 +333,7 @@ def run(args: argparse.Namespace) -> int:
     stage_steps = sizes["steps"]
     checkpoints = {"collabvla": out / "stage2" / "model", "no_ask": out / "models" / "no_ask"}
     steps.execute([
-        *collect_steps(out, tasks, sizes["demos"], args.workers, args.seed, camera),
+        *collect_steps(out, tasks, sizes["demos"], args.workers, args.seed, (*camera, *starts)),
         *([miss_step(out, tasks, misses, args.workers, args.seed, camera)] if misses else []),
         *([scene_frames_step(out, tasks, scenes, args.workers, args.seed)] if scenes else []),
         stage_step("stage0", 0, out / "stage0", stage_steps[0], threads, args.seed, stage0_args(roots)),
