@@ -41,6 +41,7 @@ from collabvla.sim.human import SimulatedHuman
 from collabvla.sim.names import EXPERT_FAULTS, FAULTS, MISS_TASKS, REPLANNING_TASKS  # noqa: F401 (FAULTS: re-exported)
 
 GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, -1.0
+ACTION_SCALE = 0.1  # metres per unit action (pd_ee_delta_pos)
 DEFAULT_ACTION_NOISE = 0.1
 
 
@@ -112,7 +113,7 @@ class ScriptedExpert:
     """Base of the experts: drives a :meth:`solve` generator of commands (see the module docstring)."""
 
     gain: float = 1.0  # proportional gain from position error to action
-    action_scale: float = 0.1  # metres per unit action (pd_ee_delta_pos)
+    action_scale: float = ACTION_SCALE
     # Top speed of the tool centre point (metres per control step); None: only the action bound limits it.
     # A speed limit makes transit moves long runs of one steady action instead of a jump of two or three
     # saturated steps, which is what a learned policy can imitate (docs/sim.md, "Expert speed").

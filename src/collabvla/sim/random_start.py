@@ -21,10 +21,9 @@ from typing import Any
 import numpy as np
 
 from collabvla.sim.episode import EpisodeRecord
+from collabvla.sim.experts import ACTION_SCALE, GRIPPER_OPEN, run_expert
+from collabvla.sim.experts_panda import MAX_SPEED  # the experts' top speed (Fetch's is the same)
 
-MAX_SPEED = 0.03  # metres per control step (the experts' top speed, experts_panda.MAX_SPEED)
-ACTION_SCALE = 0.1  # metres per unit action (pd_ee_delta_pos, as the experts)
-GRIPPER_OPEN = 1.0
 TOLERANCE = 0.01  # metres: the reach ends this close to its point
 MAX_STEPS = 10  # the reach's step budget (the largest offset of the defaults, 12.8 cm, takes 5 steps)
 
@@ -63,8 +62,6 @@ class RandomStart:
         return rng.uniform([-self.reach, -self.reach, 0.0], [self.reach, self.reach, self.lift])
 
     def __call__(self, task: str, variant: str, seed: int, image_size: int = 64, **kwargs: Any) -> EpisodeRecord:
-        from collabvla.sim.experts import run_expert
-
         return run_expert(task, variant, seed, image_size=image_size, prefix=ReachPrefix(self.offset(seed)), **kwargs)
 
 
