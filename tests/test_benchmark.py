@@ -79,6 +79,20 @@ def test_a_gripper_camera_is_recorded_by_every_collection_and_read_from_stage_1_
     assert "wrist-camera" not in default and "wrist_camera" not in default
 
 
+def test_a_wrist_option_of_set_is_checked_against_the_wrist_camera(tmp_path, capsys):
+    """``--set model.action_expert.wrist_pool=2`` needs the wrist camera: with ``--wrist-camera`` it reaches stage 1
+    after the camera's own setting; without it the benchmark refuses it before anything runs (exit 2, by name)."""
+    from collabvla.cli import main
+
+    pool = "model.action_expert.wrist_pool=2"
+    lines = dry_run_steps(tmp_path / "b", capsys, "--task", "put_carrot_on_plate", "--wrist-camera", "--set", pool)
+    assert "--set model.action_expert.wrist_camera=true --set " + pool in lines["stage1"]
+    assert main(["benchmark", "--dry-run", "--out", str(tmp_path / "c"), "--task", "put_carrot_on_plate",
+                 "--set", pool]) == 2
+    assert "wrist_pool" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
+
+
 def test_random_start_poses_reach_the_mix_and_ambiguous_collections_only(tmp_path, capsys):
     """``--random-start REACH LIFT``: the mix and ambiguous demos start from a random pose (``collect
     --random-start``); the missed-grasp demos keep the rest pose (collect refuses both at once); a zero offset is

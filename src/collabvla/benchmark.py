@@ -52,7 +52,7 @@ AMBIGUOUS_SEED = 50_000  # the ambiguous demos' seeds (the mix demos start at 0)
 MISS_SEED = 60_000  # the missed-grasp demos' seeds (``--miss-demos``)
 SCENE_SEED = 70_000  # the scene frames' seeds (``--scene-frames``)
 WRIST_COLLECT_FLAGS = ("--wrist-camera",)  # --wrist-camera: what every collection adds
-WRIST_STAGE1_SETTINGS = ("--set", "model.action_expert.wrist_camera=true")  # and stage 1 (stage 2 by --init)
+WRIST_STAGE1_SETTING = "model.action_expert.wrist_camera=true"  # and stage 1's --set (stage 2 by --init)
 SCENE_FRAMES_PER_SAMPLE = 8  # data.keypoint_scene_frames with --scene-frames (64 per step at batch 8)
 DEMO_VARIANTS = ("mix", "ambiguous")  # what `collect` records, one dataset folder each
 MISS_FOLDER = "miss"  # OUT/data/miss: ``mix`` demos whose first grasp of a subgoal misses and is made again
@@ -302,15 +302,15 @@ def run(args: argparse.Namespace) -> int:
     from collabvla.quickstart import choose_threads, idle_cpus
 
     tasks = list(args.task)  # the parser has checked every flag
+    # stage 1's own --set flags: the wrist camera's first, so a wrist option of --set checks against it
+    stage1_settings = [*([WRIST_STAGE1_SETTING] if args.wrist_camera else []), *args.stage1_settings]
     try:
-        check_stage1_settings(args.stage1_settings)
+        check_stage1_settings(stage1_settings)
         starts = random_start_flags(args.random_start)  # collect flags of the mix and ambiguous demos
     except (ConfigError, ValueError) as exc:
         return usage_error("collabvla benchmark", str(exc))
-    extra_stage1 = [a for setting in args.stage1_settings for a in ("--set", setting)]
+    extra_stage1 = [a for setting in stage1_settings for a in ("--set", setting)]
     camera = WRIST_COLLECT_FLAGS if args.wrist_camera else ()  # collect flags of every demo collection
-    if args.wrist_camera:
-        extra_stage1 = [*WRIST_STAGE1_SETTINGS, *extra_stage1]
     misses = args.miss_demos if miss_tasks(tasks) else 0
     scenes = args.scene_frames if miss_tasks(tasks) else 0
     sizes = plan_sizes(args.minutes, args.demos, args.episodes)
