@@ -2,8 +2,10 @@
 
 Run: ``.venv/bin/python benchmarks/action_expert.py [--batch 64] [--runs 10] [--threads 2]``. Prints a Markdown
 table of median milliseconds per forward + backward, for the memory shared by each chunk's R noisy copies
-(``CrossAttention``, what ``ActionExpert.loss`` does) against the memory repeated R times (what a stock
-``nn.MultiheadAttention`` needs, and what this DiT did before), and their ratio, measured in one run.
+(``CrossAttention``, what ``ActionExpert.loss`` does: the copies' queries in one fused attention) against the
+same shared memory with its keys and values broadcast to every copy (``broadcast_attention``, what
+``CrossAttention`` did before 2026-12-22) and against the memory repeated R times (what a stock
+``nn.MultiheadAttention`` needs, and what this DiT did before that), with their ratios, measured in one run.
 This is the step ``DataConfig.action_frames`` adds to stage 1, and the whole step of ``scripts/action_probe.py
 --reader dit``.
 """
@@ -11,13 +13,14 @@ This is the step ``DataConfig.action_frames`` adds to stage 1, and the whole ste
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import time
 
 import torch
 
 from collabvla.config import ActionExpertConfig
-from collabvla.model.action_expert import ActionExpert
+from collabvla.model.action_expert import ActionExpert, CrossAttention
 
 PROPRIO, ACTIONS, CHUNK, SIZE = 12, 4, 8, 64
 
@@ -34,6 +37,29 @@ def _step(expert: ActionExpert, batch: dict[str, torch.Tensor], shared: bool) ->
     pred = expert.denoise(noisy, t, memory, batch["reflection"].repeat_interleave(r, dim=0))
     expert.zero_grad(set_to_none=True)
     torch.nn.functional.mse_loss(pred, actions).backward()
+
+
+def broadcast_attention(self: CrossAttention, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+    """``CrossAttention.forward`` as it was: queries (b, r, h, k, dh) against keys and values (b, 1, h, m, dh),
+    broadcast over the r copies by the matrix products (the same attention)."""
+    n, k, d = x.shape
+    b, m, _ = memory.shape
+    r, h = n // b, self.heads
+    q = self.q_proj(x).view(b, r, k, h, d // h).transpose(2, 3)
+    key, value = (proj(memory).view(b, 1, m, h, d // h).transpose(2, 3) for proj in (self.k_proj, self.v_proj))
+    weights = torch.softmax(q @ key.transpose(-1, -2) * (d // h) ** -0.5, dim=-1)
+    return self.out_proj((weights @ value).transpose(2, 3).reshape(n, k, d))
+
+
+@contextlib.contextmanager
+def broadcast_keys():
+    """Every ``CrossAttention`` computes as :func:`broadcast_attention` inside."""
+    fused = CrossAttention.forward
+    CrossAttention.forward = broadcast_attention
+    try:
+        yield
+    finally:
+        CrossAttention.forward = fused
 
 
 def _median_ms(expert: ActionExpert, batch: dict[str, torch.Tensor], shared: bool, runs: int) -> float:
@@ -67,14 +93,18 @@ def main() -> None:
             "actions": torch.rand(b, CHUNK, ACTIONS) * 2 - 1,
         }
         shared = _median_ms(expert, batch, True, args.runs)
+        with broadcast_keys():
+            broadcast = _median_ms(expert, batch, True, args.runs)
         repeated = _median_ms(expert, batch, False, args.runs)
-        rows.append((r, expert.num_observation_tokens + 4, shared, repeated))
+        rows.append((r, expert.num_observation_tokens + 4, shared, broadcast, repeated))
     print(f"L_diff step of tiny's DiT, conv memory, batch {args.batch}, {args.threads} threads, "
           f"median of {args.runs} runs\n")
-    print("| noisy copies R | memory tokens | shared memory (ms) | repeated memory (ms) | repeated / shared |")
-    print("|---|---|---|---|---|")
-    for r, m, shared, repeated in rows:
-        print(f"| {r} | {m} | {shared:.0f} | {repeated:.0f} | {repeated / shared:.2f}x |")
+    print("| noisy copies R | memory tokens | shared, fused (ms) | shared, keys broadcast (ms) | repeated memory (ms) "
+          "| broadcast / fused | repeated / fused |")
+    print("|---|---|---|---|---|---|---|")
+    for r, m, shared, broadcast, repeated in rows:
+        print(f"| {r} | {m} | {shared:.0f} | {broadcast:.0f} | {repeated:.0f} | {broadcast / shared:.2f}x | "
+              f"{repeated / shared:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -187,6 +187,13 @@ def test_cross_attention_shares_each_chunks_memory_across_its_noisy_copies():
         shared = attn(x, memory)
         torch.testing.assert_close(shared, attn(x, memory.repeat_interleave(3, dim=0)))
         assert not torch.allclose(shared[:3], attn(x[:3], memory[1:]), atol=1e-4)
+        # softmax(q k^T / sqrt(dh)) v per head, written out, row i reading memory i // 3
+        h, dh = 4, D // 4
+        q = attn.q_proj(x).view(6, 8, h, dh).transpose(1, 2)
+        mem = memory.repeat_interleave(3, dim=0)
+        k, v = (p(mem).view(6, 5, h, dh).transpose(1, 2) for p in (attn.k_proj, attn.v_proj))
+        by_hand = (torch.softmax(q @ k.transpose(-1, -2) / dh**0.5, -1) @ v).transpose(1, 2).reshape(6, 8, D)
+        torch.testing.assert_close(shared, attn.out_proj(by_hand))
     with pytest.raises(ValueError, match="multiple"):
         attn(x[:5], memory)
 

@@ -94,8 +94,11 @@ class CrossAttention(nn.Module):
     """Multi-head attention from the action tokens (B*R, k, d) to a memory (B, M, d) shared by each chunk's R
     noisy copies (``ActionExpertConfig.noise_samples``; rows ordered as ``repeat_interleave`` lays them out).
     The memory's keys and values are projected once per chunk rather than once per copy: with the ~67 tokens of
-    the conv observation memory that projection was most of the DiT's cost (docs/model.md). The keys carry no
-    bias: softmax ignores a constant added to every key, so such a bias would get no gradient."""
+    the conv observation memory that projection was most of the DiT's cost (docs/model.md). The R copies' queries
+    then attend as one sequence of R*k queries (each query attends alone, so this is the same attention), in
+    torch's fused ``scaled_dot_product_attention``, rather than through keys and values broadcast to every copy
+    (``benchmarks/action_expert.py``). The keys carry no bias: softmax ignores a constant added to every key, so
+    such a bias would get no gradient."""
 
     def __init__(self, hidden: int, heads: int):
         super().__init__()
@@ -112,11 +115,12 @@ class CrossAttention(nn.Module):
         b, m, _ = memory.shape
         if n % b:
             raise ValueError(f"cross-attention: {n} action rows are not a multiple of the memory's {b} rows")
-        r, h = n // b, self.heads
-        q = self.q_proj(x).view(b, r, k, h, d // h).transpose(2, 3)  # (b, r, h, k, dh); keys, values (b, 1, h, m, dh)
-        key, value = (proj(memory).view(b, 1, m, h, d // h).transpose(2, 3) for proj in (self.k_proj, self.v_proj))
-        weights = torch.softmax(q @ key.transpose(-1, -2) * (d // h) ** -0.5, dim=-1)  # broadcast over the r copies
-        return self.out_proj((weights @ value).transpose(2, 3).reshape(n, k, d))
+        r, h, dh = n // b, self.heads, d // self.heads
+        # queries (b, h, r*k, dh): a chunk's r copies in a row; keys, values (b, h, m, dh)
+        q = self.q_proj(x).view(b, r, k, h, dh).permute(0, 3, 1, 2, 4).reshape(b, h, r * k, dh)
+        key, value = (proj(memory).view(b, m, h, dh).transpose(1, 2) for proj in (self.k_proj, self.v_proj))
+        out = F.scaled_dot_product_attention(q, key, value)  # softmax(q k^T / sqrt(dh)) v
+        return self.out_proj(out.view(b, h, r, k, dh).permute(0, 2, 3, 1, 4).reshape(n, k, d))
 
 
 class DiTBlock(nn.Module):
