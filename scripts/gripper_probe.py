@@ -15,7 +15,9 @@ approach (before the demo's first close ``c``, with ``c`` inside the chunk start
 * **swaps**: the close index again with one input taken from frame ``t - shift`` (earlier) or ``t + shift``
   (later, clipped to the demo) of the same demo, everything else from ``t``: the policy camera's frame (and its
   [PAST] frame, moved alike), the wrist camera's frame, the proprio. An input that times the close moves the index
-  by about ``+shift`` when earlier and ``-shift`` when later; one the gripper ignores moves it by ~0.
+  by about ``+shift`` when earlier and ``-shift`` when later; one the gripper ignores moves it by ~0. ``|dg|``:
+  the mean absolute change of the chunk's gripper commands (robot units, open +1 / closed -1), which also sees a
+  change too small to move the first close.
 
 The sampling noise is the same (one seed) for every variant of a frame. Needs a checkpoint whose action path is
 the DiT (not the token head); the wrist row needs a model that reads a wrist camera.
@@ -76,18 +78,23 @@ def moved(s, demo, t: int, to: int, what: str):
 
 
 @torch.no_grad()
-def close_indices(model: CollabVLA, samples: list, stats: NormStats | None, seed: int) -> np.ndarray:
-    """Each sample's close index in its teacher-forced chunk (the same noise for every call)."""
+def grippers(model: CollabVLA, samples: list, stats: NormStats | None, seed: int) -> np.ndarray:
+    """Each sample's gripper commands (N, k) in robot units, in its teacher-forced chunk (the same noise for every
+    call)."""
     batch = model.processor.collate(samples)
     pred = model.teacher_forced_actions(batch, generator=torch.Generator().manual_seed(seed)).float().cpu().numpy()
-    raw = stats.unnormalize(pred) if stats else pred
-    return np.array([first_close(chunk[:, GRIPPER]) for chunk in raw])
+    return (stats.unnormalize(pred) if stats else pred)[..., GRIPPER]
+
+
+def close_indices(gripper: np.ndarray) -> np.ndarray:
+    return np.array([first_close(g) for g in gripper])
 
 
 def probe_family(model: CollabVLA, ds, items: list, shift: int, stats: NormStats | None, seed: int) -> str:
     samples = [ds[i] for i, *_ in items]
     demo_idx = np.array([c - t for _, _, t, c in items])
-    real = close_indices(model, samples, stats, seed)
+    real_g = grippers(model, samples, stats, seed)
+    real = close_indices(real_g)
     gap = float(np.abs(real - demo_idx).mean())
     corr = float(np.corrcoef(real, demo_idx)[0, 1]) if real.std() > 0 and demo_idx.std() > 0 else float("nan")
     cells = [f"demo {demo_idx.mean():.1f}", f"model {real.mean():.1f}", f"|gap| {gap:.1f}", f"corr {corr:+.2f}"]
@@ -97,7 +104,8 @@ def probe_family(model: CollabVLA, ds, items: list, shift: int, stats: NormStats
         for sign, name in ((-1, "earlier"), (1, "later")):
             swapped = [moved(s, demo, t, int(np.clip(t + sign * shift, 0, demo.length - 1)), what)
                        for s, (_, demo, t, _) in zip(samples, items, strict=True)]
-            moves.append(f"{name} {(close_indices(model, swapped, stats, seed) - real).mean():+.1f}")
+            g = grippers(model, swapped, stats, seed)
+            moves.append(f"{name} {(close_indices(g) - real).mean():+.1f} (|dg| {np.abs(g - real_g).mean():.2f})")
         cells.append(f"{what}: " + " / ".join(moves))
     return ", ".join(cells)
 
