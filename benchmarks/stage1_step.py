@@ -7,7 +7,9 @@ with ``collabvla benchmark``'s stage-1 settings (``collabvla.benchmark.STAGE1_SE
 (``train.action_warmup_steps``) and of a joint step, median over ``--steps`` after 2 untimed ones. Rows: the recipe,
 then the recipe with each reader option on (``action_expert.detach_labelled_keypoints``, ``first_frame``,
 ``goal_reader_reflection``, ``conv_blocks=3``, ``wrist_camera``, the latter with ``loss.wrist_keypoints`` or
-``wrist_pool=2``), as ratios to the recipe's step in the same run.
+``wrist_pool=2``), as ratios to the recipe's step in the same run; then the recipe and its wrist-camera row with the
+DiT's cross-attention computed as before 2026-12-22 (keys and values broadcast to every noisy copy,
+``action_expert.broadcast_keys``), against the fused attention of today's ``CrossAttention``.
 Then a profile of the recipe's joint step by operator kind (``torch.profiler``, self CPU time): the reader's
 convolutions and group norms against the transformers' matrix products and attention, the optimiser and the rest.
 """
@@ -22,6 +24,7 @@ from collections import defaultdict
 import numpy as np
 import torch
 
+from action_expert import broadcast_keys  # benchmarks/action_expert.py (run from the repo root as a script)
 from collabvla.benchmark import STAGE1_SETTINGS
 from collabvla.config import CollabVLAConfig
 from collabvla.model.collabvla import CollabVLA
@@ -159,6 +162,13 @@ def main(argv: list[str] | None = None) -> int:
         base = base or t
         print(f"| {name} | {t['warm-up']:.0f} | {t['warm-up'] / base['warm-up']:.2f} | {t['joint']:.0f} | "
               f"{t['joint'] / base['joint']:.2f} |")
+    for name in ("recipe (benchmark's stage 1)", "+ wrist_camera, wrist_pool=2"):
+        fused = step_times(config_of(OPTIONS[name]), args.batch_size, args.steps)
+        with broadcast_keys():
+            old = step_times(config_of(OPTIONS[name]), args.batch_size, args.steps)
+        print(f"| {name}, cross-attention keys broadcast (before 2026-12-22) | {old['warm-up']:.0f} | "
+              f"{old['warm-up'] / fused['warm-up']:.2f} of fused | {old['joint']:.0f} | "
+              f"{old['joint'] / fused['joint']:.2f} of fused |")
     shares = profile(config_of([]), args.batch_size, max(2, args.steps // 2))
     print("\n| joint step of the recipe, self CPU time by operator kind | share |")
     print("|---|---|")
