@@ -155,6 +155,12 @@ class ActionExpertConfig:
     # now and then does, for the states where the [NOW] reader loses the item (docs/benchmark.md). Never at
     # inference; L_kp still trains the [NOW] reader on every frame.
     now_keypoint_dropout: float = 0.0
+    # With the conv memory: the chance, per training chunk, that the DiT reads a learned "absent" code in place of
+    # the proprio token (our addition, 0 = off; action_expert.py). Trained on demos, the gripper's close follows
+    # the arm's pose, which in a demo says when it closes, and hardly the cameras (docs/benchmark.md, "The wrist
+    # camera pooled 2x"); hiding the proprio now and then makes the DiT read the close from the frames as well,
+    # while the arm keeps its pose the rest of the time. Never at inference.
+    proprio_dropout: float = 0.0
     # The goal reader also reads the step's reflection, before the goal (our addition, off by default): the
     # teacher-forced one in training, the decoded one at inference, so the reader can tell which subgoal of a
     # long-horizon instruction is the current one (the reflection names it: "Step 2 of 2: reach the green spoon").
@@ -200,6 +206,11 @@ class ActionExpertConfig:
         if self.now_keypoint_dropout and not self.first_frame:
             raise ConfigError("action_expert.now_keypoint_dropout: needs the first frame (action_expert.first_frame"
                               "=true), which the DiT reads while the [NOW] frame's keypoints are hidden")
+        if not 0.0 <= self.proprio_dropout < 1.0:
+            raise ConfigError(f"action_expert.proprio_dropout: expected a value in [0, 1), got {self.proprio_dropout}")
+        if self.proprio_dropout and (not self.observation_memory or self.observation_encoder != "conv"):
+            raise ConfigError("action_expert.proprio_dropout: hides the conv observation memory's proprio token; "
+                              "set action_expert.observation_memory=true and observation_encoder=conv")
         if self.goal_reader_dim < 4 or self.goal_reader_dim % 4:
             raise ConfigError(f"action_expert.goal_reader_dim: must be a positive multiple of 4, got "
                               f"{self.goal_reader_dim}")

@@ -363,3 +363,32 @@ def test_now_keypoint_dropout_hides_the_now_frame_in_training_only(inputs):
         ActionExpertConfig(observation_memory=True, observation_encoder="conv", first_frame=True,
                            now_keypoint_dropout=1.0)
     assert not hasattr(_expert(), "now_absent_code")  # off: the module is as before (older checkpoints load)
+
+
+def test_proprio_dropout_hides_the_proprio_token_in_training_only(inputs):
+    """action_expert.proprio_dropout: in training, a row's proprio token (the memory's last) becomes the learned
+    absent code with the given chance (the keypoint tokens stay); in eval mode never."""
+    x, t, z, r = inputs
+    torch.manual_seed(0)
+    cfg = ActionExpertConfig(hidden_size=32, num_layers=2, num_heads=4, observation_memory=True,
+                             observation_encoder="conv", conv_channels=8, conv_keypoints=6, proprio_dropout=0.5)
+    dit = ActionExpert(cfg, action_dim=4, chunk_size=8, num_latents=3, cond_dim=D, proprio_dim=5)
+    g = torch.Generator().manual_seed(3)
+    b = 64
+    pixels, proprio = torch.randn(b, 3, 16, 16, generator=g), torch.randn(b, 5, generator=g)
+    zz = z[:1].expand(b, -1, -1)
+    with torch.no_grad():
+        shown = dit.eval().memory(zz, pixels, proprio)
+        torch.manual_seed(1)
+        trained = dit.train().memory(zz, pixels, proprio)
+    hidden = (trained[:, -1] == dit.proprio_absent_code).all(-1)
+    assert 16 <= int(hidden.sum()) <= 48  # about half of 64 rows
+    torch.testing.assert_close(trained[~hidden], shown[~hidden])
+    torch.testing.assert_close(trained[hidden][:, :-1], shown[hidden][:, :-1])  # z and the keypoints: as read
+    assert not torch.allclose(trained[hidden][:, -1], shown[hidden][:, -1])
+    torch.testing.assert_close(dit.eval().memory(zz, pixels, proprio), shown)  # eval: never hidden
+    with pytest.raises(ConfigError, match="conv observation memory's proprio token"):
+        ActionExpertConfig(proprio_dropout=0.3)
+    with pytest.raises(ConfigError, match=r"in \[0, 1\)"):
+        ActionExpertConfig(observation_memory=True, observation_encoder="conv", proprio_dropout=1.0)
+    assert not hasattr(_expert(), "proprio_absent_code")  # off: the module is as before (older checkpoints load)

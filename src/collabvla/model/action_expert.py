@@ -205,6 +205,8 @@ class ActionExpert(nn.Module):
             if proprio_dim:  # the robot state as one more token, as pi0's action expert reads it
                 self.proprio_in = nn.Linear(proprio_dim, d)
                 self.num_observation_tokens += 1
+                if config.proprio_dropout:  # what the DiT reads for a hidden proprio token
+                    self.proprio_absent_code = nn.Parameter(torch.randn(d) * 0.02)
         elif config.observation_memory and num_observation_tokens:
             self.num_observation_tokens = num_observation_tokens
             self.observation_in = nn.Linear(observation_dim or cond_dim, d)
@@ -287,7 +289,10 @@ class ActionExpert(nn.Module):
                     got = None if proprio is None else tuple(proprio.shape)
                     raise ValueError(f"proprio: the conv observation memory needs (B, {self.proprio_in.in_features})"
                                      f" proprioception, got {got}")
-                obs = torch.cat([obs, self.proprio_in(proprio.to(memory.dtype))[:, None]], dim=1)
+                token = self.proprio_in(proprio.to(memory.dtype))[:, None]
+                if self.config.proprio_dropout:
+                    token = self._dropped(token, self.config.proprio_dropout, self.proprio_absent_code)
+                obs = torch.cat([obs, token], dim=1)
         else:
             n = self.num_observation_tokens
             if observation is None or observation.ndim != 3 or observation.shape[1] != n:
@@ -297,14 +302,17 @@ class ActionExpert(nn.Module):
         return torch.cat([memory, obs], dim=1)
 
     def _now_dropped(self, tokens: torch.Tensor) -> torch.Tensor:
-        """The [NOW] frame's keypoint tokens (B, C, d) as the DiT reads them: in training, with
-        ``now_keypoint_dropout`` p, each row's replaced by the learned absent code with chance p (drawn from
-        torch's global generator); unchanged in eval mode and with p = 0."""
+        """The [NOW] frame's keypoint tokens (B, C, d) as the DiT reads them: ``now_keypoint_dropout``."""
         p = self.config.now_keypoint_dropout
-        if not (p and self.training):
+        return self._dropped(tokens, p, self.now_absent_code) if p else tokens
+
+    def _dropped(self, tokens: torch.Tensor, p: float, absent: torch.Tensor) -> torch.Tensor:
+        """``tokens`` (B, C, d) in training with each row's replaced by the learned ``absent`` code (d,) with
+        chance ``p`` (drawn from torch's global generator); unchanged in eval mode."""
+        if not self.training:
             return tokens
         hidden = torch.rand(tokens.shape[0], 1, 1, device=tokens.device) < p
-        return torch.where(hidden, self.now_absent_code.to(tokens.dtype).expand_as(tokens), tokens)
+        return torch.where(hidden, absent.to(tokens.dtype).expand_as(tokens), tokens)
 
     def _labelled_detached(self, points: torch.Tensor) -> torch.Tensor:
         """Keypoints (B, C, 2) as the DiT reads them: with ``detach_labelled_keypoints`` the first
