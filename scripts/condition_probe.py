@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from collabvla.data.keypoint_targets import subgoal_keypoints
-from collabvla.data.mixture import stage_dataset
+from collabvla.data.mixture import StageDataset, stage_dataset
 from collabvla.model.collabvla import CollabVLA
 
 
@@ -91,19 +91,33 @@ def chunk_errors(model: CollabVLA, items: list, seed: int) -> dict[str, float]:
     return out
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def probe_parser(doc: str) -> argparse.ArgumentParser:
+    """A probe's parser (described by the first paragraph of ``doc``) with what every probe of a trained model on
+    its held-out episodes reads: ``--checkpoint``, ``--data``, ``--threads``, ``--seed``."""
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True, help="a folder written by `collabvla train`")
     parser.add_argument("--data", nargs="+", required=True, help="the LeRobot datasets it was trained on")
-    parser.add_argument("--samples", type=int, default=24, help="frames per family (default 24)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    return parser
+
+
+def load_probe(args: argparse.Namespace) -> tuple[CollabVLA, StageDataset]:
+    """The checkpoint's model (eval mode) and the stage-1 samples of the datasets' held-out episodes, read in the
+    checkpoint's normalisation units."""
     torch.set_num_threads(args.threads)
     model = CollabVLA.from_pretrained(args.checkpoint).eval()
+    heldout = stage_dataset(model.config, args.data, 1, split="heldout", seed=args.seed, norm_stats=model.norm_stats)
+    return model, heldout
+
+
+def main() -> None:
+    parser = probe_parser(__doc__)
+    parser.add_argument("--samples", type=int, default=24, help="frames per family (default 24)")
+    args = parser.parse_args()
+    model, heldout = load_probe(args)
     if not model.action_expert.reads_pixels:
         parser.error("--checkpoint: needs action_expert.observation_encoder=conv")
-    heldout = stage_dataset(model.config, args.data, 1, split="heldout", seed=args.seed, norm_stats=model.norm_stats)
     for family, items in sorted(pick_samples(heldout, args.samples, args.seed).items()):
         reader = reader_errors(model, items) if model.action_expert.reads_goal else {}
         chunk = chunk_errors(model, items, args.seed)

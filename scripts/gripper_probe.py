@@ -25,14 +25,13 @@ the DiT (not the token head); the wrist row needs a model that reads a wrist cam
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from collections import defaultdict
 
 import numpy as np
 import torch
+from condition_probe import load_probe, probe_parser  # scripts/condition_probe.py (run as a script)
 
-from collabvla.data.mixture import stage_dataset
 from collabvla.data.norm_stats import NormStats
 from collabvla.model.collabvla import CollabVLA
 from collabvla.sim.names import MISS_TASKS
@@ -111,20 +110,14 @@ def probe_family(model: CollabVLA, ds, items: list, shift: int, stats: NormStats
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", required=True, help="a folder written by `collabvla train`")
-    parser.add_argument("--data", nargs="+", required=True, help="the LeRobot datasets it was trained on")
+    parser = probe_parser(__doc__)
     parser.add_argument("--frames", type=int, default=24, help="approach frames per family (default 24)")
     parser.add_argument("--shift", type=int, default=3, help="control steps an input is moved by (default 3)")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    model = CollabVLA.from_pretrained(args.checkpoint).eval()
+    model, heldout = load_probe(args)
     if model.emits_action_tokens:
         parser.error("--checkpoint: the token head has no DiT chunk to probe")
     stats = NormStats.from_dict(model.norm_stats["action"]) if (model.norm_stats or {}).get("action") else None
-    heldout = stage_dataset(model.config, args.data, 1, split="heldout", seed=args.seed, norm_stats=model.norm_stats)
     print(f"close index: the first closed action of the chunk (0-{model.config.chunk_size}); input moves by "
           f"{args.shift} control steps: the close index's mean change", flush=True)
     for family, items in sorted(pick_frames(heldout, args.frames, model.config.chunk_size, args.seed).items()):

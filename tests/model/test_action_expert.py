@@ -333,30 +333,41 @@ def test_the_labelled_keypoints_are_the_keypoint_targets():
     assert LABELLED_KEYPOINTS == len(KEYPOINT_TARGETS)
 
 
-def test_now_keypoint_dropout_hides_the_now_frame_in_training_only(inputs):
-    """action_expert.now_keypoint_dropout: in training, a row's [NOW] keypoint tokens become the learned absent
-    code with the given chance (the first frame's and the proprio token stay); in eval mode never."""
-    x, t, z, r = inputs
+def _eval_and_train_memories(inputs, channels: int, **options):
+    """A small conv-memory DiT with ``options``, a function giving its memory of 64 fixed rows in eval mode, and
+    that memory in eval mode and in one training draw."""
+    z = inputs[2]
     torch.manual_seed(0)
     cfg = ActionExpertConfig(hidden_size=32, num_layers=2, num_heads=4, observation_memory=True,
-                             observation_encoder="conv", conv_channels=8, conv_keypoints=6, first_frame=True,
-                             now_keypoint_dropout=0.5)
+                             observation_encoder="conv", conv_channels=8, conv_keypoints=6, **options)
     dit = ActionExpert(cfg, action_dim=4, chunk_size=8, num_latents=3, cond_dim=D, proprio_dim=5)
     g = torch.Generator().manual_seed(3)
     b = 64
-    pixels, proprio = torch.randn(b, 6, 16, 16, generator=g), torch.randn(b, 5, generator=g)
+    pixels, proprio = torch.randn(b, channels, 16, 16, generator=g), torch.randn(b, 5, generator=g)
     zz = z[:1].expand(b, -1, -1)
+
+    def memory() -> torch.Tensor:
+        with torch.no_grad():
+            return dit.eval().memory(zz, pixels, proprio)
+
+    shown = memory()
+    torch.manual_seed(1)
     with torch.no_grad():
-        shown = dit.eval().memory(zz, pixels, proprio)
-        torch.manual_seed(1)
         trained = dit.train().memory(zz, pixels, proprio)
+    return dit, memory, shown, trained
+
+
+def test_now_keypoint_dropout_hides_the_now_frame_in_training_only(inputs):
+    """action_expert.now_keypoint_dropout: in training, a row's [NOW] keypoint tokens become the learned absent
+    code with the given chance (the first frame's and the proprio token stay); in eval mode never."""
+    dit, memory, shown, trained = _eval_and_train_memories(inputs, 6, first_frame=True, now_keypoint_dropout=0.5)
     now = slice(3, 3 + 7)  # the 6 keypoints' tokens and the reader's summary token
     hidden = (trained[:, now] == dit.now_absent_code).all(-1).all(-1)
     assert 16 <= int(hidden.sum()) <= 48  # about half of 64 rows
     torch.testing.assert_close(trained[~hidden], shown[~hidden])
     torch.testing.assert_close(trained[hidden][:, 10:], shown[hidden][:, 10:])  # first frame, proprio: as read
     assert not torch.allclose(trained[hidden][:, now], shown[hidden][:, now])
-    torch.testing.assert_close(dit.eval().memory(zz, pixels, proprio), shown)  # eval: never hidden
+    torch.testing.assert_close(memory(), shown)  # eval: never hidden
     with pytest.raises(ConfigError, match="needs the first frame"):
         ActionExpertConfig(observation_memory=True, observation_encoder="conv", now_keypoint_dropout=0.3)
     with pytest.raises(ConfigError, match=r"in \[0, 1\)"):
@@ -368,25 +379,13 @@ def test_now_keypoint_dropout_hides_the_now_frame_in_training_only(inputs):
 def test_proprio_dropout_hides_the_proprio_token_in_training_only(inputs):
     """action_expert.proprio_dropout: in training, a row's proprio token (the memory's last) becomes the learned
     absent code with the given chance (the keypoint tokens stay); in eval mode never."""
-    x, t, z, r = inputs
-    torch.manual_seed(0)
-    cfg = ActionExpertConfig(hidden_size=32, num_layers=2, num_heads=4, observation_memory=True,
-                             observation_encoder="conv", conv_channels=8, conv_keypoints=6, proprio_dropout=0.5)
-    dit = ActionExpert(cfg, action_dim=4, chunk_size=8, num_latents=3, cond_dim=D, proprio_dim=5)
-    g = torch.Generator().manual_seed(3)
-    b = 64
-    pixels, proprio = torch.randn(b, 3, 16, 16, generator=g), torch.randn(b, 5, generator=g)
-    zz = z[:1].expand(b, -1, -1)
-    with torch.no_grad():
-        shown = dit.eval().memory(zz, pixels, proprio)
-        torch.manual_seed(1)
-        trained = dit.train().memory(zz, pixels, proprio)
+    dit, memory, shown, trained = _eval_and_train_memories(inputs, 3, proprio_dropout=0.5)
     hidden = (trained[:, -1] == dit.proprio_absent_code).all(-1)
     assert 16 <= int(hidden.sum()) <= 48  # about half of 64 rows
     torch.testing.assert_close(trained[~hidden], shown[~hidden])
     torch.testing.assert_close(trained[hidden][:, :-1], shown[hidden][:, :-1])  # z and the keypoints: as read
     assert not torch.allclose(trained[hidden][:, -1], shown[hidden][:, -1])
-    torch.testing.assert_close(dit.eval().memory(zz, pixels, proprio), shown)  # eval: never hidden
+    torch.testing.assert_close(memory(), shown)  # eval: never hidden
     with pytest.raises(ConfigError, match="conv observation memory's proprio token"):
         ActionExpertConfig(proprio_dropout=0.3)
     with pytest.raises(ConfigError, match=r"in \[0, 1\)"):
