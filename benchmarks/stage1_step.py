@@ -163,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {t['warm-up']:.0f} | {t['warm-up'] / base['warm-up']:.2f} | {t['joint']:.0f} | "
               f"{t['joint'] / base['joint']:.2f} |")
     for name in ("recipe (benchmark's stage 1)", "+ wrist_camera, wrist_pool=2"):
+        # timed again beside its broadcast twin, not read from the table above: a ratio of two adjacent timings
         fused = step_times(config_of(OPTIONS[name]), args.batch_size, args.steps)
         with broadcast_keys():
             old = step_times(config_of(OPTIONS[name]), args.batch_size, args.steps)

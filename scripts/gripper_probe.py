@@ -52,7 +52,7 @@ def pick_frames(ds, per_family: int, chunk: int, seed: int) -> dict[str, list]:
     seen = set()
     for i in np.random.default_rng(seed).permutation(len(ds)):
         r = ds.recipes[int(i)]
-        if r.source != "text_goal" or r.llava is not None or r.dialogue is not None:
+        if r.source != "text_goal":  # a demo frame under its text goal (never a LLaVA or dialogue row)
             continue
         demo = ds.demos[r.demo]
         if demo.family not in MISS_TASKS or len(out[demo.family]) >= per_family or (r.demo, r.t) in seen:
